@@ -1,0 +1,1 @@
+"""Poses in, mode actions out: rotations, SO(3) finger-gait planning, translation planning, ObjectControl."""
