@@ -1,0 +1,52 @@
+"""Configuration files: TOML or YAML tables of dataclass values, checked against the fields they set."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from synth_data.errors import InputError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+def read_config_file(path: str | Path) -> dict:
+    """The whole configuration file (.toml, .yaml or .yml) as a dict; InputError names what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: configuration file not found")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        else:
+            data = tomllib.loads(text)
+    except Exception as exc:
+        raise InputError(f"{path}: cannot parse configuration ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: the configuration must be a table of sections")
+    return data
+
+
+def load_overrides(path: str | Path, section: str, allowed: set[str]) -> dict:
+    """The values of one section of a configuration file, lists turned into tuples, nested tables
+    ``sensor`` and ``intrinsics`` turned into their dataclasses; unknown keys are an InputError."""
+    table = read_config_file(path).get(section, {})
+    unknown = set(table) - allowed
+    if unknown:
+        raise InputError(f"{path}: [{section}] has unknown keys {sorted(unknown)}; known: {sorted(allowed)}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    if isinstance(values.get("sensor"), dict):
+        from synth_data.sensor import D415Model
+
+        values["sensor"] = D415Model(**{k: tuple(v) if isinstance(v, list) else v for k, v in values["sensor"].items()})
+    if isinstance(values.get("intrinsics"), dict):
+        from synth_data.intrinsics import Intrinsics
+
+        values["intrinsics"] = Intrinsics(**values["intrinsics"])
+    return values

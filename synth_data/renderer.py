@@ -1,0 +1,228 @@
+"""CPU RGB-D rendering by ray casting (open3d RaycastingScene, Embree): headless, no GPU, no display.
+
+Each model is put in its own ray-casting scene once per process, in its model frame; a render
+transforms the camera rays into each object's frame instead of moving geometry, so a new pose costs
+nothing to set up. Rays are cast only inside each object's projected bounding sphere, and a crop
+window is rendered directly at its own resolution (rays only for its pixels).
+
+Depth is z in the camera frame (OpenCV: x right, y down, z forward), metres, 0 where no surface is
+hit. Shading is Lambertian plus ambient under one directional light, on the texture, vertex colour or
+plain colour of the hit triangle (sampled through the hit's barycentric coordinates).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from synth_data.intrinsics import Intrinsics
+from synth_data.mesh import ObjectModel
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light in the camera frame plus ambient; intensities scale the surface colour."""
+
+    direction: tuple[float, float, float] = (0.3, -0.5, 1.0)  # direction the light travels, camera frame
+    diffuse: float = 0.75
+    ambient: float = 0.35
+
+
+@dataclass
+class RenderResult:
+    """A rendered RGB-D image: rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = no return),
+    mask (H, W) uint16 instance ids (0 = nothing), normals (H, W, 3) float32 unit normals, camera frame."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    normals: np.ndarray
+    intrinsics: Intrinsics
+
+
+class _CastTarget:
+    """One model's ray-casting scene and the arrays used to shade its hits."""
+
+    def __init__(self, model: ObjectModel):
+        self.scene = o3d.t.geometry.RaycastingScene()
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(model.vertices.astype(np.float32))
+        mesh.triangle.indices = o3d.core.Tensor(model.faces.astype(np.int32))
+        self.scene.add_triangles(mesh)
+        self.faces = model.faces
+        self.vertex_normals = _vertex_normals(model.vertices, model.faces)
+        self.face_colour = model.face_colour
+        self.vertex_colours = model.vertex_colours
+        self.face_uv = model.face_uv
+        self.face_texture = model.face_texture
+        self.textures = [np.ascontiguousarray(t, dtype=np.uint8) for t in model.textures]
+        self.centre, self.radius = model.bounding_sphere
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals (N, 3), unit length (zero for unused vertices)."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    return (vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-20)).astype(np.float32)
+
+
+_TARGETS: dict[str, _CastTarget] = {}
+
+
+def cast_target(model: ObjectModel) -> _CastTarget:
+    """The cached ray-casting structures of a model in this process (built on first use)."""
+    target = _TARGETS.get(model.uid)
+    if target is None:
+        if len(_TARGETS) > 64:
+            _TARGETS.clear()
+        target = _TARGETS[model.uid] = _CastTarget(model)
+    return target
+
+
+def sample_texture(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples (N, 3) float32 in [0, 1] of a uint8 image (H, W, 3) at texture coordinates uv (N, 2),
+    OpenGL convention (v up), wrapping at the borders."""
+    h, w = image.shape[:2]
+    map_x = (uv[:, 0].astype(np.float32) % 1.0) * w - 0.5
+    map_y = ((1.0 - uv[:, 1].astype(np.float32)) % 1.0) * h - 0.5
+    out = cv2.remap(image, map_x[:, None], map_y[:, None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out.reshape(-1, 3).astype(np.float32) * (1.0 / 255.0)
+
+
+def _sphere_window(centre_cam: np.ndarray, radius: float, cam: Intrinsics) -> tuple[int, int, int, int] | None:
+    """Pixel bounds (x0, x1, y0, y1), end-exclusive, covering a sphere's projection; None if not visible."""
+    z = centre_cam[2]
+    if z + radius <= 1e-6:
+        return None
+    if z - radius <= 1e-3:  # the camera is inside or very near the sphere: use the whole image
+        return 0, cam.width, 0, cam.height
+    # conservative: the projection of the sphere lies within the projection of its bounding box front face
+    zn = z - radius
+    xs = [(centre_cam[0] - radius) / zn, (centre_cam[0] + radius) / zn, (centre_cam[0] - radius) / z,
+          (centre_cam[0] + radius) / z]
+    ys = [(centre_cam[1] - radius) / zn, (centre_cam[1] + radius) / zn, (centre_cam[1] - radius) / z,
+          (centre_cam[1] + radius) / z]
+    x0 = int(np.floor(cam.fx * min(xs) + cam.cx)) - 1
+    x1 = int(np.ceil(cam.fx * max(xs) + cam.cx)) + 2
+    y0 = int(np.floor(cam.fy * min(ys) + cam.cy)) - 1
+    y1 = int(np.ceil(cam.fy * max(ys) + cam.cy)) + 2
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, cam.width), min(y1, cam.height)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return x0, x1, y0, y1
+
+
+def _shade(target: _CastTarget, prim: np.ndarray, bary: np.ndarray, R_cam_obj: np.ndarray,
+           dirs_cam: np.ndarray, light: Light) -> tuple[np.ndarray, np.ndarray]:
+    """Colour (N, 3) float in [0, 1] and camera-frame unit normals (N, 3) of hits on one model."""
+    u, v = bary[:, :1], bary[:, 1:2]
+    w0 = 1.0 - u - v
+    tri = target.faces[prim]
+    vn = target.vertex_normals
+    n_obj = w0 * vn[tri[:, 0]] + u * vn[tri[:, 1]] + v * vn[tri[:, 2]]
+    n_cam = n_obj @ R_cam_obj.T.astype(np.float32)
+    n_cam /= np.maximum(np.linalg.norm(n_cam, axis=1, keepdims=True), 1e-12)
+    facing = np.einsum("nd,nd->n", n_cam, dirs_cam) > 0  # back side seen: flip toward the camera
+    n_cam[facing] *= -1.0
+    colour = np.empty((len(prim), 3), np.float32)
+    colour[:] = target.face_colour[prim]
+    if target.vertex_colours is not None:
+        vc = target.vertex_colours
+        colour = w0 * vc[tri[:, 0]] + u * vc[tri[:, 1]] + v * vc[tri[:, 2]]
+    if target.face_texture is not None:
+        tex_id = target.face_texture[prim]
+        for k, image in enumerate(target.textures):
+            sel = np.nonzero(tex_id == k)[0]
+            if len(sel):
+                fuv = target.face_uv[prim[sel]]
+                uv = w0[sel] * fuv[:, 0] + u[sel] * fuv[:, 1] + v[sel] * fuv[:, 2]
+                colour[sel] = colour[sel] * sample_texture(image, uv)
+    to_light = -np.asarray(light.direction, np.float32)
+    to_light /= np.linalg.norm(to_light)
+    lambert = np.clip(n_cam @ to_light, 0.0, None)[:, None]
+    return colour * (light.ambient + light.diffuse * lambert), n_cam
+
+
+def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray | Sequence[np.ndarray],
+           intrinsics: Intrinsics, *, light: Light | None = None, instance_ids: Sequence[int] | None = None,
+           background: np.ndarray | None = None, nthreads: int = 0) -> RenderResult:
+    """Render models at poses ``T_cam_obj`` (4x4, metres) through ``intrinsics`` (full frame or a crop).
+
+    Instance ids default to 1, 2, ... in the order given. ``background`` is an RGB image (H, W, 3)
+    uint8 shown where nothing is hit (black by default). ``nthreads`` is passed to Embree (0 = all).
+    """
+    if isinstance(models, ObjectModel):
+        models, T_cam_objs = [models], [T_cam_objs]
+    if len(models) != len(T_cam_objs):
+        raise ValueError(f"{len(models)} models but {len(T_cam_objs)} poses")
+    light = light or Light()
+    ids = list(instance_ids) if instance_ids is not None else list(range(1, len(models) + 1))
+    h, w = intrinsics.height, intrinsics.width
+    depth = np.full((h, w), np.inf, np.float32)
+    rgb = np.zeros((h, w, 3), np.float32) if background is None else background.astype(np.float32) / 255.0
+    mask = np.zeros((h, w), np.uint16)
+    normals = np.zeros((h, w, 3), np.float32)
+    for model, T, inst in zip(models, T_cam_objs, ids, strict=True):
+        target = cast_target(model)
+        T = np.asarray(T, dtype=float)
+        R, t = T[:3, :3], T[:3, 3]
+        window = _sphere_window(R @ target.centre + t, target.radius, intrinsics)
+        if window is None:
+            continue
+        x0, x1, y0, y1 = window
+        xs = (np.arange(x0, x1, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
+        ys = (np.arange(y0, y1, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
+        dirs_cam = np.empty((y1 - y0, x1 - x0, 3), np.float32)
+        dirs_cam[..., 0] = xs[None, :]
+        dirs_cam[..., 1] = ys[:, None]
+        dirs_cam[..., 2] = 1.0
+        dirs_cam = dirs_cam.reshape(-1, 3)
+        rays = np.empty((len(dirs_cam), 6), np.float32)
+        rays[:, :3] = (-R.T @ t).astype(np.float32)
+        rays[:, 3:] = dirs_cam @ R.astype(np.float32)  # R^T d for each row
+        hit = target.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
+        t_hit = hit["t_hit"].numpy()
+        sub_depth = depth[y0:y1, x0:x1].reshape(-1)
+        closer = np.nonzero(t_hit < sub_depth)[0]
+        if len(closer) == 0:
+            continue
+        prim = hit["primitive_ids"].numpy()[closer].astype(np.int64)
+        bary = hit["primitive_uvs"].numpy()[closer]
+        colour, n_cam = _shade(target, prim, bary, R, dirs_cam[closer], light)
+        rows, cols = closer // (x1 - x0) + y0, closer % (x1 - x0) + x0
+        depth[rows, cols] = t_hit[closer]
+        rgb[rows, cols] = colour
+        mask[rows, cols] = inst
+        normals[rows, cols] = n_cam
+    depth[~np.isfinite(depth)] = 0.0
+    rgb8 = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return RenderResult(rgb=rgb8, depth=depth, mask=mask, normals=normals, intrinsics=intrinsics)
+
+
+def crop_window(T_cam_obj: np.ndarray, centre_obj: np.ndarray, diameter: float, intrinsics: Intrinsics,
+                margin: float = 1.1) -> tuple[float, float, float]:
+    """The square crop (x0, y0, side), pixels: ``margin`` x the object's diameter (metres) around the
+    projection of its centre ``centre_obj`` (model frame, metres), sized at that centre's depth, as
+    se(3)-TrackNet crops. ``x0, y0`` index the first pixel's centre in the full image."""
+    T = np.asarray(T_cam_obj, float)
+    c = T[:3, :3] @ np.asarray(centre_obj, float) + T[:3, 3]
+    z = max(float(c[2]), 1e-3)
+    u = intrinsics.fx * c[0] / z + intrinsics.cx
+    v = intrinsics.fy * c[1] / z + intrinsics.cy
+    side = margin * diameter * 0.5 * (intrinsics.fx + intrinsics.fy) / z
+    return u - side / 2.0 + 0.5, v - side / 2.0 + 0.5, side
+
+
+def render_crop(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray | Sequence[np.ndarray],
+                intrinsics: Intrinsics, window: tuple[float, float, float], out_px: int,
+                **kwargs) -> RenderResult:
+    """Render only a square window (x0, y0, side) of the full image, resampled to out_px x out_px pixels."""
+    x0, y0, side = window
+    return render(models, T_cam_objs, intrinsics.crop(x0, y0, side, out_px), **kwargs)

@@ -1,0 +1,151 @@
+"""A RealSense D415 sensor model: what a clean rendering becomes when a D415 sees it.
+
+Depth (an active-IR stereo camera):
+- axial noise growing with the square of distance, sigma_z = z^2 * subpixel / (f * baseline) (Intel,
+  "Tuning depth cameras for best performance", D400 series white paper, RMS error formula), with a
+  spatially correlated part (the stereo matcher's window correlates neighbouring pixels);
+- dropout at depth discontinuities (the matcher fails across edges) and at grazing angles;
+- holes (missing patches where the matcher finds no texture or the IR pattern is lost);
+- no return nearer than the minimum range or farther than the maximum;
+- 1 mm quantization (z16 stream with depth units 0.001 m).
+RGB: exposure (gain) and gamma changes, white-balance jitter, Gaussian blur (focus / motion), and
+Gaussian read noise.
+
+Defaults: baseline 55 mm (D415 datasheet), focal length of the 640x480 stream (~615 px), and an
+effective sub-pixel disparity error of 0.2 px, which gives 1.5 mm RMS at 0.5 m, inside the 1-2 mm
+commonly measured on a D415 at that range (Intel quotes < 2% of distance up to 2 m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from synth_data.intrinsics import Intrinsics
+
+
+@dataclass(frozen=True)
+class D415Model:
+    """Parameters of the D415 sensor model (SI units; pixel sizes are in full-resolution sensor pixels)."""
+
+    baseline_m: float = 0.055
+    focal_px: float = 615.0
+    subpixel_rms: float = 0.2
+    correlated_fraction: float = 0.5  # share of the noise variance that is spatially correlated
+    correlation_px: float = 6.0  # correlation length of that part
+    min_depth_m: float = 0.16  # D415 minimum Z at 640x480
+    max_depth_m: float = 3.0
+    edge_jump_m: float = 0.01  # neighbouring depth jump that counts as an edge
+    edge_width_px: int = 1  # edges are dilated by this
+    edge_dropout: float = 0.7  # probability that an edge pixel has no return
+    grazing_start_deg: float = 70.0  # incidence angle from which returns start to drop
+    grazing_full_deg: float = 85.0  # incidence angle beyond which no return
+    holes_mean: float = 1.5  # mean number of holes per frame (Poisson)
+    hole_radius_px: tuple[float, float] = (2.0, 9.0)
+    depth_unit_m: float = 0.001
+    exposure_gain: tuple[float, float] = (0.75, 1.25)
+    gamma: tuple[float, float] = (0.85, 1.15)
+    white_balance: float = 0.06  # per-channel gain spread
+    blur_sigma_px: tuple[float, float] = (0.0, 0.9)
+    rgb_noise_sigma: float = 2.5  # in 8-bit levels
+
+    def axial_sigma(self, z: np.ndarray | float) -> np.ndarray | float:
+        """RMS depth error (metres) at distance z (metres)."""
+        return np.square(z) * self.subpixel_rms / (self.focal_px * self.baseline_m)
+
+    def to_dict(self) -> dict:
+        """The parameters as a JSON-able dict (recorded in data set metadata)."""
+        return asdict(self)
+
+
+def _smooth_noise(shape: tuple[int, int], length_px: float, rng: np.random.Generator) -> np.ndarray:
+    """Zero-mean, unit-variance Gaussian noise (H, W) correlated over about ``length_px`` pixels."""
+    h, w = shape
+    gh, gw = max(2, int(np.ceil(h / length_px)) + 1), max(2, int(np.ceil(w / length_px)) + 1)
+    coarse = rng.standard_normal((gh, gw)).astype(np.float32)
+    return cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC) / 0.75
+
+
+def depth_edges(depth: np.ndarray, jump_m: float) -> np.ndarray:
+    """Pixels (bool, H x W) next to a depth discontinuity larger than ``jump_m`` or to a missing return."""
+    d = depth.astype(np.float32)
+    valid = d > 0
+    edge = np.zeros(d.shape, bool)
+    for axis in (0, 1):
+        a = np.take(d, range(1, d.shape[axis]), axis=axis)
+        b = np.take(d, range(0, d.shape[axis] - 1), axis=axis)
+        va = np.take(valid, range(1, d.shape[axis]), axis=axis)
+        vb = np.take(valid, range(0, d.shape[axis] - 1), axis=axis)
+        jump = (np.abs(a - b) > jump_m) | (va != vb)
+        if axis == 0:
+            edge[1:] |= jump
+            edge[:-1] |= jump
+        else:
+            edge[:, 1:] |= jump
+            edge[:, :-1] |= jump
+    return edge & valid
+
+
+def incidence_cosine(normals: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """|cos| of the angle between each pixel's viewing ray and its surface normal (H, W)."""
+    h, w = normals.shape[:2]
+    x = (np.arange(w, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
+    y = (np.arange(h, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
+    rays = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((1, 1), np.float32)), -1)
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    return np.abs(np.einsum("hwc,hwc->hw", rays, normals))
+
+
+def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, rng: np.random.Generator,
+                model: D415Model = D415Model()) -> np.ndarray:
+    """The D415's depth image (float32 metres, 0 = no return) of a clean rendered depth image.
+
+    ``normals`` are the rendered camera-frame surface normals; ``intrinsics`` those of ``depth``
+    (a crop's own intrinsics for a crop: pixel sizes are scaled by its focal length).
+    """
+    scale = intrinsics.fx / model.focal_px  # image pixels per sensor pixel
+    h, w = depth.shape
+    valid = depth > 0
+    sigma = model.axial_sigma(depth).astype(np.float32)
+    white = rng.standard_normal((h, w)).astype(np.float32)
+    smooth = _smooth_noise((h, w), model.correlation_px * scale, rng)
+    cf = model.correlated_fraction
+    out = depth + sigma * (np.sqrt(1 - cf) * white + np.sqrt(cf) * smooth)
+
+    drop = ~valid | (depth < model.min_depth_m) | (depth > model.max_depth_m)
+    edges = depth_edges(depth, model.edge_jump_m)
+    width = max(1, int(round(model.edge_width_px * scale)))
+    if width > 1:
+        edges = cv2.dilate(edges.astype(np.uint8), np.ones((2 * width - 1,) * 2, np.uint8)).astype(bool) & valid
+    drop |= edges & (rng.random((h, w)) < model.edge_dropout)
+    cosang = incidence_cosine(normals, intrinsics)
+    c0, c1 = np.cos(np.radians(model.grazing_start_deg)), np.cos(np.radians(model.grazing_full_deg))
+    p_graze = np.clip((c0 - cosang) / max(c0 - c1, 1e-6), 0.0, 1.0)
+    drop |= valid & (rng.random((h, w)) < p_graze)
+    n_holes = rng.poisson(model.holes_mean * (h * w) / (640 * 480) / max(scale, 1e-3) ** 2)
+    if n_holes:
+        holes = np.zeros((h, w), np.uint8)
+        for _ in range(min(int(n_holes), 64)):
+            centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+            axes = tuple(max(1, int(rng.uniform(*model.hole_radius_px) * scale)) for _ in range(2))
+            cv2.ellipse(holes, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        drop |= holes.astype(bool)
+    out[drop] = 0.0
+    out = np.round(out / model.depth_unit_m) * model.depth_unit_m
+    out[out < 0] = 0.0
+    return out.astype(np.float32)
+
+
+def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: D415Model = D415Model(),
+              pixel_scale: float = 1.0) -> np.ndarray:
+    """The colour image (uint8) after exposure, gamma, white balance, blur and read noise."""
+    img = rgb.astype(np.float32) / 255.0
+    gain = rng.uniform(*model.exposure_gain) * (1.0 + rng.uniform(-1, 1, 3) * model.white_balance)
+    img = np.power(np.clip(img * gain.astype(np.float32), 0, 1), rng.uniform(*model.gamma))
+    sigma = rng.uniform(*model.blur_sigma_px) * pixel_scale
+    if sigma > 0.25:
+        img = cv2.GaussianBlur(img, (0, 0), sigma)
+    img = img * 255.0 + rng.standard_normal(img.shape).astype(np.float32) * model.rgb_noise_sigma
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
