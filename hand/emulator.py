@@ -25,10 +25,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import os
 import select
 import signal
+import struct
 import sys
+import termios
 import threading
 import time
 import tty
@@ -72,6 +75,7 @@ class BusEmulator:
         self._stop = threading.Event()
         self._fds: list[int] = []
         self.path: str | None = None
+        self._loops = 0
         self.emulated_time = 0.0
         """Emulated seconds since start()."""
 
@@ -179,11 +183,28 @@ class BusEmulator:
         with self._lock:
             return list(self._packet_log)
 
+    def settle(self, timeout_s: float = 1.0) -> bool:
+        """Wait until every byte already written to the bus has been handled; False on timeout.
+
+        Broadcast writes (SYNC_WRITE, BULK_WRITE) get no reply, so a test that checks ``goal_log``
+        right after one calls this first.
+        """
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and self._thread is not None:
+            start = self._loops
+            waiting = struct.unpack("i", fcntl.ioctl(self._master, termios.FIONREAD, b"\0\0\0\0"))[0]
+            while self._loops < start + 2 and time.monotonic() < deadline:
+                time.sleep(0.001)
+            if not waiting:
+                return self._loops >= start + 2
+        return False
+
     # ------------------------------------------------------------------ serving
     def _serve(self) -> None:
         parser = p2.StreamParser()
         last = last_rx = time.monotonic()
         while not self._stop.is_set():
+            self._loops += 1
             try:
                 ready, _, _ = select.select([self._master, self._wake_r], [], [], self.model.timer_period_s)
             except (OSError, ValueError):
