@@ -94,6 +94,7 @@ class BusEmulator:
                 return self.path or ""
             master, slave = os.openpty()
             tty.setraw(slave)
+            os.set_blocking(master, False)  # a client that stops reading loses bytes, as on a real bus
             self._master, self._slave = master, slave
             self._wake_r, self._wake_w = os.pipe()
             self._fds = [master, slave, self._wake_r, self._wake_w]
@@ -235,7 +236,7 @@ class BusEmulator:
         while view and not self._stop.is_set():
             try:
                 n = os.write(self._master, view)
-            except OSError:
+            except OSError:  # BlockingIOError: the client's buffer is full, the rest is lost
                 return
             view = view[n:]
 

@@ -164,9 +164,9 @@ def test_sync_write_goal_and_sync_read_show_motion_at_profile_velocity(bus):
     for i in IDS:
         ok_write(ph, port, i, xm.PROFILE_VELOCITY, 50)  # 50 x 0.229 rpm = 781.7 ticks/s
         ok_write(ph, port, i, xm.TORQUE_ENABLE, 1)
-    sync_write_goals(port, ph, {1: 3000, 2: 1500, 3: 2048, 4: 2600})
+    sync_write_goals(port, ph, {1: 4000, 2: 500, 3: 2048, 4: 2600})  # >= 2 emulated s of travel for 1, 2
     assert emu.settle()
-    assert [emu.goal_log(i) for i in IDS] == [[3000], [1500], [2048], [2600]]
+    assert [emu.goal_log(i) for i in IDS] == [[4000], [500], [2048], [2600]]
 
     # Realtime Tick (120, emulated ms) and Present Position (132) in one snapshot per servo
     group = sdk.GroupSyncRead(port, ph, xm.REALTIME_TICK.address, 16)
@@ -188,8 +188,8 @@ def test_sync_write_goal_and_sync_read_show_motion_at_profile_velocity(bus):
         velocity = second[i][2] - (1 << 32) if second[i][2] >= 1 << 31 else second[i][2]
         assert velocity == sign * 50  # Present Velocity in 0.229 rpm units
     assert second[3][1] == 2048
-    assert wait_until(lambda: sync_read(port, ph, IDS, xm.PRESENT_POSITION)[1] == {1: 3000, 2: 1500, 3: 2048,
-                                                                                    4: 2600})
+    final = {1: 4000, 2: 500, 3: 2048, 4: 2600}
+    assert wait_until(lambda: sync_read(port, ph, IDS, xm.PRESENT_POSITION)[1] == final)
     assert read(ph, port, 1, xm.MOVING) == 0
 
 
