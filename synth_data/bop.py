@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from synth_data.errors import InputError
+
 MM = 1e-3
 """One millimetre in metres."""
 
@@ -35,8 +37,8 @@ ORTHO_TOL = 0.02
 accepted rotations are projected onto the nearest rotation matrix (SVD) when read."""
 
 
-class BopFormatError(ValueError):
-    """A BOP file is missing or malformed; the message names the file and the entry."""
+class BopFormatError(InputError):
+    """A BOP file is missing or malformed; the message names the file and the entry (a ValueError)."""
 
 
 @dataclass
@@ -503,9 +505,7 @@ def write_models_info(path: Path | str, models_info: dict[int, ModelInfo]) -> Pa
     return atomic_write_text(path, bop_json_text(content))
 
 
-def write_camera_json(
-    path: Path | str, K: np.ndarray, width: int, height: int, depth_scale: float = 1.0
-) -> Path:
+def write_camera_json(path: Path | str, K: np.ndarray, width: int, height: int, depth_scale: float = 1.0) -> Path:
     """Write a BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)."""
     K = np.asarray(K, dtype=float)
     content = {
@@ -544,8 +544,7 @@ def write_depth(path: Path | str, depth_m: np.ndarray, depth_scale: float) -> Pa
     units = np.where(np.isfinite(d) & (d > 0), d / (depth_scale * MM), 0.0)
     if units.max(initial=0.0) > 65535.5:
         raise ValueError(
-            f"{path}: depth {d[np.isfinite(d)].max():.3f} m does not fit uint16 at "
-            f"depth_scale {depth_scale} mm"
+            f"{path}: depth {d[np.isfinite(d)].max():.3f} m does not fit uint16 at depth_scale {depth_scale} mm"
         )
     im = np.round(units).astype(np.uint16)
 

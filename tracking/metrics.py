@@ -174,14 +174,10 @@ def mssd(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray, syms: Sequence[np
     :param syms: 4x4 symmetries (symmetry_transforms).
     """
     p_est = transform_points(T_est, pts)
-    return float(
-        min(np.linalg.norm(p_est - transform_points(np.asarray(T_gt) @ S, pts), axis=1).max() for S in syms)
-    )
+    return float(min(np.linalg.norm(p_est - transform_points(np.asarray(T_gt) @ S, pts), axis=1).max() for S in syms))
 
 
-def mspd(
-    T_est: np.ndarray, T_gt: np.ndarray, K: np.ndarray, pts: np.ndarray, syms: Sequence[np.ndarray]
-) -> float:
+def mspd(T_est: np.ndarray, T_gt: np.ndarray, K: np.ndarray, pts: np.ndarray, syms: Sequence[np.ndarray]) -> float:
     """MSPD: min over symmetries S of the max distance (px) between projections at T_est and at T_gt S.
 
     :param T_est: 4x4 estimated pose (m). :param T_gt: 4x4 true pose (m). :param K: 3x3 camera matrix (px).
@@ -190,9 +186,7 @@ def mspd(
     uv_est = project_points(K, transform_points(T_est, pts))
     return float(
         min(
-            np.linalg.norm(
-                uv_est - project_points(K, transform_points(np.asarray(T_gt) @ S, pts)), axis=1
-            ).max()
+            np.linalg.norm(uv_est - project_points(K, transform_points(np.asarray(T_gt) @ S, pts)), axis=1).max()
             for S in syms
         )
     )

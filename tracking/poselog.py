@@ -188,9 +188,7 @@ def write_bop_results(path: Path | str, estimates: list[BopEstimate]) -> Path:
         T = np.asarray(e.T_cam_obj, dtype=float)
         R = " ".join(_fmt(v) for v in T[:3, :3].reshape(-1))
         t = " ".join(_fmt(v / MM) for v in T[:3, 3])
-        lines.append(
-            f"{int(e.scene_id)},{int(e.im_id)},{int(e.obj_id)},{_fmt(e.score)},{R},{t},{_fmt(e.time_s)}"
-        )
+        lines.append(f"{int(e.scene_id)},{int(e.im_id)},{int(e.obj_id)},{_fmt(e.score)},{R},{t},{_fmt(e.time_s)}")
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
@@ -215,9 +213,7 @@ def read_bop_results(path: Path | str) -> list[BopEstimate]:
         except ValueError:
             raise PoseFileError(f"{path}: {where}: not a number in {line!r}") from None
         if R.size != 9 or t.size != 3:
-            raise PoseFileError(
-                f"{path}: {where}: R needs 9 and t 3 space-separated values, got {R.size} and {t.size}"
-            )
+            raise PoseFileError(f"{path}: {where}: R needs 9 and t 3 space-separated values, got {R.size} and {t.size}")
         T = _pose_from(
             path,
             f"{where} (scene {ids[0]} image {ids[1]} obj {ids[2]})",
@@ -244,6 +240,5 @@ def sniff_pose_file(path: Path | str) -> str:
     if len(parts) == 7 and len(parts[4].split()) == 9 and len(parts[5].split()) == 3:
         return "bop"  # a headerless BOP file, as bop_toolkit accepts
     raise PoseFileError(
-        f"{path}: line 1: neither a pose log ('{POSE_LOG_HEADER[:30]}...') nor BOP results "
-        f"('{BOP_RESULTS_HEADER}')"
+        f"{path}: line 1: neither a pose log ('{POSE_LOG_HEADER[:30]}...') nor BOP results ('{BOP_RESULTS_HEADER}')"
     )
