@@ -178,10 +178,11 @@ def refresh_registers(s: EmulatedServo, model: ServoModel) -> None:
     pwm_limit = s.get(xm.PWM_LIMIT)
     s.set(xm.PRESENT_PWM, round(np.clip(s.current / xm.CURRENT_LIMIT.default * 885, -pwm_limit, pwm_limit)))
     s.set(xm.PRESENT_TEMPERATURE, int(np.clip(round(s.temperature), 0, 255)))
-    moving = abs(vel_units) > s.get(xm.MOVING_THRESHOLD)
-    s.set(xm.MOVING, int(moving))
     arrived = abs(s.get(xm.GOAL_POSITION) - s.position) < 1.0
-    profiling = abs(s.get(xm.GOAL_POSITION) - s.trajectory) >= 0.5
+    profiling = s.torque and abs(s.get(xm.GOAL_POSITION) - s.trajectory) >= 0.5
+    # e-Manual: 1 while |Present Velocity| > Moving Threshold, and always while a profile is in progress
+    moving = abs(vel_units) > s.get(xm.MOVING_THRESHOLD) or profiling
+    s.set(xm.MOVING, int(moving))
     s.set(xm.MOVING_STATUS, int(arrived) | (int(profiling) << 1) | ((3 << 4) if profiling else 0))
     s.set(xm.POSITION_TRAJECTORY, round(s.trajectory))
     s.set(xm.HARDWARE_ERROR_STATUS, s.hardware_error)
@@ -214,7 +215,7 @@ def check_write(s: EmulatedServo, addr: int, data: bytes, model: ServoModel) -> 
             return p2.ERR_DATA_RANGE
         if reg is xm.GOAL_CURRENT and abs(value) > get_reg(new, xm.CURRENT_LIMIT):
             return p2.ERR_DATA_LIMIT
-        if reg is xm.GOAL_VELOCITY and abs(value) > get_reg(new, xm.VELOCITY_LIMIT):
+        if reg in (xm.GOAL_VELOCITY, xm.PROFILE_VELOCITY) and abs(value) > get_reg(new, xm.VELOCITY_LIMIT):
             return p2.ERR_DATA_LIMIT
         if reg is xm.GOAL_PWM and abs(value) > get_reg(new, xm.PWM_LIMIT):
             return p2.ERR_DATA_LIMIT

@@ -53,6 +53,14 @@ class LoggedPacket(NamedTuple):
     params: bytes
 
 
+class PacketLog(list):
+    """A list of :class:`LoggedPacket`; calling it returns itself, so ``packet_log`` and ``packet_log()``
+    both work."""
+
+    def __call__(self) -> PacketLog:
+        return self
+
+
 class BusEmulator:
     """Emulated XM430-W350 servos on a pseudo-terminal (see the module docstring)."""
 
@@ -179,10 +187,10 @@ class BusEmulator:
             return list(self._servo(servo_id).goal_log)
 
     @property
-    def packet_log(self) -> list[LoggedPacket]:
-        """Every valid instruction packet received (the latest 200 000), oldest first."""
+    def packet_log(self) -> PacketLog:
+        """Every valid instruction packet received (the latest 200 000), oldest first (a copy)."""
         with self._lock:
-            return list(self._packet_log)
+            return PacketLog(self._packet_log)
 
     def settle(self, timeout_s: float = 1.0) -> bool:
         """Wait until every byte already written to the bus has been handled; False on timeout.

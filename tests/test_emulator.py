@@ -89,6 +89,7 @@ def test_ping_returns_model_number_of_every_servo(bus):
     _, result, _ = ph.ping(port, 9)
     assert result == sdk.COMM_RX_TIMEOUT
     assert [(pkt.id, pkt.instruction) for pkt in emu.packet_log] == [(i, p2.PING) for i in (*IDS, 9)]
+    assert emu.packet_log() == emu.packet_log and emu.packet_log[0].params == b""
 
 
 def test_read_defaults_and_write_registers(bus):
@@ -117,6 +118,8 @@ def test_refused_writes_carry_the_emanual_error_numbers(bus):
     # goal current above Current Limit: Data Limit error, value unchanged
     assert ph.write2ByteTxRx(port, 1, xm.GOAL_CURRENT.address, 1500) == (sdk.COMM_SUCCESS, p2.ERR_DATA_LIMIT)
     assert read(ph, port, 1, xm.GOAL_CURRENT) == 1193
+    # Profile Velocity above Velocity Limit (44, default 200): Data Limit error
+    assert ph.write4ByteTxRx(port, 1, xm.PROFILE_VELOCITY.address, 201) == (sdk.COMM_SUCCESS, p2.ERR_DATA_LIMIT)
     # a read past the end of the modelled table: Access error
     _, result, error = ph.readTxRx(port, 1, 140, 20)
     assert (result, error) == (sdk.COMM_SUCCESS, p2.ERR_ACCESS)
@@ -175,7 +178,8 @@ def test_sync_write_goal_and_sync_read_show_motion_at_profile_velocity(bus):
 
     def snapshot():
         assert group.txRxPacket() == sdk.COMM_SUCCESS
-        return {i: (group.getData(i, 120, 2), group.getData(i, 132, 4), group.getData(i, 128, 4)) for i in IDS}
+        return {i: (group.getData(i, 120, 2), group.getData(i, 132, 4), group.getData(i, 128, 4),
+                    group.getData(i, 122, 1)) for i in IDS}
 
     first = snapshot()
     time.sleep(0.1)
@@ -187,7 +191,8 @@ def test_sync_write_goal_and_sync_read_show_motion_at_profile_velocity(bus):
         assert speed == pytest.approx(sign * expected, rel=0.03)
         velocity = second[i][2] - (1 << 32) if second[i][2] >= 1 << 31 else second[i][2]
         assert velocity == sign * 50  # Present Velocity in 0.229 rpm units
-    assert second[3][1] == 2048
+        assert second[i][3] == 1  # Moving
+    assert second[3][1] == 2048 and second[3][3] == 0
     final = {1: 4000, 2: 500, 3: 2048, 4: 2600}
     assert wait_until(lambda: sync_read(port, ph, IDS, xm.PRESENT_POSITION)[1] == final)
     assert read(ph, port, 1, xm.MOVING) == 0
