@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -201,8 +202,14 @@ def test_cli_runs_as_a_module_without_traceback(tmp_path):
     assert res.returncode == 2 and "Traceback" not in res.stderr and "x.csv: file not found" in res.stderr
 
 
+@dataclass
+class FakeEstimate:
+    T_cam_obj: np.ndarray
+    state: str
+
+
 class FakeTracker:
-    """Returns the ground truth shifted by 1 mm, and says lost on frame 3."""
+    """Returns the ground truth shifted 1 mm along x, and says lost on frame 3."""
 
     def __init__(self, scene):
         self.scene, self.inited = scene, None
@@ -211,13 +218,9 @@ class FakeTracker:
         self.inited = (frame.index, T_cam_obj.copy(), frame.rgb.shape, frame.intrinsics.width)
 
     def update(self, frame):
-        class Est:
-            T_cam_obj = self.scene.gt[frame.index][0].T_cam_obj + np.pad(np.eye(1) * 0.0, ((0, 3), (3, 0)))
-            state = "lost" if frame.index == 3 else "tracking"
-
-        Est.T_cam_obj = Est.T_cam_obj.copy()
-        Est.T_cam_obj[0, 3] += 0.001
-        return Est
+        T = self.scene.gt[frame.index][0].T_cam_obj.copy()
+        T[0, 3] += 0.001
+        return FakeEstimate(T, "lost" if frame.index == 3 else "tracking")
 
 
 def test_run_tracker_on_scene_logs_every_frame(tmp_path):
