@@ -17,6 +17,11 @@ Position Limits is clamped by the servo (``ServoModel.goal_outside_limits = "rej
 Data Limit error instead); turning torque on sets Goal Position to the present position, so the servo
 holds where it is until a goal arrives; Profile Acceleration is ignored (instant speed changes).
 
+Test helpers: ``servos`` (id -> :class:`hand.emulated_servo.EmulatedServo`, removed servos stay in it
+flagged ``removed``), ``goal_log(id)``, ``packet_log`` and ``settle()`` (wait until every byte already
+sent has been handled, for broadcast writes that get no reply). Hardware-error bits are OR-ed in;
+only REBOOT (or FACTORY_RESET) clears them.
+
 CLI: ``python -m hand.emulator --ids 1 2 3 4 [--seed N] [--time-scale S]`` prints the device path on
 one line and serves until Ctrl-C or SIGTERM.
 """
