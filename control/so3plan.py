@@ -227,16 +227,22 @@ def goal_manifold_tree(R_g: np.ndarray, sigma: float) -> cKDTree:
 
 
 def _search(R_s: np.ndarray, R_g: np.ndarray, rho: float, sigma: float, costs: PlannerCosts,
-            prefilter: bool, psi_block: int) -> RotationPlan:
-    """The paper's Algorithm 1 (see module docstring)."""
+            prefilter: bool, psi_block: int, center: tuple[float, float]) -> RotationPlan:
+    """The paper's Algorithm 1 (see module docstring); ``center`` = (psi0, theta0) shifts the outward order."""
     g = _grid(sigma)
     tree = goal_manifold_tree(R_g, sigma)
     thr = chord_of_angle(rho)
+    psi0, theta0 = center
+    psis = g.angles if psi0 == 0.0 else _wrap_array(psi0 + g.angles)
+    if theta0 == 0.0:
+        thetas, c, s = g.angles, g.cos, g.sin
+    else:
+        thetas = _wrap_array(theta0 + g.angles)
+        c, s = np.cos(thetas), np.sin(thetas)
     # A[p] = R_z(psi_p) R_s for every psi candidate; X(p, t) = R_x(theta_t) A[p] row by row:
     # row0 = A0, row1 = c A1 - s A2, row2 = s A1 + c A2.
-    A = np.matmul(R_z(g.angles), R_s)
-    c, s = g.cos, g.sin
-    n_psi = len(g.angles)
+    A = np.matmul(R_z(psis), R_s)
+    n_psi = len(psis)
     if prefilter:
         g2 = R_g[2]
         a1 = A[:, 1, :] @ g2
@@ -262,7 +268,7 @@ def _search(R_s: np.ndarray, R_g: np.ndarray, rho: float, sigma: float, costs: P
         hit = np.flatnonzero(d < thr)  # X ~= R_z(phi_m) R_g, so the plan's last turn is -phi_m
         if len(hit):
             k = hit[0]
-            return RotationPlan(psi=float(g.angles[p0 + pi_[k]]), theta=float(g.angles[ti[k]]),
+            return RotationPlan(psi=float(psis[p0 + pi_[k]]), theta=float(thetas[ti[k]]),
                                 phi=_wrap(-float(g.phis[j[k]])), method="search", sigma=sigma,
                                 connect_angle=float(angle_of_chord(d[k])), costs=costs)
     raise PlanningError(
@@ -312,18 +318,41 @@ def zxz_solutions(M: np.ndarray) -> tuple[tuple[float, float, float], tuple[floa
     return sols[0], sols[1]
 
 
-def _analytic(R_s: np.ndarray, R_g: np.ndarray, sigma: float, costs: PlannerCosts) -> RotationPlan:
-    """Exact least-time z-x-z plan (see module docstring)."""
+def _analytic(R_s: np.ndarray, R_g: np.ndarray, sigma: float, costs: PlannerCosts,
+              prefer: tuple[float, float, float] | None, switch_margin: float) -> RotationPlan:
+    """Exact least-time z-x-z plan (see module docstring), with optional hysteresis toward ``prefer``."""
     best = None
+    cands = []
     for psi, theta, phi in zxz_solutions(R_g @ R_s.T):
-        psi, c1 = _best_wrap(psi, costs.time_z)
-        theta, c2 = _best_wrap(theta, costs.time_x)
-        phi, c3 = _best_wrap(phi, costs.time_z)
-        total = c1 + c2 + c3
-        if best is None or total < best[0] - 1e-12:
-            best = (total, psi, theta, phi)
+        if prefer is None:
+            psi, c1 = _best_wrap(psi, costs.time_z)
+            theta, c2 = _best_wrap(theta, costs.time_x)
+            phi, c3 = _best_wrap(phi, costs.time_z)
+            total = c1 + c2 + c3
+            if best is None or total < best[0] - 1e-12:
+                best = (total, psi, theta, phi)
+        else:
+            for vp in _wraps(psi):
+                for vt in _wraps(theta):
+                    for vf in _wraps(phi):
+                        cands.append((costs.time_z(vp) + costs.time_x(vt) + costs.time_z(vf), vp, vt, vf))
+    if prefer is not None:
+        near = min(cands, key=lambda c: abs(c[1] - prefer[0]) + abs(c[2] - prefer[1]) + abs(c[3] - prefer[2]))
+        cheapest = min(cands, key=lambda c: c[0])
+        best = cheapest if cheapest[0] < near[0] - switch_margin else near
     _, psi, theta, phi = best
     return RotationPlan(psi=psi, theta=theta, phi=phi, method="analytic", sigma=sigma, costs=costs)
+
+
+def _wraps(a: float) -> tuple[float, float]:
+    """The two ways round of angle ``a`` (rad): wrapped into (-pi, pi] and the same minus/plus 2 pi."""
+    a = _wrap(a)
+    return a, (a - math.copysign(2.0 * math.pi, a) if a != 0.0 else 2.0 * math.pi)
+
+
+def _wrap_array(a: np.ndarray) -> np.ndarray:
+    """Wrap an array of angles (rad) into (-pi, pi]."""
+    return math.pi - np.mod(math.pi - a, 2.0 * math.pi)
 
 
 # ------------------------------------------------------------------------------------------------- API
@@ -331,13 +360,19 @@ def _analytic(R_s: np.ndarray, R_g: np.ndarray, sigma: float, costs: PlannerCost
 
 def so3_plan(R_s: np.ndarray, R_g: np.ndarray, rho: float = 0.2, sigma: float = math.radians(1.0),
              method: str = "search", costs: PlannerCosts = DEFAULT_COSTS, prefilter: bool = True,
-             psi_block: int = 16) -> RotationPlan:
+             psi_block: int = 16, prefer: tuple[float, float, float] | None = None,
+             switch_margin: float = 0.0) -> RotationPlan:
     """Plan the object's rotation from ``R_s`` to ``R_g`` (3x3 ``R_hand_obj``) with the two rotation modes.
 
     ``rho`` (rad): connection radius of the search; ``sigma`` (rad): step of the search grid and the largest
     step of the enumerated plan; ``method``: "search" (paper Alg. 1) or "analytic" (exact, least time under
-    ``costs``). ``prefilter`` and ``psi_block`` tune the search only. Raises :class:`PlanningError` when the
-    search finds no connection and ``ValueError`` on bad arguments.
+    ``costs``). ``prefilter`` and ``psi_block`` tune the search only.
+
+    ``prefer`` = (psi, theta, phi) (rad), for replanning in a loop, is the remainder of the previous plan:
+    the search then runs its outward order around (psi, theta) instead of (0, 0) (same connection test), and
+    the analytic planner keeps the decomposition (solution and wrap) nearest to it unless another one is
+    faster by more than ``switch_margin`` (s). Without it both planners behave as described above.
+    Raises :class:`PlanningError` when the search finds no connection and ``ValueError`` on bad arguments.
     """
     if method not in METHODS:
         raise ValueError(f"unknown planning method {method!r}: expected one of {METHODS}")
@@ -348,10 +383,11 @@ def so3_plan(R_s: np.ndarray, R_g: np.ndarray, rho: float = 0.2, sigma: float = 
     if R_s.shape != (3, 3) or R_g.shape != (3, 3):
         raise ValueError(f"R_s and R_g must be 3x3 rotation matrices, got shapes {R_s.shape} and {R_g.shape}")
     if method == "analytic":
-        return _analytic(R_s, R_g, sigma, costs)
+        return _analytic(R_s, R_g, sigma, costs, prefer, switch_margin)
     if not (0.0 < rho <= math.pi):
         raise ValueError(f"rho must be in (0, pi] rad, got {rho!r}")
-    return _search(R_s, R_g, rho, sigma, costs, prefilter, max(1, int(psi_block)))
+    center = (0.0, 0.0) if prefer is None else (float(prefer[0]), float(prefer[1]))
+    return _search(R_s, R_g, rho, sigma, costs, prefilter, max(1, int(psi_block)), center)
 
 
 def plan_residual(plan: RotationPlan, R_s: np.ndarray, R_g: np.ndarray) -> float:
