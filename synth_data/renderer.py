@@ -90,10 +90,20 @@ def sample_texture(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear samples (N, 3) float32 in [0, 1] of a uint8 image (H, W, 3) at texture coordinates uv (N, 2),
     OpenGL convention (v up), wrapping at the borders."""
     h, w = image.shape[:2]
-    map_x = (uv[:, 0].astype(np.float32) % 1.0) * w - 0.5
-    map_y = ((1.0 - uv[:, 1].astype(np.float32)) % 1.0) * h - 0.5
-    out = cv2.remap(image, map_x[:, None], map_y[:, None], cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-    return out.reshape(-1, 3).astype(np.float32) * (1.0 / 255.0)
+    n = len(uv)
+    # cv2.remap wants maps under 32767 in each dimension: lay the N samples out as rows of _REMAP_ROW
+    rows = max(1, -(-n // _REMAP_ROW))
+    width = _REMAP_ROW if n > _REMAP_ROW else max(n, 1)
+    map_x = np.zeros(rows * width, np.float32)
+    map_y = np.zeros(rows * width, np.float32)
+    map_x[:n] = (uv[:, 0].astype(np.float32) % 1.0) * w - 0.5
+    map_y[:n] = ((1.0 - uv[:, 1].astype(np.float32)) % 1.0) * h - 0.5
+    out = cv2.remap(image, map_x.reshape(rows, width), map_y.reshape(rows, width), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_WRAP)
+    return out.reshape(-1, 3)[:n].astype(np.float32) * (1.0 / 255.0)
+
+
+_REMAP_ROW = 4096
 
 
 def _sphere_window(centre_cam: np.ndarray, radius: float, cam: Intrinsics) -> tuple[int, int, int, int] | None:
