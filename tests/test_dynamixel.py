@@ -48,6 +48,7 @@ def assert_goals_in_range(emu, desc):
         assert all(a.encoder_min <= g <= a.encoder_max for g in log), (i, min(log), max(log))
 
 
+@pytest.mark.timeout(10)
 def test_state_block_is_current_through_temperature():
     assert STATE_LENGTH == 21  # 126..146 inclusive
 

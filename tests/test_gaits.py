@@ -257,3 +257,12 @@ def test_modelq_drives_a_backend_and_carries_state():
     backend.current[2] = 0.25
     hand.sync_rotary_from_backend()
     assert math.degrees(hand.state.rotary_rad) == pytest.approx(-27.5)
+
+
+def test_control_mode_actions_are_accepted():
+    modes = pytest.importorskip("control.modes")
+    from hand.gaits import MODES
+
+    assert set(modes.MODES) == set(MODES)  # the two vocabularies must not drift apart
+    plan = plan_action(modes.ModeAction("rot_z", math.radians(80.0)), GaitState(), P)
+    assert len(kinds(plan, "rot_z_regrasp")) == 1
