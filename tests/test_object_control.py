@@ -1,0 +1,179 @@
+"""ObjectControl (Alg. 3) against the fake hand and tracker: success rate, guard rails, step adaptation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from control.fakes import FakeClock, FakeHand, FakeHandConfig, FakeTracker, FakeWorld
+from control.modes import MODES
+from control.object_control import ObjectControl, ObjectControlConfig
+from control.rotations import R_x, geodesic_angle, random_rotations
+from control.translation import translation_error
+
+CFG = ObjectControlConfig()
+
+
+def _scenario(seed, cfg=CFG, hand_cfg=None, gain_override=None, R_pair=None, **tracker_kw):
+    rng = np.random.default_rng(seed)
+    Rs, Rg = random_rotations(2, rng) if R_pair is None else R_pair
+    c = np.array(cfg.T_center)
+    T0, Tg = np.eye(4), np.eye(4)
+    T0[:3, :3], T0[:3, 3] = Rs, c + rng.uniform(-0.003, 0.003, 3)
+    Tg[:3, :3], Tg[:3, 3] = Rg, c + np.r_[0.0, rng.uniform(-0.004, 0.004, 2)]
+    clock = FakeClock()
+    world = FakeWorld(T0)
+    hand = FakeHand(world, clock, np.random.default_rng([seed, 1]), hand_cfg or FakeHandConfig(),
+                    gain_override=gain_override)
+    tracker = FakeTracker(world, clock, np.random.default_rng([seed, 2]), **tracker_kw)
+    ctrl = ObjectControl(tracker, hand, cfg, clock=clock, sleep=clock.sleep)
+    return ctrl, world, hand, tracker, Tg
+
+
+def _true_ok(world, Tg, cfg=CFG):
+    T = world.T_hand_obj
+    return (geodesic_angle(T[:3, :3], Tg[:3, :3]) <= cfg.tau_R
+            and translation_error(T[:3, 3], Tg[:3, 3]) <= cfg.tau_T)
+
+
+def _success_rate(n, seed0, cfg=CFG):
+    good = 0
+    for s in range(seed0, seed0 + n):
+        ctrl, world, hand, _, Tg = _scenario(s, cfg)
+        res = ctrl.run(Tg)
+        assert res.status in ("reached", "stalled", "timeout", "lost_tracking")
+        assert res.n_actions <= cfg.max_actions
+        assert all(a.mode in MODES for a in hand.actions)  # never trans_x (ModeAction forbids it too)
+        good += res.status == "reached" and _true_ok(world, Tg, cfg)
+    return good / n
+
+
+@pytest.mark.timeout(120)
+def test_reaches_goal_from_30_random_starts():
+    assert _success_rate(30, 10_000) >= 29 / 30
+
+
+@pytest.mark.timeout(120)
+def test_reaches_goal_with_analytic_planner_from_20_starts():
+    cfg = ObjectControlConfig(planner="analytic")
+    assert _success_rate(20, 20_000, cfg) >= 0.8  # exact planner: works, less robust near the goal
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_reaches_goal_from_1000_random_starts():
+    assert _success_rate(1000, 0) >= 0.995
+
+
+@pytest.mark.timeout(60)
+def test_log_records_every_action():
+    ctrl, world, hand, _, Tg = _scenario(3)
+    res = ctrl.run(Tg)
+    assert res.status == "reached"
+    assert len(res.log) == len(hand.actions) == res.n_actions > 0
+    assert [r.mode for r in res.log] == [a.mode for a in hand.actions]
+    assert all(r.t >= 0 and r.sigma > 0 and r.dist_R >= 0 for r in res.log)
+    assert res.log[-1].dist_R <= CFG.tau_R
+    assert {r.phase for r in res.log} <= {"rotate", "recover", "translate"}
+
+
+@pytest.mark.timeout(60)
+def test_adaptive_step_update_hand_worked():
+    # no noise, no drift, constant gain 0.5: first rot step c = sigma0 = 10 deg, observed 5 deg, so
+    # sigma <- 10 + 0.5 (10 - 5) = 12.5 deg for the second action
+    quiet = FakeHandConfig(drift_rot_frac=0.0, drift_rot_abs=0.0, drift_trans=0.0, slip_prob=0.0)
+    cfg = ObjectControlConfig(max_actions=2)
+    ctrl, *_rest, Tg = _scenario(5, cfg, quiet, gain_override=0.5, R_pair=(np.eye(3), R_x(1.5)),
+                                 noise_t=0.0, noise_R=0.0)
+    res = ctrl.run(Tg)
+    assert res.status == "timeout" and res.n_actions == 2
+    first, second = res.log
+    assert (first.mode, first.step) == ("rot_x", pytest.approx(math.radians(10)))
+    assert first.observed == pytest.approx(math.radians(5))
+    assert second.sigma == pytest.approx(math.radians(12.5))
+    assert second.step == pytest.approx(math.radians(12.5))
+
+
+@pytest.mark.timeout(60)
+def test_guard_max_actions():
+    ctrl, *_rest, Tg = _scenario(1, ObjectControlConfig(max_actions=3))
+    res = ctrl.run(Tg)
+    assert (res.status, res.n_actions) == ("timeout", 3)
+    assert "max_actions" in res.reason
+
+
+@pytest.mark.timeout(60)
+def test_guard_max_seconds():
+    ctrl, *_rest, Tg = _scenario(1, ObjectControlConfig(max_seconds=1.0))
+    res = ctrl.run(Tg)
+    assert res.status == "timeout" and "max_seconds" in res.reason
+    assert 1.0 <= res.elapsed_s < 3.0 and 0 < res.n_actions < 10
+
+
+@pytest.mark.timeout(60)
+def test_guard_stall_with_dead_hand():
+    ctrl, world, hand, _, Tg = _scenario(2, ObjectControlConfig(stall_window=15, max_actions=2000),
+                                         gain_override=0.0)
+    res = ctrl.run(Tg)
+    assert res.status == "stalled" and "15" in res.reason
+    assert 15 <= res.n_actions < 2000
+
+
+@pytest.mark.timeout(60)
+def test_guard_stale_pose():
+    ctrl, _, hand, _, Tg = _scenario(4, freeze_after_s=1.0)
+    res = ctrl.run(Tg)
+    assert res.status == "lost_tracking" and "stale" in res.reason
+    assert res.n_actions >= 1 and res.log[-1].t < 1.0 + 1.0  # stopped soon after the tracker froze
+
+
+@pytest.mark.timeout(60)
+def test_guard_lost_tracking_mid_run():
+    ctrl, _, hand, tracker, Tg = _scenario(4, lose_after_s=1.0)
+    res = ctrl.run(Tg)
+    assert res.status == "lost_tracking" and "no pose" in res.reason
+    assert res.n_actions >= 1
+
+
+class _NoPoseSource:
+    def __init__(self):
+        self.calls = 0
+
+    def latest(self):
+        self.calls += 1
+        return None
+
+
+class _OldPoseSource:
+    def latest(self):
+        return (-10.0, np.eye(4))
+
+
+class _RecordingHand:
+    def __init__(self):
+        self.actions = []
+
+    def mode_action(self, action):
+        self.actions.append(action)
+        return 0.1
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("source,why", [(_NoPoseSource(), "no pose"), (_OldPoseSource(), "stale")])
+def test_no_action_without_a_usable_pose(source, why):
+    clock, hand = FakeClock(), _RecordingHand()
+    res = ObjectControl(source, hand, CFG, clock=clock, sleep=clock.sleep).run(np.eye(4))
+    assert res.status == "lost_tracking" and why in res.reason
+    assert hand.actions == [] and res.T_final is None
+    assert clock() <= CFG.max_pose_age_s + 2 * CFG.poll_s  # the wait for a pose is bounded
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="rho"):
+        ObjectControlConfig(rho=0.2, tau_R=0.1, planner="search")
+    with pytest.raises(ValueError, match="planner"):
+        ObjectControlConfig(planner="rrt")
+    with pytest.raises(ValueError, match="sigma_R_min"):
+        ObjectControlConfig(sigma_R=math.radians(50))
+    with pytest.raises(ValueError, match="T_goal"):
+        _scenario(0)[0].run(np.eye(3))
