@@ -234,12 +234,13 @@ def resolve_scale(extent: float, units: str | None, scale: float | None, size: f
     if units is None and scale is None:
         lo, hi = PLAUSIBLE_EXTENT_M
         if not lo <= extent <= hi:
-            hint = ("--units mm" if 10 <= extent <= 500 else
-                    "--units cm" if 1 <= extent <= 50 else f"--size 0.1 (or --scale {0.1 / extent:.3g})")
+            units_hint = ("--units mm, " if 10 <= extent <= 500 else
+                          "--units cm, " if 1 <= extent <= 50 else "")
             raise InputError(
                 f"{source}: the largest extent is {extent:.4g} in the file's units, outside "
-                f"{lo * 100:.0f} cm - {hi * 100:.0f} cm if read as metres; say what the units are, "
-                f"e.g. {hint}")
+                f"{lo * 100:.0f} cm - {hi * 100:.0f} cm if read as metres; say what the units are or how "
+                f"large it is, e.g. {units_hint}--size 0.1 (largest extent in metres) "
+                f"or --scale {0.1 / extent:.3g}")
         return 1.0, "m"
     return factor, (units or "m") if scale is None else f"{units or 'm'}*{scale:g}"
 
