@@ -119,7 +119,7 @@ class PairMaker:
         cfg, model = self.cfg, self.model
         T_B = sample_object_pose(model, cfg, rng)
         d_t, d_rot = sample_perturbation(rng, cfg.max_translation_m, np.radians(cfg.max_rotation_deg))
-        T_A = perturb_pose(T_B, d_t, d_rot)
+        T_A = perturb_pose(T_B, -d_t, -d_rot)  # so that perturb_pose(T_A, d_t, d_rot) == T_B, as labelled
         centre, _ = model.bounding_sphere
         window = crop_window(T_A, centre, model.diameter, cfg.intrinsics, cfg.crop_margin)
         crop_cam = cfg.intrinsics.crop(*window, cfg.crop_px)
