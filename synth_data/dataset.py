@@ -17,7 +17,7 @@ from tqdm import tqdm
 from synth_data.errors import InputError
 from synth_data.mesh import ObjectModel
 from synth_data.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
-from synth_data.shards import read_npz, write_json, write_npz
+from synth_data.shards import json_round_trip, read_npz, write_json, write_npz
 
 FORMAT = "qgait-pairs/1"
 
@@ -81,7 +81,7 @@ def generate(model: ObjectModel, out: str | Path, spec: DatasetSpec, workers: in
             old = json.loads(meta_path.read_text())
         except ValueError:
             raise InputError(f"{meta_path}: not valid JSON; remove the folder or pick another --out") from None
-        if old != meta:
+        if old != json_round_trip(meta):  # compare as JSON: tuples in the config read back as lists
             raise InputError(f"{out}: holds pairs made with other settings (object, seed, size or config "
                              "differ); use a new --out folder or delete this one")
     out.mkdir(parents=True, exist_ok=True)

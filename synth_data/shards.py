@@ -46,6 +46,12 @@ def write_json(path: str | Path, obj: object) -> None:
     os.replace(tmp, path)
 
 
+def json_round_trip(obj: object) -> object:
+    """``obj`` as it reads back from the JSON that write_json writes (tuples become lists, numpy values
+    plain numbers): what to compare a freshly built dict with when checking it against a file."""
+    return json.loads(json.dumps(obj, sort_keys=True, default=_jsonable))
+
+
 def _jsonable(value: object) -> object:
     """JSON form of numpy scalars, arrays and paths."""
     if isinstance(value, np.ndarray):
