@@ -21,7 +21,7 @@ if __package__ in (None, ""):  # run as a script: make the project importable
 
 import numpy as np  # noqa: E402
 
-from synth_data.config import load_overrides  # noqa: E402
+from synth_data.config import check_types, load_overrides  # noqa: E402
 from synth_data.errors import InputError, run_cli  # noqa: E402
 from synth_data.mesh import load_model  # noqa: E402
 from synth_data.pairs import PairConfig, PairMaker  # noqa: E402
@@ -64,6 +64,7 @@ def pair_config(args: argparse.Namespace) -> PairConfig:
     cfg = PairConfig()
     if args.config:
         values = load_overrides(args.config, "pairs", {f.name for f in fields(PairConfig)})
+        check_types(args.config, "pairs", values, cfg)
         cfg = replace(cfg, **values)
     if args.crop:
         cfg = replace(cfg, crop_px=args.crop)
