@@ -226,6 +226,11 @@ def goal_manifold_tree(R_g: np.ndarray, sigma: float) -> cKDTree:
     return tree
 
 
+def clear_tree_cache() -> None:
+    """Forget all cached goal-manifold trees (benchmarks use it to time cold planning)."""
+    _MANIFOLDS.clear()
+
+
 def _search(R_s: np.ndarray, R_g: np.ndarray, rho: float, sigma: float, costs: PlannerCosts,
             prefilter: bool, psi_block: int, center: tuple[float, float]) -> RotationPlan:
     """The paper's Algorithm 1 (see module docstring); ``center`` = (psi0, theta0) shifts the outward order."""

@@ -177,3 +177,32 @@ def test_config_validation():
         ObjectControlConfig(sigma_R=math.radians(50))
     with pytest.raises(ValueError, match="T_goal"):
         _scenario(0)[0].run(np.eye(3))
+
+
+def test_config_from_toml_and_overrides(tmp_path):
+    from control.config import ConfigError, load_configs
+
+    p = tmp_path / "control.toml"
+    p.write_text("[object_control]\ntau_R = 0.12\nT_center = [0.0, 0.01, 0.09]\n\n"
+                 "[planner_costs]\nomega_z = 0.7\n")
+    cfgs = load_configs(p, overrides=["object_control.max_actions=77", "planner_costs.t_regrasp_z=1.5"])
+    oc, pc = cfgs["object_control"], cfgs["planner_costs"]
+    assert (oc.tau_R, oc.T_center, oc.max_actions) == (0.12, (0.0, 0.01, 0.09), 77)
+    assert (pc.omega_z, pc.t_regrasp_z) == (0.7, 1.5)
+    assert cfgs["fake_hand"].gain_range == (0.7, 1.3)  # defaults where the file is silent
+    p.write_text("[object_control]\ntau_r = 0.1\n")
+    with pytest.raises(ConfigError, match="tau_r"):
+        load_configs(p)
+    with pytest.raises(ConfigError, match="not found"):
+        load_configs(tmp_path / "missing.toml")
+
+
+@pytest.mark.timeout(60)
+def test_plot_of_action_log_is_written(tmp_path):
+    from control.plots import plot_action_log
+
+    ctrl, *_rest, Tg = _scenario(0)
+    res = ctrl.run(Tg)
+    out = plot_action_log(res, CFG, tmp_path / "log.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert list(tmp_path.iterdir()) == [out]  # no temporary file left behind
