@@ -1,0 +1,272 @@
+"""The fixed tracking benchmark: seeded BOP sequences of five objects, and one table of the shipped trackers.
+
+    python -m tracking.benchmark make [--cache DIR] [--frames 600] [--workers 1] [--objects cube duck]
+    python -m tracking.benchmark run --models models/ [--cache DIR] [--objects ...] [--out runs/bench]
+
+``make`` writes for each object of BENCHMARK_OBJECTS a seeded sequence (synth_data.sequence) into
+``CACHE/<object>/`` (default ``.cache/benchmark`` under the repository root, git-ignored), skipping the
+ones already complete, so everyone measures on the same frames. ``run`` runs each object's shipped
+tracker (``MODELS/<object>/``; an object without one is skipped with a note) frame by frame from the first
+ground-truth pose with tracking.evaluate's machinery, prints one table and writes ``OUT/tracker.json``
+(plus ``OUT/<object>/poses.csv`` and ``per_frame.csv``).
+
+Columns: ADD and ADD-S AUC (percent, up to 0.1 m, YCB-Video VOCap), mean rotation (deg) and translation
+(mm) errors, the percentage of frames within 2 deg and 2 mm, frames lost after perturbations (mean over
+the sequence's perturbations of the frames in the second after each, up to the next one, that are lost
+or off by more than 10% of the diameter in ADD, ADD-S for a symmetric object), the tracker's rate (Hz,
+frames over the summed time of its update calls) and its p99 update latency (ms). Rates depend on the
+machine: the table says which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from synth_data import bop
+from synth_data.errors import InputError, run_cli
+from synth_data.mesh import ObjectModel, load_model
+from tracking import evaluate
+from tracking.evaluate import EvalConfig, EvalInputError, Frame, PoseEstimate, PoseTracker
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+DEFAULT_CACHE = REPO / ".cache" / "benchmark"
+DEFAULT_OUT = REPO / "runs" / "bench"
+DEFAULT_FRAMES = 600
+RECOVERY_WINDOW_S = 1.0
+"""How long after a perturbation lost frames are counted."""
+
+BENCHMARK_OBJECTS: dict[str, dict[str, Any]] = {
+    "cube": {"mesh": "cube", "units": None, "size": None, "symmetric": False, "seed": 101},
+    "sphere": {"mesh": "sphere", "units": None, "size": None, "symmetric": True, "seed": 102},
+    "bunny": {"mesh": str(SHARED / "meshes" / "stanford_bunny" / "stanford-bunny.obj"), "units": "m", "size": None,
+              "symmetric": False, "seed": 103},
+    "duck": {"mesh": str(SHARED / "meshes" / "lm_duck" / "duck.ply"), "units": "mm", "size": None,
+             "symmetric": False, "seed": 104},
+    "truck": {"mesh": str(SHARED / "meshes" / "milk_truck" / "CesiumMilkTruck.glb"), "units": None, "size": 0.15,
+              "symmetric": False, "seed": 105},
+}
+"""The benchmark's objects, the ONE place their meshes and load flags live (trackers shipped in
+models/<name>/ are trained from the same entries): mesh (builtin name or path), units, size (m, largest
+extent), symmetric, and the seed of the object's benchmark sequence."""
+
+
+def load_benchmark_model(name: str) -> ObjectModel:
+    """The ObjectModel of a benchmark object, loaded with the flags of BENCHMARK_OBJECTS (InputError if unknown)."""
+    if name not in BENCHMARK_OBJECTS:
+        raise InputError(f"unknown benchmark object {name!r}; known: {', '.join(BENCHMARK_OBJECTS)}")
+    spec = BENCHMARK_OBJECTS[name]
+    return load_model(spec["mesh"], units=spec["units"], size=spec["size"], symmetric=spec["symmetric"])
+
+
+def _objects(names: list[str] | None) -> list[str]:
+    names = names or list(BENCHMARK_OBJECTS)
+    unknown = [n for n in names if n not in BENCHMARK_OBJECTS]
+    if unknown:
+        raise InputError(f"--objects {' '.join(unknown)}: unknown; known: {', '.join(BENCHMARK_OBJECTS)}")
+    return names
+
+
+def _complete_with(scene: Path, frames: int, seed: int) -> bool:
+    """Whether scene holds a finished sequence of ``frames`` frames made from ``seed``."""
+    from synth_data.sequence import is_complete
+
+    if not is_complete(scene):
+        return False
+    meta = json.loads((scene / "sequence_meta.json").read_text())
+    return meta.get("n_frames") == frames and meta.get("seed") == seed
+
+
+def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int = 1,
+         objects: list[str] | None = None, progress: bool = True) -> dict[str, str]:
+    """Write the benchmark sequences into cache/<object>/; returns per object 'made' or 'complete'."""
+    from synth_data.motion import SequenceConfig
+    from synth_data.sequence import generate_sequence
+
+    if frames < 1:
+        raise InputError(f"--frames {frames} must be at least 1")
+    status = {}
+    for name in _objects(objects):
+        seed = BENCHMARK_OBJECTS[name]["seed"]
+        scene = cache / name
+        if _complete_with(scene, frames, seed):
+            status[name] = "complete"
+            print(f"{name}: complete ({scene}), skipped")
+            continue
+        t0 = time.perf_counter()
+        generate_sequence(load_benchmark_model(name), scene, SequenceConfig(n_frames=frames), seed=seed,
+                          workers=workers, progress=progress)
+        status[name] = "made"
+        print(f"{name}: wrote {frames} frames to {scene} in {time.perf_counter() - t0:.0f} s")
+    return status
+
+
+class TimedTracker:
+    """A PoseTracker that records the wall time (s) of each update() of the tracker it wraps."""
+
+    def __init__(self, tracker: PoseTracker):
+        self.tracker = tracker
+        self.update_s: list[float] = []
+
+    def init(self, frame: Frame, T_cam_obj: np.ndarray) -> None:
+        """Start the wrapped tracker (not timed)."""
+        self.tracker.init(frame, T_cam_obj)
+
+    def update(self, frame: Frame) -> PoseEstimate:
+        """The wrapped tracker's estimate for one frame, timed."""
+        t0 = time.perf_counter()
+        est = self.tracker.update(frame)
+        self.update_s.append(time.perf_counter() - t0)
+        return est
+
+
+def perturbation_starts(scene_dir: Path) -> list[int]:
+    """First frames of the perturbation events in the scene's sequence_meta.json ([] if it has none)."""
+    path = scene_dir / "sequence_meta.json"
+    if not path.is_file():
+        return []
+    events = json.loads(path.read_text()).get("events", [])
+    return sorted(int(e["frames"][0]) for e in events if e.get("kind") == "perturbation")
+
+
+def frames_lost_after(frames: np.ndarray, failed: np.ndarray, starts: list[int], window: int) -> list[int]:
+    """Per perturbation starting at frame s: how many frames in [s, s + window), cut at the next start,
+    are failed (bool per frame, image ids in ``frames``)."""
+    out = []
+    for j, s in enumerate(starts):
+        end = min(s + window, starts[j + 1] if j + 1 < len(starts) else s + window)
+        out.append(int(np.count_nonzero(failed & (frames >= s) & (frames < end))))
+    return out
+
+
+def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalConfig | None = None) -> dict:
+    """Run a tracker over a benchmark scene and score it; returns the table row (and writes poses.csv and
+    per_frame.csv to out_dir)."""
+    cfg = cfg or EvalConfig()
+    scene = bop.read_scene(scene_dir)
+    obj_id = evaluate.choose_obj_id(scene, cfg.obj_id)
+    model = evaluate.load_object_model(scene, obj_id, cfg)
+    timed = TimedTracker(tracker)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    records = evaluate.run_tracker_on_scene(timed, scene, obj_id, out_dir / "poses.csv", cfg.fps)
+    estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
+    pf = evaluate.score_estimates(scene, obj_id, model, estimates, cfg)
+    m = evaluate.summarize(pf, model, scene.width or 640, cfg)
+    bop.atomic_write_text(out_dir / "per_frame.csv", evaluate.per_frame_csv(pf))
+    err = pf["adds_m"] if model.symmetric else pf["add_m"]
+    failed = (pf["state"] == "lost") | ~(err <= 0.1 * model.diameter)
+    lost = frames_lost_after(pf["frame"], failed, perturbation_starts(scene_dir), int(RECOVERY_WINDOW_S * cfg.fps))
+    times = np.asarray(timed.update_s)
+    within = f"within_{cfg.within_deg:g}deg_{cfg.within_m * 1000:g}mm"
+    return {
+        "frames": m["n_frames"],
+        "add_auc": m["add_auc"],
+        "adds_auc": m["adds_auc"],
+        "rot_err_mean_deg": m["rot_err_mean_deg"],
+        "trans_err_mean_mm": m["trans_err_mean_mm"],
+        "within_2deg_2mm_pct": 100.0 * m[within],
+        "n_lost": m["n_lost"],
+        "perturbations": len(lost),
+        "lost_after_perturbation_frames": lost,
+        "lost_after_perturbation_mean": float(np.mean(lost)) if lost else 0.0,
+        "rate_hz": float(len(times) / times.sum()) if times.size and times.sum() > 0 else None,
+        "p99_latency_ms": float(np.percentile(times, 99) * 1000) if times.size else None,
+        "symmetric": model.symmetric,
+        "summary": m,
+    }
+
+
+COLUMNS = [("frames", "frames", "{:d}"), ("add_auc", "ADD AUC", "{:.1f}"), ("adds_auc", "ADD-S AUC", "{:.1f}"),
+           ("rot_err_mean_deg", "rot deg", "{:.2f}"), ("trans_err_mean_mm", "trans mm", "{:.2f}"),
+           ("within_2deg_2mm_pct", "<2deg2mm %", "{:.1f}"), ("lost_after_perturbation_mean", "lost/pert", "{:.1f}"),
+           ("rate_hz", "Hz", "{:.1f}"), ("p99_latency_ms", "p99 ms", "{:.1f}")]
+
+
+def table(rows: dict[str, dict], skipped: dict[str, str]) -> str:
+    """The benchmark table as text: one line per scored object, then the skipped ones with why."""
+    head = ["object"] + [title for _, title, _ in COLUMNS]
+    lines = [head]
+    for name, row in rows.items():
+        lines.append([name] + ["-" if row.get(k) is None else fmt.format(row[k]) for k, _, fmt in COLUMNS])
+    widths = [max(len(line[i]) for line in lines) for i in range(len(head))]
+    text = "\n".join("  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(line, widths,
+                                                                                                strict=True)))
+                     for line in lines)
+    for name, why in skipped.items():
+        text += f"\n{name}: skipped: {why}"
+    return text
+
+
+def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = None,
+        out: Path = DEFAULT_OUT) -> dict:
+    """Score every object's shipped tracker on its benchmark sequence; print the table, write out/tracker.json."""
+    rows, skipped = {}, {}
+    if not models.is_dir():
+        raise InputError(f"--models {models}: folder not found (expected models/<object>/ folders)")
+    for name in _objects(objects):
+        scene, model_dir = cache / name, models / name
+        if not (scene / "scene_gt.json").is_file():
+            skipped[name] = f"no benchmark sequence in {scene}; run python -m tracking.benchmark make"
+            continue
+        if not model_dir.is_dir():
+            skipped[name] = f"no shipped model in {model_dir}"
+            continue
+        try:
+            tracker = evaluate.make_tracker(model_dir)
+        except EvalInputError as e:
+            skipped[name] = str(e)
+            continue
+        try:
+            rows[name] = score_scene(scene, tracker, out / name)
+        except bop.BopFormatError as e:
+            raise InputError(str(e)) from None
+        print(f"{name}: scored", file=sys.stderr)
+    report = {
+        "objects": rows,
+        "skipped": skipped,
+        "cache": str(cache),
+        "models": str(models),
+        "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": sys.version},
+        "eval_config": dataclasses.asdict(EvalConfig()),
+        "columns": "AUC percent; errors deg / mm; within percent; lost/pert frames; Hz; latency ms",
+    }
+    bop.atomic_write_text(out / "tracker.json", json.dumps(evaluate._jsonable(report), indent=2) + "\n")
+    print(table(rows, skipped))
+    print(f"wrote {out / 'tracker.json'}")
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns the exit code (0 ok, 2 bad input)."""
+    ap = argparse.ArgumentParser(prog="python -m tracking.benchmark", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    mk = sub.add_parser("make", help="write the benchmark sequences")
+    mk.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="folder of the sequences")
+    mk.add_argument("--frames", type=int, default=DEFAULT_FRAMES, help="frames per sequence (60 Hz)")
+    mk.add_argument("--workers", type=int, default=1, help="parallel render processes")
+    mk.add_argument("--objects", nargs="+", help=f"subset of {', '.join(BENCHMARK_OBJECTS)}")
+    mk.add_argument("--quiet", action="store_true", help="no progress bars")
+    rn = sub.add_parser("run", help="score the shipped trackers")
+    rn.add_argument("--models", type=Path, required=True, help="folder of models/<object>/ trackers")
+    rn.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="folder of the sequences")
+    rn.add_argument("--objects", nargs="+", help=f"subset of {', '.join(BENCHMARK_OBJECTS)}")
+    rn.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (tracker.json)")
+    args = ap.parse_args(argv)
+    if args.cmd == "make":
+        make(args.cache, args.frames, args.workers, args.objects, progress=not args.quiet)
+    else:
+        run(args.models, args.cache, args.objects, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
