@@ -1,0 +1,176 @@
+"""Run the tracker on a camera and print the rate, latency and tracking state live.
+
+    python -m tracking.run --camera sim --scene .cache/benchmark/cube --model models/cube
+    python -m tracking.run --camera playback rec.db3 --model models/cube --init registration
+    python -m tracking.run --camera realsense --model models/cube --init pose.txt --record rec.db3
+
+The first pose comes from the scene's ground truth (``--init gt``, sim only), a pose file (a 4x4 matrix
+in metres, whitespace-separated, or our pose log: its first row), or global registration in the
+depth image (``--init registration``). Outputs in ``--out`` (default runs/track/<time>): the pose log,
+``stream_summary.json`` (rate, latency, stages, states) and ``run_config.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from synth_data.errors import InputError, run_cli
+from synth_data.shards import write_json
+from tracking.stream import PoseStream
+from tracking.tracker import Tracker, TrackerConfig
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The CLI's arguments."""
+    p = argparse.ArgumentParser(prog="python -m tracking.run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--camera", nargs="+", required=True, metavar="KIND",
+                   help="sim | realsense | playback FILE")
+    p.add_argument("--scene", type=Path, help="BOP scene folder (--camera sim)")
+    p.add_argument("--model", type=Path, required=True, help="model folder, e.g. models/cube")
+    p.add_argument("--mesh", help="mesh file, if not the one named in the model card")
+    p.add_argument("--init", default=None, help="gt | registration | FILE (default: gt for sim, else registration)")
+    p.add_argument("--serial", help="RealSense serial number (--camera realsense)")
+    p.add_argument("--record", type=Path, help="also record the camera stream to this .db3 (realsense)")
+    p.add_argument("--realtime", action="store_true", help="play scenes/recordings at their own rate")
+    p.add_argument("--frames", type=int, help="stop after this many frames")
+    p.add_argument("--no-icp", action="store_true", help="network only (ablation)")
+    p.add_argument("--no-kalman", action="store_true", help="no Kalman filter (ablation)")
+    p.add_argument("--out", type=Path, help="output folder (default runs/track/<time>)")
+    p.add_argument("--viz", action="store_true", help="live 3D view in rerun (needs rerun-sdk)")
+    p.add_argument("--quiet", action="store_true", help="no live line")
+    return p
+
+
+def read_pose_file(path: Path) -> np.ndarray:
+    """A 4x4 pose (metres) from a text matrix or the first row of a pose log (InputError when malformed)."""
+    if not path.is_file():
+        raise InputError(f"--init {path}: pose file not found")
+    text = path.read_text().strip()
+    if text.startswith("frame,"):
+        from tracking.poselog import read_pose_log
+
+        return read_pose_log(path)[0].T_cam_obj
+    try:
+        T = np.array([float(x) for x in text.split()]).reshape(4, 4)
+    except ValueError:
+        raise InputError(f"--init {path}: expected 16 numbers (a 4x4 T_cam_obj in metres) or a pose log") from None
+    if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise InputError(f"--init {path}: the matrix is not a rigid transform")
+    return T
+
+
+def open_camera(args: argparse.Namespace):
+    """The frame source the --camera flags describe, and the ground-truth first pose when there is one."""
+    from tracking import camera
+
+    kind = args.camera[0]
+    if kind == "sim":
+        if args.scene is None:
+            raise InputError("--camera sim needs --scene DIR (a BOP scene, e.g. made by "
+                             "python -m tracking.benchmark make)")
+        from synth_data.bop import read_scene
+
+        scene = read_scene(args.scene)
+        first = scene.im_ids[0]
+        gt = [g.T_cam_obj for g in scene.gt.get(first, [])]
+        return camera.SceneCamera(args.scene, realtime=args.realtime), (gt[0] if gt else None)
+    if kind == "playback":
+        if len(args.camera) != 2:
+            raise InputError("--camera playback needs a recording: --camera playback FILE.db3")
+        return camera.PlaybackCamera(args.camera[1], realtime=args.realtime), None
+    if kind == "realsense":
+        return camera.RealSenseCamera(serial=args.serial, record_to=args.record), None
+    raise InputError(f"--camera {kind!r}: use sim, realsense or playback FILE")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    cfg = TrackerConfig(use_icp=not args.no_icp, use_kalman=not args.no_kalman)
+    tracker = Tracker(args.model, cfg=cfg, mesh=args.mesh)
+    source, gt_pose = open_camera(args)
+    init = args.init or ("gt" if gt_pose is not None else "registration")
+    if init == "gt":
+        if gt_pose is None:
+            raise InputError("--init gt needs a scene with ground truth (--camera sim)")
+        first_pose = gt_pose
+    elif init == "registration":
+        first_pose = None
+    else:
+        first_pose = read_pose_file(Path(init))
+    out = args.out or Path("runs/track") / time.strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "run_config.json", {"argv": sys.argv[1:] if argv is None else argv, "init": init,
+                                         "tracker": asdict(cfg), "model_card": tracker.tm.card})
+    viz = _rerun_logger(tracker) if args.viz else None
+    last_print = [0.0]
+    t0 = time.perf_counter()
+
+    def show(est) -> None:
+        now = time.monotonic()
+        if viz:
+            viz(est)
+        if not args.quiet and now - last_print[0] > 0.5:
+            last_print[0] = now
+            lat = np.asarray(stream.stats.latencies[-120:]) * 1000
+            rate = stream.stats.frames / max(time.perf_counter() - t0, 1e-9)
+            print(f"\rframe {est.frame_index:6d}  {rate:6.1f} Hz  latency {np.median(lat) if lat.size else 0:5.1f} ms "
+                  f"(p99 {np.percentile(lat, 99) if lat.size else 0:5.1f})  {est.state:9s} score {est.score:4.2f}",
+                  end="", flush=True)
+
+    frames = source.frames()
+    if args.frames:
+        frames = _take(frames, args.frames)
+    stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", on_estimate=show)
+    try:
+        stats = stream.run()
+    finally:
+        source.close()
+    stats.wall_s = time.perf_counter() - t0
+    summary = stats.summary()
+    write_json(out / "stream_summary.json", summary)
+    print(f"\n{summary['frames']} frames, {summary['rate_hz']:.1f} Hz, latency median "
+          f"{summary['latency_ms_median'] or 0:.1f} ms p99 {summary['latency_ms_p99'] or 0:.1f} ms, states "
+          f"{summary['states']}; wrote {out}")
+    if stats.error:
+        print(f"error: the stream stopped: {stats.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _take(frames, n: int):
+    """The first n frames of an iterator."""
+    for k, f in enumerate(frames):
+        if k >= n:
+            return
+        yield f
+
+
+def _rerun_logger(tracker: Tracker):
+    """A callback logging each estimate to rerun, or an InputError when rerun-sdk is not installed."""
+    try:
+        import rerun as rr
+    except ImportError:
+        raise InputError("--viz needs rerun-sdk: pip install 'qgait[viz]'") from None
+    rr.init("qgait-tracker", spawn=True)
+    pts, _ = tracker.model.surface_samples(1500, seed=1)
+
+    def log(est) -> None:
+        T = est.T_cam_obj
+        rr.set_time_seconds("t", est.t)
+        rr.log("camera/object", rr.Points3D(pts @ T[:3, :3].T + T[:3, 3]))
+        rr.log("state", rr.TextLog(f"{est.state} {est.score:.2f}"))
+
+    return log
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
+
+

@@ -1,0 +1,278 @@
+"""The per-frame 6D pose tracker: crop at the last pose, render there, network step, ICP, Kalman filter.
+
+    tracker = Tracker("models/cube", intrinsics)
+    tracker.init(frame, T_cam_obj)          # or tracker.init(frame) to find the object by registration
+    estimate = tracker.update(next_frame)   # PoseEstimate(t, T_cam_obj, covariance, state, score, ...)
+
+Each update predicts the pose at the frame's time (constant velocity), crops the observed RGB-D
+around it, renders the object there (crop window only), lets the network estimate the remaining
+motion, refines with point-to-plane ICP against the crop's depth points, and fuses the result in a
+Kalman filter with a Mahalanobis gate. A pose the depth does not confirm for a few frames in a row
+makes the track ``lost``; the tracker then searches the workspace by global registration each frame
+until it finds the object again (``recovered``), then goes on ``tracking``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from synth_data.intrinsics import Intrinsics
+from synth_data.pairs import perturb_pose
+from synth_data.renderer import Light, crop_window, render
+from tracking.frame import Frame
+from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
+from tracking.kalman import KalmanConfig, PoseKalman
+from tracking.model_card import load_tracker_model
+from tracking.network import decode_output, encode_rgbd
+from tracking.registration import RegistrationConfig, Workspace, register
+
+STATES = ("tracking", "lost", "recovered")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Which stages run and their thresholds (metres, seconds)."""
+
+    use_icp: bool = True
+    use_kalman: bool = True
+    extra_iterations: int = 2  # further network (+ICP) steps on a frame whose result the depth does not confirm
+    samples: int = 2500  # model surface samples for ICP and scoring
+    score_tolerance_m: float = 0.01
+    min_score: float = 0.2  # depth agreement below this is a bad frame
+    lost_after: int = 3  # bad frames in a row before the track is declared lost
+    workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
+    nominal_dt_s: float = 1 / 60
+    threads: int = 1
+    icp: ICPConfig = field(default_factory=ICPConfig)
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+
+
+@dataclass
+class PoseEstimate:
+    """One tracker output: time (s), pose (4x4 metres), 6x6 covariance of (position, rotation), state,
+    score (depth agreement in [0, 1]), the frame index, flags about the input, and stage timings (s)."""
+
+    t: float
+    T_cam_obj: np.ndarray
+    covariance: np.ndarray
+    state: str
+    score: float
+    frame_index: int
+    flags: tuple[str, ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def crop_frame(frame: Frame, window: tuple[float, float, float], out_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """The square window (x0, y0, side) of a frame resampled to out_px: RGB bilinear, depth nearest."""
+    x0, y0, side = window
+    s = side / out_px
+    M = np.array([[s, 0.0, x0 + 0.5 * s - 0.5], [0.0, s, y0 + 0.5 * s - 0.5]])
+    flags = cv2.WARP_INVERSE_MAP
+    rgb = cv2.warpAffine(frame.rgb, M, (out_px, out_px), flags=cv2.INTER_LINEAR | flags,
+                         borderMode=cv2.BORDER_CONSTANT)
+    depth = cv2.warpAffine(frame.depth, M, (out_px, out_px), flags=cv2.INTER_NEAREST | flags,
+                           borderMode=cv2.BORDER_CONSTANT)
+    return rgb, depth
+
+
+class Tracker:
+    """Tracks one object with a trained model (see module docstring)."""
+
+    def __init__(self, model_dir: str | Path, intrinsics: Intrinsics | None = None,
+                 cfg: TrackerConfig = TrackerConfig(), mesh: str | None = None,
+                 workspace: Workspace | None = None):
+        self.cfg = cfg
+        self.tm = load_tracker_model(model_dir, mesh)
+        self.model = self.tm.model
+        self.intrinsics = intrinsics
+        self.workspace = workspace
+        self.points, self.normals = self.model.surface_samples(cfg.samples, seed=0)
+        self.centre = self.model.bounding_sphere[0]
+        self.light = Light()
+        self.rng = np.random.default_rng(0)
+        self.kf: PoseKalman | None = None
+        self.last: PoseEstimate | None = None
+        self.last_good_T: np.ndarray | None = None
+        self.bad_frames = 0
+        torch.set_num_threads(cfg.threads)
+
+    @classmethod
+    def from_model_dir(cls, model_dir: str | Path, **kwargs) -> Tracker:
+        """A tracker for a model folder; intrinsics are taken from the first frame."""
+        return cls(model_dir, **kwargs)
+
+    # ------------------------------------------------------------------------------------------- api
+    def init(self, frame: Frame, T_cam_obj: np.ndarray | None = None) -> PoseEstimate:
+        """Start tracking at a known pose, or (``T_cam_obj`` None) find the object by global registration
+        in the workspace (the tracker's ``workspace``, else the whole depth image up to 1.5 m)."""
+        self.intrinsics = self.intrinsics or frame.intrinsics
+        frame = self._clean(frame)[0]
+        state, score = "tracking", 1.0
+        if T_cam_obj is None:
+            ws = self.workspace or Workspace(centre=(0.0, 0.0, 0.75), half_extents=(0.75, 0.75, 0.75))
+            found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
+                             self.rng)
+            T_cam_obj, score = found.T_cam_obj, found.agreement
+            state = "tracking" if found.success else "lost"
+        T_cam_obj = np.asarray(T_cam_obj, float)
+        self.kf = PoseKalman(T_cam_obj, self.cfg.kalman)
+        self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
+        self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
+        self.last = PoseEstimate(frame.t, T_cam_obj, self.kf.pose_covariance(), state, score, frame.index)
+        return self.last
+
+    def update(self, frame: Frame) -> PoseEstimate:
+        """Track into a new frame; never raises for bad frames (they are flagged in the estimate)."""
+        if self.last is None or self.kf is None:
+            raise RuntimeError("Tracker.update called before init")
+        t_start = time.perf_counter()
+        frame, flags = self._clean(frame)
+        if frame.index == self.last.frame_index:
+            return self._repeat(self.last, flags + ("repeated",))
+        if frame.index > self.last.frame_index + 1:
+            flags += (f"dropped:{frame.index - self.last.frame_index - 1}",)
+        dt = frame.t - self.last.t
+        if dt <= 0:
+            flags += ("time_backwards",)
+            dt = self.cfg.nominal_dt_s
+        timings: dict[str, float] = {}
+        T_prior = self.kf.predict(dt) if self.cfg.use_kalman else self.last.T_cam_obj
+        if "no_depth" in flags and self.last.state != "lost":  # nothing to measure: coast on the prediction
+            self.bad_frames += 1
+            state = "lost" if self.bad_frames >= self.cfg.lost_after else self.last.state
+            self.last = PoseEstimate(frame.t, T_prior, self.kf.pose_covariance(), state, 0.0, frame.index, flags,
+                                     {"total": time.perf_counter() - t_start})
+            return self.last
+        if self.last.state == "lost":
+            return self._lost_or_recover(frame, T_prior, flags, timings, t_start)
+        T_meas, score = self._measure(frame, T_prior, timings)
+        t0 = time.perf_counter()
+        if self.cfg.use_kalman:
+            if not self.kf.update(T_meas):
+                flags += ("gated",)
+            T_out = self.kf.T
+        else:
+            T_out = T_meas
+            self.kf.reset(T_meas)
+        timings["filter"] = time.perf_counter() - t0
+        if score < self.cfg.min_score:
+            self.bad_frames += 1
+        else:
+            self.bad_frames = 0
+            self.last_good_T = T_out
+        state = "lost" if self.bad_frames >= self.cfg.lost_after else "tracking"
+        timings["total"] = time.perf_counter() - t_start
+        self.last = PoseEstimate(frame.t, T_out, self.kf.pose_covariance(), state, score, frame.index, flags,
+                                 timings)
+        return self.last
+
+    # ------------------------------------------------------------------------------------- internals
+    def _clean(self, frame: Frame) -> tuple[Frame, tuple[str, ...]]:
+        """The frame with NaN/negative depth zeroed, and flags saying what was wrong."""
+        flags: tuple[str, ...] = ()
+        depth = frame.depth
+        bad = ~np.isfinite(depth) | (depth < 0)
+        if bad.any():
+            depth = np.where(bad, 0.0, depth).astype(np.float32)
+            flags += ("nan_depth",)
+        if not np.any(depth > 0):
+            flags += ("no_depth",)
+        if depth is not frame.depth:
+            frame = Frame(frame.index, frame.t, frame.rgb, depth, frame.intrinsics)
+        return frame, flags
+
+    def _repeat(self, est: PoseEstimate, flags: tuple[str, ...]) -> PoseEstimate:
+        """The previous estimate again, flagged (a repeated frame carries no new information)."""
+        return PoseEstimate(est.t, est.T_cam_obj, est.covariance, est.state, est.score, est.frame_index, flags, {})
+
+    def _net_step(self, frame: Frame, T: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, dict]:
+        """One network correction of pose T on a frame; returns the new pose and the crop data."""
+        cfg = self.tm.cfg
+        window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
+        crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
+        t0 = time.perf_counter()
+        ren = render(self.model, T, crop_cam, light=self.light, nthreads=1)
+        obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px)
+        t1 = time.perf_counter()
+        z_centre = (T[:3, :3] @ self.centre + T[:3, 3])[2]
+        x_ren = torch.from_numpy(encode_rgbd(ren.rgb, ren.depth, z_centre, self.model.diameter))
+        x_obs = torch.from_numpy(encode_rgbd(obs_rgb, obs_depth, z_centre, self.model.diameter))
+        with torch.inference_mode():
+            t_norm, r_norm = self.tm.net(x_ren, x_obs)
+        d_t, d_rot = decode_output(t_norm.numpy()[0], r_norm.numpy()[0], cfg)
+        t2 = time.perf_counter()
+        timings["render"] = timings.get("render", 0.0) + (t1 - t0)
+        timings["network"] = timings.get("network", 0.0) + (t2 - t1)
+        crop = {"cam": crop_cam, "depth": obs_depth, "ren_depth": ren.depth, "ren_mask": ren.mask > 0,
+                "z_centre": z_centre}
+        return perturb_pose(T, d_t, d_rot), crop
+
+    def _icp(self, T: np.ndarray, crop: dict, timings: dict[str, float]) -> np.ndarray:
+        """ICP of the crop's depth points (near the rendered surface) onto the model at T."""
+        t0 = time.perf_counter()
+        ren_depth, obs = crop["ren_depth"], crop["depth"]
+        near_render = crop["ren_mask"] & (np.abs(obs - ren_depth) < self.cfg.icp.depth_gate_m)
+        grown = cv2.dilate(crop["ren_mask"].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        border = grown & ~crop["ren_mask"] & (np.abs(obs - crop["z_centre"]) < self.model.diameter / 2)
+        points = backproject(obs, crop["cam"], near_render | border)
+        model_pts, model_nrm = facing_points(self.points, self.normals, T)
+        result = refine(points, model_pts, model_nrm, T, self.cfg.icp, self.rng)
+        T_new = result.T_cam_obj if result.converged else T
+        if result.converged and self.model.symmetric:  # geometry cannot fix a symmetric object's rotation
+            c = T_new[:3, :3] @ self.centre + T_new[:3, 3]
+            T_new = T.copy()
+            T_new[:3, 3] = c - T[:3, :3] @ self.centre
+        timings["icp"] = timings.get("icp", 0.0) + time.perf_counter() - t0
+        return T_new
+
+    def _score(self, frame: Frame, T: np.ndarray) -> float:
+        """Depth agreement of the model's camera-facing samples at T with the frame's depth."""
+        pts, _ = facing_points(self.points, self.normals, T)
+        return depth_agreement(pts, frame.depth, self.intrinsics, self.cfg.score_tolerance_m)
+
+    def _measure(self, frame: Frame, T_prior: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, float]:
+        """Network (+ICP) steps from the prior; more steps while the depth does not confirm the result."""
+        T = T_prior
+        score = -1.0
+        for _ in range(1 + self.cfg.extra_iterations):
+            T_step, crop = self._net_step(frame, T, timings)
+            if self.cfg.use_icp:
+                T_step = self._icp(T_step, crop, timings)
+            t0 = time.perf_counter()
+            step_score = self._score(frame, T_step)
+            timings["score"] = timings.get("score", 0.0) + time.perf_counter() - t0
+            if step_score > score:
+                T, score = T_step, step_score
+            if score >= self.cfg.min_score * 2:
+                break
+        return T, score
+
+    def _lost_or_recover(self, frame: Frame, T_prior: np.ndarray, flags: tuple[str, ...],
+                         timings: dict[str, float], t_start: float) -> PoseEstimate:
+        """While lost (or with no depth), search the workspace; report recovered when found."""
+        state, T_out, score = "lost", self.last.T_cam_obj, 0.0
+        if "no_depth" not in flags:
+            t0 = time.perf_counter()
+            ws = self.workspace
+            if ws is None:
+                centre = (self.last_good_T if self.last_good_T is not None else T_prior)[:3, 3]
+                ws = Workspace(tuple(centre), (self.cfg.workspace_half_m,) * 3)
+            found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
+                             self.rng)
+            timings["registration"] = time.perf_counter() - t0
+            if found.success:
+                state, T_out, score = "recovered", found.T_cam_obj, found.agreement
+                self.kf.reset(T_out)
+                self.bad_frames = 0
+                self.last_good_T = T_out
+        timings["total"] = time.perf_counter() - t_start
+        cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
+        self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings)
+        return self.last

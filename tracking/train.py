@@ -1,0 +1,361 @@
+"""Train a tracker for one object on synthetic pairs (CPU).
+
+    python -m tracking.train --mesh cube --out models/cube
+    python -m tracking.train --mesh ../shared/meshes/lm_duck/duck.ply --units mm --out models/lm_duck
+    python -m tracking.train --data data/bunny_pairs --mesh bunny.obj --out models/bunny
+    python -m tracking.train --mesh cube --out models/cube --resume
+
+On-the-fly mode renders fresh pairs in ``--workers`` background processes while the network trains,
+each chunk of pairs seeded from (seed, chunk index) so a run is reproducible and resumable; ``--data``
+trains from shards made by synth_data/render.py. Adam with a cosine learning-rate schedule, a held-out
+validation set drawn from a separate seed stream, a checkpoint every epoch, a log of train and
+validation loss (train_log.csv), the configuration used (train_config.json), and the model card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from synth_data.errors import InputError, run_cli
+from synth_data.mesh import ObjectModel
+from synth_data.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
+from synth_data.render import add_mesh_arguments, model_from_args
+from synth_data.shards import write_json
+from tracking.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME
+from tracking.network import NetConfig, TrackNet, count_parameters, encode_rgbd
+
+VAL_STREAM = 1_000_000
+"""Chunk indices from here on are the validation stream (never used for training)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training schedule and data flow."""
+
+    epochs: int = 14
+    steps_per_epoch: int = 300
+    batch: int = 64
+    lr: float = 2e-3
+    lr_min: float = 3e-5
+    weight_decay: float = 1e-5
+    chunk_pairs: int = 256  # pairs per generated chunk (on-the-fly)
+    buffer_chunks: int = 24  # the replay buffer keeps this many recent chunks
+    val_pairs: int = 512
+    workers: int = 1  # pair-rendering processes
+    threads: int = 1  # torch threads for the optimizer
+    seed: int = 0
+
+
+# ----------------------------------------------------------------------------------------------- data
+
+_GEN: dict = {}
+
+
+def _init_generator(model: ObjectModel, pair_cfg: PairConfig, seed: int) -> None:
+    """Per-process pair maker (render caches live in the process)."""
+    torch.set_num_threads(1)
+    _GEN["maker"] = PairMaker(model, pair_cfg, seed)
+
+
+def _make_chunk(job: tuple[int, int, int]) -> dict[str, np.ndarray]:
+    """Pairs of chunk ``index`` (size, seed): stacked arrays, depth as uint16 tenths of a millimetre."""
+    index, size, seed = job
+    rng = np.random.default_rng([seed, index])
+    return stack_pairs([_GEN["maker"].make(rng) for _ in range(size)])
+
+
+def prepare_batch(chunk: dict[str, np.ndarray], idx: np.ndarray, model_centre: np.ndarray, diameter: float,
+                  net_cfg: NetConfig) -> tuple[torch.Tensor, ...]:
+    """Network inputs and normalized targets for pairs ``idx`` of a chunk (resampled to the net's crop)."""
+    T_A = chunk["T_A"][idx].astype(np.float64)
+    depth_centre = np.einsum("nij,j->ni", T_A[:, :3, :3], model_centre)[:, 2] + T_A[:, 2, 3]
+    out = []
+    for side in ("ren", "obs"):
+        rgb, depth = chunk[f"{side}_rgb"][idx], unstack_depth(chunk[f"{side}_depth"][idx])
+        if rgb.shape[1] != net_cfg.crop_px:
+            s = net_cfg.crop_px
+            rgb = np.stack([cv2.resize(x, (s, s), interpolation=cv2.INTER_AREA) for x in rgb])
+            depth = np.stack([cv2.resize(x, (s, s), interpolation=cv2.INTER_NEAREST) for x in depth])
+        out.append(torch.from_numpy(encode_rgbd(rgb, depth, depth_centre, diameter)))
+    t = torch.from_numpy(chunk["d_t"][idx] / np.float32(net_cfg.max_translation_m))
+    r = torch.from_numpy(chunk["d_rot"][idx] / np.float32(net_cfg.max_rotation_rad))
+    return out[0], out[1], t, r
+
+
+def load_shards(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm)."""
+    import json
+
+    from synth_data.shards import read_npz
+
+    meta_path = folder / "metadata.json"
+    if not meta_path.is_file():
+        raise InputError(f"{folder}: no metadata.json; make pairs with synth_data/render.py --pairs N --out DIR")
+    meta = json.loads(meta_path.read_text())
+    chunks = []
+    for name in meta["shards"]:
+        if not (folder / name).is_file():
+            raise InputError(f"{folder / name}: shard missing; rerun the render command to finish the data set")
+        chunks.append(read_npz(folder / name))
+    return meta, {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+
+def take(arrays: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray]:
+    """The pairs ``idx`` of stacked pair arrays."""
+    return {k: v[idx] for k, v in arrays.items()}
+
+
+# ------------------------------------------------------------------------------------------- training
+
+def evaluate_net(net: TrackNet, val: dict[str, np.ndarray], centre: np.ndarray, diameter: float,
+                 cfg: NetConfig) -> dict[str, float]:
+    """Validation loss and the mean translation (mm) and rotation (deg) error of the predicted correction."""
+    net.eval()
+    losses, t_err, r_err = [], [], []
+    with torch.inference_mode():
+        for start in range(0, len(val["d_t"]), 128):
+            idx = np.arange(start, min(start + 128, len(val["d_t"])))
+            ren, obs, t, r = prepare_batch(val, idx, centre, diameter, cfg)
+            pt, pr = net(ren, obs)
+            losses.append(float(((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()) * len(idx))
+            t_err.append(torch.linalg.norm((pt - t) * cfg.max_translation_m, dim=1).numpy())
+            from scipy.spatial.transform import Rotation
+
+            R_pred = Rotation.from_rotvec((pr * cfg.max_rotation_rad).numpy())
+            R_true = Rotation.from_rotvec((r * cfg.max_rotation_rad).numpy())
+            r_err.append(np.degrees((R_pred * R_true.inv()).magnitude()))
+    net.train()
+    n = len(val["d_t"])
+    return {"val_loss": sum(losses) / n, "val_trans_mm": float(np.mean(np.concatenate(t_err)) * 1000),
+            "val_rot_deg": float(np.mean(np.concatenate(r_err)))}
+
+
+class PairFeed:
+    """Batches for training: from a fixed in-memory set, or from chunks rendered in background processes
+    into a replay buffer (the trainer never waits while the buffer holds data)."""
+
+    def __init__(self, model: ObjectModel, pair_cfg: PairConfig, cfg: TrainConfig, first_chunk: int,
+                 fixed: dict[str, np.ndarray] | None = None):
+        self.cfg, self.fixed, self.next_chunk = cfg, fixed, first_chunk
+        self.buffer: deque[dict[str, np.ndarray]] = deque(maxlen=cfg.buffer_chunks)
+        self.pool = self.results = None
+        if fixed is None:
+            ctx = mp.get_context("spawn")
+            self.pool = ctx.Pool(cfg.workers, initializer=_init_generator, initargs=(model, pair_cfg, cfg.seed))
+            jobs = ((k, cfg.chunk_pairs, cfg.seed) for k in range(first_chunk, VAL_STREAM))
+            self.results = self.pool.imap(_make_chunk, jobs)
+
+    def _pull(self, block: bool) -> None:
+        """Move finished chunks into the buffer (waiting for one if ``block``)."""
+        while True:
+            try:
+                chunk = self.results.next(timeout=None if block else 0)
+            except mp.TimeoutError:
+                return
+            self.buffer.append(chunk)
+            self.next_chunk += 1
+            block = False
+
+    def batch(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """A random batch of pairs."""
+        if self.fixed is not None:
+            return take(self.fixed, rng.integers(0, len(self.fixed["d_t"]), self.cfg.batch))
+        self._pull(block=not self.buffer)
+        sizes = np.array([len(c["d_t"]) for c in self.buffer])
+        which = rng.choice(len(sizes), self.cfg.batch, p=sizes / sizes.sum())
+        parts = [take(self.buffer[k], rng.integers(0, sizes[k], int((which == k).sum())))
+                 for k in np.unique(which)]
+        return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+    def close(self) -> None:
+        """Stop the rendering processes."""
+        if self.pool is not None:
+            self.pool.terminate()
+            self.pool.join()
+
+
+def model_card(model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig, pair_cfg: PairConfig,
+               cfg: TrainConfig, figures: dict, n_params: int) -> dict:
+    """The model card written next to the weights."""
+    return {
+        "format": CARD_FORMAT,
+        "object": model.name,
+        "mesh": {"source": model.source, "sha256": model.sha256, "units": model.units, "scale": model.scale,
+                 "diameter_m": model.diameter, "extents_m": model.extents.tolist(), "symmetric": model.symmetric,
+                 **mesh_flags},
+        "network": net_cfg.to_dict(),
+        "parameters": n_params,
+        "normalizers": {"translation_m": net_cfg.max_translation_m, "rotation_rad": net_cfg.max_rotation_rad,
+                        "depth": "(z - z_centre_A) / diameter, clipped to +-1.5, no return = +1.5",
+                        "rgb": "value / 255 - 0.5"},
+        "pairs": pair_cfg.to_dict(),
+        "sensor_model": pair_cfg.sensor.to_dict(),
+        "training": {**asdict(cfg), **figures},
+    }
+
+
+def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
+          mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
+    """Train (or resume) a tracker for ``model`` into ``out``; returns the model card."""
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    run_config = {"train": asdict(cfg), "network": net_cfg.to_dict(), "pairs": pair_cfg.to_dict(),
+                  "mesh": {"source": model.source, "sha256": model.sha256, **mesh_flags},
+                  "data": str(data) if data else None}
+    net = TrackNet(net_cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    total = cfg.epochs * cfg.steps_per_epoch
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=cfg.lr_min)
+    epoch, next_chunk, elapsed, log_rows = 0, 0, 0.0, []
+    if resume:
+        if not ckpt_path.is_file():
+            raise InputError(f"{ckpt_path}: no checkpoint to resume from; run without --resume")
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ckpt["run_config"] != run_config:
+            raise InputError(f"{ckpt_path}: the checkpoint was made with another configuration; use the same "
+                             f"flags as before (see {out / 'train_config.json'}) or a new --out")
+        net.load_state_dict(ckpt["net"])
+        opt.load_state_dict(ckpt["opt"])
+        sched.load_state_dict(ckpt["sched"])
+        epoch, next_chunk, elapsed, log_rows = ckpt["epoch"], ckpt["next_chunk"], ckpt["elapsed"], ckpt["log"]
+    elif ckpt_path.exists():
+        raise InputError(f"{out}: holds a checkpoint of an earlier run; add --resume to continue it, "
+                         "or choose a new --out")
+    write_json(out / "train_config.json", run_config)
+
+    centre, diameter = model.bounding_sphere[0], model.diameter
+    fixed = None
+    if data is not None:
+        meta, arrays = load_shards(data)
+        if meta["object"]["sha256"] != model.sha256:
+            raise InputError(f"{data}: the pairs were made from another mesh (sha256 differs from {model.source})")
+        n_val = max(1, min(cfg.val_pairs, len(arrays["d_t"]) // 10))
+        val, fixed = take(arrays, np.arange(n_val)), take(arrays, np.arange(n_val, len(arrays["d_t"])))
+    else:
+        _init_generator(model, pair_cfg, cfg.seed)
+        n_chunks = -(-cfg.val_pairs // cfg.chunk_pairs)
+        parts = [_make_chunk((VAL_STREAM + k, cfg.chunk_pairs, cfg.seed)) for k in range(n_chunks)]
+        val = {k: np.concatenate([p[k] for p in parts])[:cfg.val_pairs] for k in parts[0]}
+    feed = PairFeed(model, pair_cfg, cfg, next_chunk, fixed)
+    rng = np.random.default_rng([cfg.seed, 99, epoch])
+    n_params = count_parameters(net)
+    try:
+        while epoch < cfg.epochs:
+            t0 = time.time()
+            net.train()
+            running = []
+            bar = tqdm(range(cfg.steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
+                       leave=False)
+            for _ in bar:
+                ren, obs, t, r = prepare_batch(feed.batch(rng), slice(None), centre, diameter, net_cfg)
+                pt, pr = net(ren, obs)
+                loss = ((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                running.append(loss.item())
+                bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}")
+            epoch += 1
+            elapsed += time.time() - t0
+            row = {"epoch": epoch, "train_loss": float(np.mean(running)), **evaluate_net(net, val, centre, diameter,
+                                                                                          net_cfg),
+                   "lr": sched.get_last_lr()[0], "elapsed_s": elapsed, "chunks_rendered": feed.next_chunk}
+            log_rows.append(row)
+            print(f"epoch {epoch}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
+                  f"({row['val_trans_mm']:.2f} mm, {row['val_rot_deg']:.2f} deg)  {elapsed / 60:.1f} min", flush=True)
+            _write_log(out / "train_log.csv", log_rows)
+            tmp = out / "checkpoint.pt.partial"
+            torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                        "epoch": epoch, "next_chunk": feed.next_chunk, "elapsed": elapsed, "log": log_rows,
+                        "run_config": run_config}, tmp)
+            os.replace(tmp, ckpt_path)
+    finally:
+        feed.close()
+    last = log_rows[-1]
+    figures = {"training_time_s": elapsed, "final_train_loss": last["train_loss"], "val_loss": last["val_loss"],
+               "val_trans_mm": last["val_trans_mm"], "val_rot_deg": last["val_rot_deg"],
+               "pairs_seen": cfg.epochs * cfg.steps_per_epoch * cfg.batch,
+               "pairs_rendered": (feed.next_chunk * cfg.chunk_pairs) if data is None else len(fixed["d_t"]),
+               "validation": "held-out pairs from a separate seed stream, never trained on"}
+    tmp = out / (WEIGHTS_NAME + ".partial")
+    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, tmp)
+    os.replace(tmp, out / WEIGHTS_NAME)
+    card = model_card(model, mesh_flags, net_cfg, pair_cfg, cfg, figures, n_params)
+    write_json(out / CARD_NAME, card)
+    return card
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    """The training log as CSV, atomically."""
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The training CLI's arguments."""
+    p = argparse.ArgumentParser(prog="python -m tracking.train", description=__doc__.split("\n\n")[0])
+    add_mesh_arguments(p)
+    p.add_argument("--out", required=True, type=Path, help="model folder, e.g. models/cube")
+    p.add_argument("--data", type=Path, help="train from pair shards in this folder instead of on the fly")
+    p.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--steps", type=int, help="steps per epoch")
+    p.add_argument("--batch", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--workers", type=int, help="pair-rendering processes")
+    p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument("--crop", type=int, help="network crop in pixels")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    overrides = {k: v for k, v in {"epochs": args.epochs, "steps_per_epoch": args.steps, "batch": args.batch,
+                                   "lr": args.lr, "workers": args.workers, "threads": args.threads,
+                                   "seed": args.seed}.items() if v is not None}
+    for key, value in overrides.items():
+        if key != "lr" and value < (0 if key == "seed" else 1):
+            raise InputError(f"--{key} {value} is out of range")
+    cfg = replace(TrainConfig(), **overrides)
+    net_cfg = NetConfig() if args.crop is None else NetConfig(crop_px=args.crop)
+    if net_cfg.crop_px % 16:
+        raise InputError(f"--crop {net_cfg.crop_px} must be a multiple of 16")
+    if args.data is not None and not args.data.is_dir():
+        raise InputError(f"--data {args.data}: folder not found")
+    model = model_from_args(args)
+    pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
+                          max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
+    mesh_flags = {"units_flag": args.units, "scale_flag": args.scale, "size_flag": args.size}
+    card = train(model, args.out, cfg, net_cfg, pair_cfg, mesh_flags, data=args.data, resume=args.resume,
+                 progress=not args.quiet)
+    t = card["training"]
+    print(f"wrote {args.out / WEIGHTS_NAME} and {args.out / CARD_NAME}: {t['training_time_s'] / 60:.1f} min, "
+          f"validation {t['val_trans_mm']:.2f} mm / {t['val_rot_deg']:.2f} deg")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
