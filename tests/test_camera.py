@@ -349,3 +349,52 @@ def test_recording_cli(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "missing: scene folder not found" in err and "Traceback" not in err
     assert not (tmp_path / "b.db3").exists()
+
+
+@pytest.mark.timeout(60)
+def test_recording_with_unregistered_depth_is_aligned_to_colour(tmp_path):
+    """A recording like a live D415's (depth at its own size and intrinsics, 15 mm baseline): playback aligns
+    depth to colour with rs.align, so the Frame has colour's size and a flat wall stays at its depth."""
+    path = tmp_path / "live_like.db3"
+    dev = rs.software_device()
+    sensors, profiles = [], []
+    for name, kind, fmt, bpp, (w, h, f) in (("Depth", rs.stream.depth, rs.format.z16, 2, (16, 12, 20.0)),
+                                            ("Color", rs.stream.color, rs.format.rgb8, 3, (W, H, 40.0))):
+        intr = rs.intrinsics()
+        intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy = w, h, f, f, (w - 1) / 2, (h - 1) / 2
+        intr.model, intr.coeffs = rs.distortion.none, [0.0] * 5
+        vs = rs.video_stream()
+        vs.type, vs.index, vs.uid, vs.fmt, vs.bpp = kind, 0, len(sensors), fmt, bpp
+        vs.fps, vs.width, vs.height, vs.intrinsics = 60, w, h, intr
+        sensor = dev.add_sensor(name)
+        profiles.append(sensor.add_video_stream(vs).as_video_stream_profile())
+        sensors.append(sensor)
+    sensors[0].add_read_only_option(rs.option.depth_units, 1e-3)
+    ext = rs.extrinsics()
+    ext.rotation, ext.translation = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], [0.015, 0.0, 0.0]
+    profiles[0].register_extrinsics_to(profiles[1], ext)
+    recorder = rs.recorder(str(path), dev, False)
+    for s, p in zip(sensors, profiles, strict=True):
+        s.open(p)
+        s.start(lambda f: None)
+    for i in range(3):
+        for s, p, pixels, bpp in ((sensors[0], profiles[0], np.full((12, 16), 1000, np.uint16), 2),
+                                  (sensors[1], profiles[1], np.full((H, W, 3), 7 * i, np.uint8), 3)):
+            fr = rs.software_video_frame()
+            fr.pixels, fr.stride, fr.bpp, fr.timestamp = pixels, pixels.shape[1] * bpp, bpp, 1000.0 * i / 60
+            fr.domain, fr.frame_number, fr.profile = rs.timestamp_domain.hardware_clock, i, p
+            s.on_video_frame(fr)
+    for s in sensors:
+        s.stop()
+        s.close()
+    del recorder, sensors, profiles, dev
+    with PlaybackCamera(path) as cam:
+        assert cam._align is not None
+        assert cam.intrinsics == Intrinsics(40.0, 40.0, (W - 1) / 2, (H - 1) / 2, W, H)
+        frames = list(cam.frames())
+    assert [f.index for f in frames] == [0, 1, 2]
+    assert cam.timestamp_domain == "hardware_clock"
+    for i, f in enumerate(frames):
+        assert f.depth.shape == (H, W) and np.all(f.rgb == 7 * i)
+        centre = f.depth[4:20, 4:28]
+        assert np.mean(centre == np.float32(1.0)) > 0.9  # a wall 1 m away, seen from 15 mm to the side

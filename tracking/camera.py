@@ -14,6 +14,7 @@ Both are converted to metres and seconds here, once.
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -274,7 +275,17 @@ class _RsSource(_Closing):
         self.timestamp_domain = None
 
     def _to_frame(self, frameset: Any) -> Frame | None:
-        """A Frame from a pipeline frameset (aligned to colour first if needed); None if one stream is missing."""
+        """A Frame from a pipeline frameset (aligned to colour first if needed); None if one stream is missing
+        or the colour frame was delivered already."""
+        color = frameset.get_color_frame()
+        if not color:
+            return None
+        index = int(color.get_frame_number())
+        if self.stats.last_index is not None and index <= self.stats.last_index:
+            # The pipeline completes a frameset it could not match with the other stream's last frame;
+            # a colour frame already delivered is not a new frame (seen in playback across frame gaps).
+            self.stats.repeated += 1
+            return None
         if self._align is not None:
             frameset = self._align.process(frameset)
         depth, color = frameset.get_depth_frame(), frameset.get_color_frame()
@@ -285,12 +296,6 @@ class _RsSource(_Closing):
         if z.shape != rgb.shape[:2]:
             raise CameraError(f"{self.where}: depth {z.shape[1]}x{z.shape[0]} is not aligned to colour "
                               f"{rgb.shape[1]}x{rgb.shape[0]}")
-        index = int(color.get_frame_number())
-        if self.stats.last_index is not None and index <= self.stats.last_index:
-            # The pipeline completes a frameset it could not match with the other stream's last frame;
-            # a colour frame already delivered is not a new frame (seen in playback across frame gaps).
-            self.stats.repeated += 1
-            return None
         self.timestamp_domain = color.get_frame_timestamp_domain().name
         self.stats.note(index)
         return Frame(index=index, t=color.get_timestamp() / 1000.0, rgb=rgb, depth=z, intrinsics=self.intrinsics)
@@ -366,13 +371,20 @@ class RealSenseCamera(_RsSource):
                 tmp.replace(self._record_to)
 
 
-def _temp_recording_path(path: Path) -> Path:
-    """A temporary name beside ``path`` that librealsense accepts (it must end in .db3); checks the path."""
+def check_recording_path(path: str | Path) -> Path:
+    """The output path of a recording, checked: librealsense 2.59 writes only ``*.db3``, into an existing folder."""
+    path = Path(path)
     if path.suffix != ".db3":
         raise CameraError(f"{path}: librealsense 2.59 records ROS 2 bags only: the name must end in .db3")
     if not path.parent.is_dir():
         raise CameraError(f"{path}: folder {path.parent} does not exist; create it first")
-    return path.with_name(f".{path.stem}.tmp-{time.monotonic_ns()}.db3")
+    return path
+
+
+def _temp_recording_path(path: Path) -> Path:
+    """A temporary name beside ``path`` that librealsense accepts (it must end in .db3); checks the path."""
+    path = check_recording_path(path)
+    return path.with_name(f".{path.stem}.tmp-{os.getpid()}-{time.monotonic_ns()}.db3")
 
 
 class PlaybackCamera(_RsSource):

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from synth_data.errors import run_cli
-from tracking.camera import CameraError, SceneCamera, _rs
+from tracking.camera import CameraError, SceneCamera, _rs, check_recording_path
 from tracking.frame import Frame
 
 MAX_Z16 = 65535
@@ -142,11 +142,7 @@ def record_frames(frames: Iterable[Frame], path: str | Path, depth_units: float 
     ``Frame.t`` in wall time (for real-time playback). Written to a temporary name, then renamed; a
     CameraError (nothing written) for a bad path, no frames, or frames of different sizes.
     """
-    path = Path(path)
-    if path.suffix != ".db3":
-        raise CameraError(f"{path}: librealsense 2.59 writes ROS 2 bags only: the name must end in .db3")
-    if not path.parent.is_dir():
-        raise CameraError(f"{path}: folder {path.parent} does not exist; create it first")
+    path = check_recording_path(path)
     if depth_units <= 0:
         raise CameraError(f"depth units {depth_units}: must be positive (metres per Z16 step)")
     rs = _rs()
@@ -214,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = dataclasses.replace(cfg, **cli)
     from tqdm import tqdm
 
-    out = Path(args.out)
+    out = check_recording_path(args.out)
     cam = SceneCamera(args.scene, rate_hz=cfg.rate_hz)
     n = record_frames(tqdm(cam.frames(), total=len(cam.im_ids), desc="recording", unit="frame"), out,
                       depth_units=cfg.depth_units, fps=max(1, round(cfg.rate_hz)), compress=cfg.compress,
