@@ -61,6 +61,23 @@ class _CastTarget:
         self.face_texture = model.face_texture
         self.textures = [np.ascontiguousarray(t, dtype=np.uint8) for t in model.textures]
         self.centre, self.radius = model.bounding_sphere
+        # precomputed for shading: per-corner normals, or per-face normals where the mesh is flat shaded
+        # (every corner normal equals its face's normal: boxes with split vertices, planes, the cube)
+        tri = model.vertices[model.faces]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-20)
+        corner = self.vertex_normals[model.faces]  # (M, 3, 3)
+        self.flat = bool(np.all(np.abs(corner - fn[:, None, :].astype(np.float32)) < 1e-5))
+        self.face_normals = fn.astype(np.float32)
+        self.face_point = tri[:, 0]  # a point of each face's plane, model frame
+        self.corner_normals = None if self.flat else np.ascontiguousarray(corner)
+        self.plain_white = self.vertex_colours is None and bool(np.all(self.face_colour == 1.0))
+        self.single_texture = (self.face_texture is not None and len(self.textures) == 1
+                               and bool(np.all(self.face_texture == 0)))
+        if self.face_uv is not None:  # uv0, uv1 - uv0, uv2 - uv0 per face: one gather per hit
+            fuv = self.face_uv.astype(np.float32)
+            self.uv_basis = np.ascontiguousarray(np.concatenate([fuv[:, 0], fuv[:, 1] - fuv[:, 0],
+                                                                 fuv[:, 2] - fuv[:, 0]], axis=1))
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -130,34 +147,80 @@ def _sphere_window(centre_cam: np.ndarray, radius: float, cam: Intrinsics) -> tu
 
 
 def _shade(target: _CastTarget, prim: np.ndarray, bary: np.ndarray, R_cam_obj: np.ndarray,
-           dirs_cam: np.ndarray, light: Light) -> tuple[np.ndarray, np.ndarray]:
-    """Colour (N, 3) float in [0, 1] and camera-frame unit normals (N, 3) of hits on one model."""
+           dirs_cam: np.ndarray, light: Light, origin_obj: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Colour (N, 3) float in [0, 1] and camera-frame unit normals (N, 3) of hits on one model.
+
+    ``origin_obj`` is the camera centre in the model frame (needed for flat-shaded models, whose side
+    facing the camera is then decided once per face)."""
     u, v = bary[:, :1], bary[:, 1:2]
-    w0 = 1.0 - u - v
-    tri = target.faces[prim]
-    vn = target.vertex_normals
-    n_obj = w0 * vn[tri[:, 0]] + u * vn[tri[:, 1]] + v * vn[tri[:, 2]]
-    n_cam = n_obj @ R_cam_obj.T.astype(np.float32)
-    n_cam /= np.maximum(np.linalg.norm(n_cam, axis=1, keepdims=True), 1e-12)
-    facing = np.einsum("nd,nd->n", n_cam, dirs_cam) > 0  # back side seen: flip toward the camera
-    n_cam[facing] *= -1.0
-    colour = np.empty((len(prim), 3), np.float32)
-    colour[:] = target.face_colour[prim]
-    if target.vertex_colours is not None:
-        vc = target.vertex_colours
-        colour = w0 * vc[tri[:, 0]] + u * vc[tri[:, 1]] + v * vc[tri[:, 2]]
-    if target.face_texture is not None:
-        tex_id = target.face_texture[prim]
-        for k, image in enumerate(target.textures):
-            sel = np.nonzero(tex_id == k)[0]
-            if len(sel):
-                fuv = target.face_uv[prim[sel]]
-                uv = w0[sel] * fuv[:, 0] + u[sel] * fuv[:, 1] + v[sel] * fuv[:, 2]
-                colour[sel] = colour[sel] * sample_texture(image, uv)
+    R32 = R_cam_obj.T.astype(np.float32)
     to_light = -np.asarray(light.direction, np.float32)
     to_light /= np.linalg.norm(to_light)
-    lambert = np.clip(n_cam @ to_light, 0.0, None)[:, None]
-    return colour * (light.ambient + light.diffuse * lambert), n_cam
+    if target.flat and origin_obj is not None:
+        # one normal per face: rotate, turn toward the camera and light each face once, then gather
+        fn_cam = target.face_normals @ R32
+        back = np.einsum("md,md->m", origin_obj[None, :] - target.face_point, target.face_normals) < 0
+        fn_cam[back] *= -1.0
+        shade = (light.ambient + light.diffuse * np.clip(fn_cam @ to_light, 0.0, None)).astype(np.float32)
+        n_cam = np.take(fn_cam, prim, axis=0)
+        shade_px = shade[prim][:, None]
+    else:
+        w0 = 1.0 - u - v
+        cn = target.corner_normals if target.corner_normals is not None else target.vertex_normals[target.faces]
+        c = np.take(cn, prim, axis=0)
+        n_obj = w0 * c[:, 0] + u * c[:, 1] + v * c[:, 2]
+        n_cam = _rows_times(n_obj, R32)
+        n_cam /= np.maximum(np.linalg.norm(n_cam, axis=1, keepdims=True), 1e-12)
+        facing = (n_cam[:, 0] * dirs_cam[:, 0] + n_cam[:, 1] * dirs_cam[:, 1] + n_cam[:, 2] * dirs_cam[:, 2]) > 0
+        n_cam[facing] *= -1.0
+        lit = n_cam[:, 0] * to_light[0] + n_cam[:, 1] * to_light[1] + n_cam[:, 2] * to_light[2]
+        shade_px = light.ambient + light.diffuse * np.clip(lit, 0.0, None)[:, None]
+    if target.plain_white:
+        colour = None
+    elif target.vertex_colours is not None:
+        vc = target.vertex_colours
+        tri = np.take(target.faces, prim, axis=0)
+        w0 = 1.0 - u - v
+        colour = (w0 * np.take(vc, tri[:, 0], axis=0) + u * np.take(vc, tri[:, 1], axis=0)
+                  + v * np.take(vc, tri[:, 2], axis=0))
+    else:
+        colour = np.take(target.face_colour, prim, axis=0)
+    if target.face_texture is not None:
+        if target.single_texture:
+            groups = [(0, None)]
+        else:
+            tex_id = target.face_texture[prim]
+            groups = [(k, np.nonzero(tex_id == k)[0]) for k in range(len(target.textures))]
+        for k, sel in groups:
+            if sel is not None and not len(sel):
+                continue
+            basis = np.take(target.uv_basis, prim if sel is None else prim[sel], axis=0)
+            us, vs = (u, v) if sel is None else (u[sel], v[sel])
+            uv = basis[:, 0:2] + us * basis[:, 2:4] + vs * basis[:, 4:6]
+            sample = sample_texture(target.textures[k], uv)
+            if colour is None:
+                colour = np.ones((len(prim), 3), np.float32) if sel is not None else sample
+                if sel is None:
+                    continue
+            if sel is None:
+                colour = colour * sample
+            else:
+                colour[sel] = colour[sel] * sample
+    if colour is None:
+        colour = np.ones((len(prim), 3), np.float32)
+    return colour * shade_px, n_cam
+
+
+def _rows_times(a: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """a @ M for a tall (N, 3) array and a 3 x 3 matrix, as three scaled row sums (numpy's matmul is slow
+    for such shapes)."""
+    return a[:, 0:1] * M[0] + a[:, 1:2] * M[1] + a[:, 2:3] * M[2]
+
+
+def _put_rows(dst: np.ndarray, idx: np.ndarray, src: np.ndarray) -> None:
+    """dst[idx] = src for C-contiguous (N, k) arrays, one row as one item (much faster than row indexing)."""
+    item = np.dtype((np.void, dst.dtype.itemsize * dst.shape[1]))
+    dst.view(item).reshape(-1)[idx] = np.ascontiguousarray(src, dtype=dst.dtype).view(item).reshape(-1)
 
 
 def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray | Sequence[np.ndarray],
@@ -175,44 +238,57 @@ def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray |
     light = light or Light()
     ids = list(instance_ids) if instance_ids is not None else list(range(1, len(models) + 1))
     h, w = intrinsics.height, intrinsics.width
-    depth = np.full((h, w), np.inf, np.float32)
-    rgb = np.zeros((h, w, 3), np.float32) if background is None else background.astype(np.float32) / 255.0
-    mask = np.zeros((h, w), np.uint16)
-    normals = np.zeros((h, w, 3), np.float32)
+    depth = np.full(h * w, np.inf, np.float32)
+    rgb = np.zeros((h * w, 3), np.uint8) if background is None else \
+        np.ascontiguousarray(background, dtype=np.uint8).reshape(h * w, 3).copy()
+    mask = np.zeros(h * w, np.uint16)
+    normals = np.zeros((h * w, 3), np.float32)
     for model, T, inst in zip(models, T_cam_objs, ids, strict=True):
         target = cast_target(model)
         T = np.asarray(T, dtype=float)
         R, t = T[:3, :3], T[:3, 3]
-        window = _sphere_window(R @ target.centre + t, target.radius, intrinsics)
+        centre_cam = R @ target.centre + t
+        window = _sphere_window(centre_cam, target.radius, intrinsics)
         if window is None:
             continue
         x0, x1, y0, y1 = window
-        xs = (np.arange(x0, x1, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
-        ys = (np.arange(y0, y1, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
-        dirs_cam = np.empty((y1 - y0, x1 - x0, 3), np.float32)
-        dirs_cam[..., 0] = xs[None, :]
-        dirs_cam[..., 1] = ys[:, None]
-        dirs_cam[..., 2] = 1.0
-        dirs_cam = dirs_cam.reshape(-1, 3)
+        ww = x1 - x0
+        pix = (np.arange(y0, y1)[:, None] * w + np.arange(x0, x1)[None, :]).reshape(-1)
+        # rays whose pixel already holds a surface nearer than this model's bounding sphere cannot hit it
+        # nearer: leave them out (exact, whatever the order of the models)
+        near = np.float32(centre_cam[2] - target.radius - 1e-6)
+        todo = np.nonzero(depth[pix] > near)[0] if np.isfinite(depth[pix]).any() else None
+        if todo is not None:
+            if len(todo) == 0:
+                continue
+            pix = pix[todo]
+            cols, rows = todo % ww + x0, todo // ww + y0
+        else:
+            cols, rows = np.tile(np.arange(x0, x1), y1 - y0), np.repeat(np.arange(y0, y1), ww)
+        dirs_cam = np.empty((len(pix), 3), np.float32)
+        dirs_cam[:, 0] = (cols.astype(np.float32) - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
+        dirs_cam[:, 1] = (rows.astype(np.float32) - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
+        dirs_cam[:, 2] = 1.0
         rays = np.empty((len(dirs_cam), 6), np.float32)
-        rays[:, :3] = (-R.T @ t).astype(np.float32)
-        rays[:, 3:] = dirs_cam @ R.astype(np.float32)  # R^T d for each row
+        origin_obj = -R.T @ t
+        rays[:, :3] = origin_obj.astype(np.float32)
+        rays[:, 3:] = _rows_times(dirs_cam, R.astype(np.float32))  # R^T d for each row
         hit = target.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
         t_hit = hit["t_hit"].numpy()
-        sub_depth = depth[y0:y1, x0:x1].reshape(-1)
-        closer = np.nonzero(t_hit < sub_depth)[0]
+        closer = np.nonzero(t_hit < depth[pix])[0]
         if len(closer) == 0:
             continue
         prim = hit["primitive_ids"].numpy()[closer].astype(np.int64)
-        bary = hit["primitive_uvs"].numpy()[closer]
-        colour, n_cam = _shade(target, prim, bary, R, dirs_cam[closer], light)
-        rows, cols = closer // (x1 - x0) + y0, closer % (x1 - x0) + x0
-        depth[rows, cols] = t_hit[closer]
-        rgb[rows, cols] = colour
-        mask[rows, cols] = inst
-        normals[rows, cols] = n_cam
+        bary = np.take(hit["primitive_uvs"].numpy(), closer, axis=0)
+        colour, n_cam = _shade(target, prim, bary, R, np.take(dirs_cam, closer, axis=0), light, origin_obj)
+        idx = pix[closer]
+        depth[idx] = t_hit[closer]
+        _put_rows(rgb, idx, np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8))
+        mask[idx] = inst
+        _put_rows(normals, idx, n_cam)
     depth[~np.isfinite(depth)] = 0.0
-    rgb8 = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    depth, mask = depth.reshape(h, w), mask.reshape(h, w)
+    rgb8, normals = rgb.reshape(h, w, 3), normals.reshape(h, w, 3)
     return RenderResult(rgb=rgb8, depth=depth, mask=mask, normals=normals, intrinsics=intrinsics)
 
 
