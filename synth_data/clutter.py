@@ -131,12 +131,21 @@ def distractor_model(rng: np.random.Generator) -> ObjectModel:
     kind = int(rng.integers(0, 3))
     s = rng.uniform(0.02, 0.08)
     if kind == 0:
-        mesh = trimesh.creation.box(extents=rng.uniform(0.3, 1.0, 3) * s)
+        extents = rng.uniform(0.3, 1.0, 3) * s
+        mesh = trimesh.creation.box(extents=extents)
+        radius = float(np.linalg.norm(extents)) / 2
     elif kind == 1:
-        mesh = trimesh.creation.cylinder(radius=s * rng.uniform(0.15, 0.5), height=s, sections=24)
+        r = s * rng.uniform(0.15, 0.5)
+        mesh = trimesh.creation.cylinder(radius=r, height=s, sections=24)
+        radius = float(np.hypot(r, s / 2))
     else:
         mesh = trimesh.creation.icosphere(subdivisions=2, radius=s / 2)
-    return _solid(f"distractor{kind}", mesh, rng.uniform(0.05, 1.0, 3))
+        radius = s / 2
+    model = _solid(f"distractor{kind}", mesh, rng.uniform(0.05, 1.0, 3))
+    # each distractor is new, so its minimum enclosing sphere (centred, known in closed form) is set
+    # here rather than searched for: that search cost more than rendering it
+    model.__dict__["_bsphere"] = (np.zeros(3), radius * (1 + 1e-9))
+    return model
 
 
 def distractor_pose(centre_cam: np.ndarray, radius: float, rng: np.random.Generator) -> np.ndarray:
