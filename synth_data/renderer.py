@@ -95,11 +95,12 @@ _TARGETS: dict[str, _CastTarget] = {}
 
 def cast_target(model: ObjectModel) -> _CastTarget:
     """The cached ray-casting structures of a model in this process (built on first use)."""
-    target = _TARGETS.get(model.uid)
+    target = _TARGETS.pop(model.uid, None)
     if target is None:
-        if len(_TARGETS) > 64:
-            _TARGETS.clear()
-        target = _TARGETS[model.uid] = _CastTarget(model)
+        while len(_TARGETS) >= 64:  # least recently used first: the object, used every pair, stays
+            _TARGETS.pop(next(iter(_TARGETS)))
+        target = _CastTarget(model)
+    _TARGETS[model.uid] = target  # (re)inserted last = most recently used
     return target
 
 
