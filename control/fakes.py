@@ -73,6 +73,8 @@ class FakeHand:
 
     Rotations turn the object about hand axes through its own centre (the position is left to drift only).
     Accepts any object with ``.mode`` and ``.step``; records every action in ``self.actions``.
+    ``gain_override`` fixes the gain of every action (slips included); 0 makes a dead hand that moves
+    nothing at all (no drift either), for stall tests.
     """
 
     def __init__(self, world: FakeWorld, clock: FakeClock, rng: np.random.Generator,

@@ -5,18 +5,31 @@ Each iteration reads the latest tracked pose ``T_hand_obj`` and chooses ONE acti
 1. rotation not yet within tolerance and the object has drifted more than ``tau_T`` from ``T_center``
    (over the controllable y, z axes): recovery, an Alg. 2 step toward ``T_center``, repeated until the drift is
    back within ``goal_margin * tau_T``;
-2. rotation not within tolerance: replan (Alg. 1 search or the exact analytic planner) from the observed
-   orientation and execute the plan's first mode step, at most ``sigma_R``; then update
-   ``sigma_R <- sigma_R + lambda_ (c - delta)`` clamped to [sigma_R_min, sigma_R_max], with ``c`` the commanded
-   step magnitude and ``delta`` the observed rotation about the commanded axis in the commanded direction
-   (the paper writes ``sigma_R - delta``; the two agree whenever the full step is commanded, and using ``c``
-   keeps short final steps from inflating sigma);
+2. rotation not within tolerance: replan (Alg. 1 search, the default, or the exact analytic planner) from the
+   observed orientation, warm-started at what was left of the previous plan (``prefer``: the search's outward
+   order starts there, the analytic planner keeps that decomposition unless another is ``switch_margin_s``
+   faster), and execute the first plan segment of at least ``min_step_R`` (else the largest), limited to
+   ``sigma_R``; then update ``sigma_R <- sigma_R + lambda_ (c - delta)`` clamped to
+   [sigma_R_min, sigma_R_max], with ``c`` the commanded step magnitude and ``delta`` the observed rotation
+   about the commanded axis in the commanded direction (the paper writes ``sigma_R - delta``; the two agree
+   whenever the full step is commanded, and using ``c`` keeps short final steps from inflating sigma);
 3. rotation within tolerance: the final translation, an Alg. 2 step toward the goal position.
 
-"Within tolerance" for acting means within ``goal_margin`` times ``tau_R``/``tau_T`` on the observed pose; the
-run ends ``reached`` only when the mean of ``n_confirm`` fresh frames is also within those bounds, so that the
-true pose is inside ``tau_R``/``tau_T`` despite tracker noise. Translation errors are measured over y and z
-only: the Model Q cannot move the object along x.
+Every observation is the mean of ``n_obs`` successive fresh frames (rotation mean through scipy), taken after
+the action has ended. "Within tolerance" for acting means within ``goal_margin`` times ``tau_R``/``tau_T``; the
+run ends ``reached`` only when the mean of ``n_confirm`` further frames is also within those bounds, so that
+the true pose is inside ``tau_R``/``tau_T`` despite tracker noise. Translation errors are measured over y and
+z only: the Model Q cannot move the object along x.
+
+Why these defaults (judgement, the paper gives no numbers to copy). Alg. 1's first-found connection lands at
+the edge of the ``rho`` ball, and the last z turn then drifts the object out of it again, which costs a new
+z-x-z tour (a small tilt about y needs psi and phi near 90 deg). So the connection radius has hysteresis:
+whenever the tilt (the exact distance to the goal manifold, the angle between the hand-z rows of R and R_g)
+is within ``rho_hold``, the plan is the z turn alone ("z-finish"); otherwise Alg. 1 plans with the smaller
+``rho`` so that tours end well inside ``rho_hold``. Both must stay below ``goal_margin * tau_R``. The same
+z-finish also removes the analytic planner's ill-conditioning near theta = 0 (psi and phi individually
+undetermined). With the fake hand and tracker of control.fakes (2 deg / 1.5 mm noise, 0.7-1.3 gain, 5 %
+cross-axis drift, 2 % slips) the defaults reach the goal in 1,000 of 1,000 seeded runs (median 28 actions).
 
 Guard rails (not in the paper): at most ``max_actions`` actions and ``max_seconds`` of clock time
 (``timeout``); no new best in any progress measure for ``stall_window`` consecutive actions (``stalled``);
@@ -39,7 +52,7 @@ from scipy.spatial.transform import Rotation
 
 from control.modes import ModeAction
 from control.rotations import geodesic_angle, rotvec_between
-from control.so3plan import DEFAULT_COSTS, PlannerCosts, PlanningError, RotationPlan, so3_plan
+from control.so3plan import DEFAULT_COSTS, PlannerCosts, PlanningError, RotationPlan, so3_plan, zxz_solutions
 from control.translation import translation_error, translation_step
 
 STATUSES = ("reached", "stalled", "timeout", "lost_tracking")
@@ -62,7 +75,8 @@ class ObjectControlConfig:
     """Parameters of Alg. 3 and its guard rails (SI units: rad, m, s).
 
     ``rho``/``plan_sigma``: connection radius and grid step of the search planner (used when ``planner`` is
-    "search"; ``rho`` must be below ``goal_margin * tau_R`` or the search stops short of the goal);
+    "search"); ``rho_hold``: tilt below which the plan is a z turn alone (needs
+    ``rho <= rho_hold < goal_margin * tau_R``);
     ``sigma_R``: initial rotation step; ``sigma_T``: translation step; ``tau_R``/``tau_T``: goal tolerances;
     ``lambda_``: adaptive step gain; ``T_center``: translation (hand frame) of the workspace centre the
     recovery phase returns to; ``min_step_R``: plan segments smaller than this are skipped when a later one is
@@ -71,7 +85,8 @@ class ObjectControlConfig:
     counted as progress.
     """
 
-    rho: float = 0.06
+    rho: float = 0.035
+    rho_hold: float = 0.06
     sigma_R: float = math.radians(10.0)
     sigma_T: float = 0.004
     tau_R: float = 0.1
@@ -79,7 +94,7 @@ class ObjectControlConfig:
     lambda_: float = 0.5
     T_center: tuple[float, float, float] = (0.0, 0.0, 0.1)
     planner: str = "search"
-    plan_sigma: float = 0.03
+    plan_sigma: float = 0.02
     sigma_R_min: float = math.radians(4.0)
     sigma_R_max: float = math.radians(20.0)
     min_step_R: float = math.radians(3.0)
@@ -89,7 +104,7 @@ class ObjectControlConfig:
     n_confirm: int = 6
     max_actions: int = 500
     max_seconds: float = 900.0
-    stall_window: int = 40
+    stall_window: int = 80
     stall_eps_R: float = math.radians(1.0)
     stall_eps_T: float = 0.0005
     max_pose_age_s: float = 0.25
@@ -97,8 +112,8 @@ class ObjectControlConfig:
     settle_s: float = 0.0
 
     def __post_init__(self) -> None:
-        positive = ("rho", "sigma_R", "sigma_T", "tau_R", "tau_T", "plan_sigma", "sigma_R_min", "sigma_R_max",
-                    "max_seconds", "max_pose_age_s", "poll_s")
+        positive = ("rho", "rho_hold", "sigma_R", "sigma_T", "tau_R", "tau_T", "plan_sigma", "sigma_R_min",
+                    "sigma_R_max", "max_seconds", "max_pose_age_s", "poll_s")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -110,9 +125,9 @@ class ObjectControlConfig:
                              f"(got {self.sigma_R_min}, {self.sigma_R}, {self.sigma_R_max})")
         if not 0.0 < self.goal_margin <= 1.0:
             raise ValueError(f"ObjectControlConfig.goal_margin must be in (0, 1], got {self.goal_margin!r}")
-        if self.planner == "search" and self.rho >= self.goal_margin * self.tau_R:
-            raise ValueError(f"ObjectControlConfig: rho ({self.rho}) must be below goal_margin * tau_R "
-                             f"({self.goal_margin * self.tau_R}) for the search planner to converge")
+        if not self.rho <= self.rho_hold < self.goal_margin * self.tau_R:
+            raise ValueError(f"ObjectControlConfig needs rho ({self.rho}) <= rho_hold ({self.rho_hold}) < "
+                             f"goal_margin * tau_R ({self.goal_margin * self.tau_R}) to converge")
         for name in ("max_actions", "stall_window", "n_obs", "n_confirm"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ObjectControlConfig.{name} must be >= 1, got {getattr(self, name)!r}")
@@ -241,6 +256,13 @@ class ObjectControl:
               prefer: tuple[float, float, float] | None) -> tuple[RotationPlan, bool]:
         """A fresh plan from R to R_g warm-started at ``prefer``; True when the search failed (analytic used)."""
         cfg = self.cfg
+        # distance from R to the goal manifold {R_z(phi) R_g} is exactly the angle between the hand-z rows
+        tilt = math.acos(min(1.0, max(-1.0, float(R[2] @ R_g[2]))))
+        if tilt <= cfg.rho_hold:  # a z turn alone ends within rho_hold: finish with it (hysteresis on rho)
+            (psi0, _, phi0), _ = zxz_solutions(R_g @ R.T)
+            phi = math.remainder(psi0 + phi0, 2.0 * math.pi)
+            return RotationPlan(0.0, 0.0, phi, method="z-finish", sigma=sigma, connect_angle=tilt,
+                                costs=self.costs), False
         if cfg.planner == "search":
             try:
                 return so3_plan(R, R_g, rho=cfg.rho, sigma=cfg.plan_sigma, method="search", costs=self.costs,

@@ -56,7 +56,7 @@ def test_reaches_goal_from_30_random_starts():
 @pytest.mark.timeout(120)
 def test_reaches_goal_with_analytic_planner_from_20_starts():
     cfg = ObjectControlConfig(planner="analytic")
-    assert _success_rate(20, 20_000, cfg) >= 0.8  # exact planner: works, less robust near the goal
+    assert _success_rate(20, 20_000, cfg) >= 19 / 20
 
 
 @pytest.mark.slow
@@ -206,3 +206,21 @@ def test_plot_of_action_log_is_written(tmp_path):
     out = plot_action_log(res, CFG, tmp_path / "log.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     assert list(tmp_path.iterdir()) == [out]  # no temporary file left behind
+
+
+@pytest.mark.timeout(60)
+def test_small_tilt_is_finished_by_a_z_turn_alone():
+    # tilt 0.03 rad < rho_hold: only rot_z actions; with a perfect hand and tracker the first one is the full
+    # sigma_R = 10 deg toward the goal, and the run ends within the tolerance after ceil(0.5 / 10 deg) = 3 turns
+    from control.rotations import R_z
+
+    quiet = FakeHandConfig(gain_range=(1.0, 1.0), drift_rot_frac=0.0, drift_rot_abs=0.0, drift_trans=0.0,
+                           slip_prob=0.0)
+    ctrl, world, hand, _, Tg = _scenario(6, CFG, quiet, R_pair=(R_z(0.5) @ R_x(0.03), np.eye(3)),
+                                         noise_t=0.0, noise_R=0.0)
+    res = ctrl.run(Tg)
+    rot = [r for r in res.log if r.mode.startswith("rot")]
+    assert res.status == "reached" and _true_ok(world, Tg)
+    assert [r.mode for r in rot] == ["rot_z"] * 3
+    assert rot[0].step == pytest.approx(-math.radians(10.0))
+    assert sum(r.step for r in rot) == pytest.approx(-0.5, abs=1e-6)
