@@ -262,7 +262,7 @@ def test_benchmark_scores_a_perfect_tracker(scene_dir, tmp_path):
 
     class Replay:
         def init(self, frame, T):
-            pass
+            assert frame.intrinsics.fx == 615.0 and frame.depth.shape == (480, 640)  # a tracking.frame.Frame
 
         def update(self, frame):
             return type("E", (), {"T_cam_obj": scene.gt[frame.index][0].T_cam_obj, "state": "tracking"})()

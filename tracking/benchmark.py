@@ -33,9 +33,11 @@ import numpy as np
 
 from synth_data import bop
 from synth_data.errors import InputError, run_cli
+from synth_data.intrinsics import Intrinsics
 from synth_data.mesh import ObjectModel, load_model
 from tracking import evaluate
-from tracking.evaluate import EvalConfig, EvalInputError, Frame, PoseEstimate, PoseTracker
+from tracking.evaluate import EvalConfig, Frame, PoseEstimate, PoseTracker
+from tracking.frame import Frame as CameraFrame
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -110,8 +112,20 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
     return status
 
 
+def camera_frame(frame: Frame) -> CameraFrame:
+    """The tracker's Frame (tracking.frame: index, t, rgb, depth, intrinsics) of an evaluator's scene frame
+    (index, timestamp_s, rgb, depth_m, K); a frame that already is one is returned as it is."""
+    if hasattr(frame, "intrinsics"):
+        return frame  # type: ignore[return-value]
+    h, w = frame.rgb.shape[:2]
+    depth = frame.depth_m if frame.depth_m is not None else np.zeros((h, w), np.float32)
+    return CameraFrame(index=frame.index, t=frame.timestamp_s, rgb=frame.rgb, depth=depth,
+                       intrinsics=Intrinsics.from_K(frame.K, w, h))
+
+
 class TimedTracker:
-    """A PoseTracker that records the wall time (s) of each update() of the tracker it wraps."""
+    """A PoseTracker that hands the wrapped tracker camera frames (tracking.frame.Frame) and records the wall
+    time (s) of each of its update() calls."""
 
     def __init__(self, tracker: PoseTracker):
         self.tracker = tracker
@@ -119,10 +133,11 @@ class TimedTracker:
 
     def init(self, frame: Frame, T_cam_obj: np.ndarray) -> None:
         """Start the wrapped tracker (not timed)."""
-        self.tracker.init(frame, T_cam_obj)
+        self.tracker.init(camera_frame(frame), T_cam_obj)
 
     def update(self, frame: Frame) -> PoseEstimate:
         """The wrapped tracker's estimate for one frame, timed."""
+        frame = camera_frame(frame)
         t0 = time.perf_counter()
         est = self.tracker.update(frame)
         self.update_s.append(time.perf_counter() - t0)
@@ -209,21 +224,23 @@ def table(rows: dict[str, dict], skipped: dict[str, str]) -> str:
 def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = None,
         out: Path = DEFAULT_OUT) -> dict:
     """Score every object's shipped tracker on its benchmark sequence; print the table, write out/tracker.json."""
+    from synth_data.sequence import is_complete
+
     rows, skipped = {}, {}
     if not models.is_dir():
         raise InputError(f"--models {models}: folder not found (expected models/<object>/ folders)")
     for name in _objects(objects):
         scene, model_dir = cache / name, models / name
-        if not (scene / "scene_gt.json").is_file():
-            skipped[name] = f"no benchmark sequence in {scene}; run python -m tracking.benchmark make"
+        if not is_complete(scene):
+            skipped[name] = f"no complete benchmark sequence in {scene}; run python -m tracking.benchmark make"
             continue
         if not model_dir.is_dir():
             skipped[name] = f"no shipped model in {model_dir}"
             continue
         try:
             tracker = evaluate.make_tracker(model_dir)
-        except EvalInputError as e:
-            skipped[name] = str(e)
+        except (InputError, bop.BopFormatError, OSError) as e:  # an unfinished or broken model folder
+            skipped[name] = f"cannot load the tracker: {e}"
             continue
         try:
             rows[name] = score_scene(scene, tracker, out / name)
