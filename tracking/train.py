@@ -187,13 +187,26 @@ class PairFeed:
             self.pool.join()
 
 
+def portable_source(source: str) -> str:
+    """A mesh path as the card stores it: relative to the repository root when it lies beside or inside
+    the repository (e.g. ../shared/meshes/...), so a fresh clone finds it; builtin names unchanged."""
+    if source.startswith("builtin:"):
+        return source
+    repo = Path(__file__).resolve().parents[1]
+    path = Path(source).resolve()
+    if path.is_relative_to(repo.parent):
+        return os.path.relpath(path, repo)
+    return source
+
+
 def model_card(model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig, pair_cfg: PairConfig,
                cfg: TrainConfig, figures: dict, n_params: int) -> dict:
     """The model card written next to the weights."""
     return {
         "format": CARD_FORMAT,
         "object": model.name,
-        "mesh": {"source": model.source, "sha256": model.sha256, "units": model.units, "scale": model.scale,
+        "mesh": {"source": portable_source(model.source), "sha256": model.sha256, "units": model.units,
+                 "scale": model.scale,
                  "diameter_m": model.diameter, "extents_m": model.extents.tolist(), "symmetric": model.symmetric,
                  **mesh_flags},
         "network": net_cfg.to_dict(),
@@ -215,7 +228,7 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     run_config = {"train": asdict(cfg), "network": net_cfg.to_dict(), "pairs": pair_cfg.to_dict(),
-                  "mesh": {"source": model.source, "sha256": model.sha256, **mesh_flags},
+                  "mesh": {"source": portable_source(model.source), "sha256": model.sha256, **mesh_flags},
                   "data": str(data) if data else None}
     net = TrackNet(net_cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
