@@ -9,6 +9,7 @@ track is lost. Metres.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,3 +108,47 @@ def register(depth: np.ndarray, intrinsics: Intrinsics, points_obj: np.ndarray, 
         if best.agreement > 0.6:
             break
     return best
+
+
+def octahedral_rotations() -> np.ndarray:
+    """The 24 rotations (24, 3, 3) that map the coordinate axes onto themselves (a cube's symmetries)."""
+    from itertools import permutations, product
+
+    out = []
+    for perm in permutations(range(3)):
+        for signs in product((1, -1), repeat=3):
+            M = np.zeros((3, 3))
+            for row, (col, sign) in enumerate(zip(perm, signs, strict=True)):
+                M[row, col] = sign
+            if np.linalg.det(M) > 0:
+                out.append(M)
+    return np.array(out)
+
+
+def colour_error(observed_rgb: np.ndarray, rendered_rgb: np.ndarray, mask: np.ndarray) -> float:
+    """Mean absolute colour difference (0-255) over a mask, each image normalized to zero mean per channel
+    inside the mask (so a global exposure change does not count); inf for an empty mask."""
+    if not mask.any():
+        return float("inf")
+    a = observed_rgb[mask].astype(np.float32)
+    b = rendered_rgb[mask].astype(np.float32)
+    return float(np.abs((a - a.mean(0)) - (b - b.mean(0))).mean())
+
+
+def disambiguate(T_cam_obj: np.ndarray, depth_score: Callable[[np.ndarray], float],
+                 appearance: Callable[[np.ndarray], float], centre_obj: np.ndarray,
+                 keep_fraction: float = 0.85) -> np.ndarray:
+    """Among the pose and its 24 axis-permuting rotations about the object's centre, the one that looks
+    most like the image (``appearance``: lower is better) of those the depth confirms almost as well as
+    the best (``depth_score`` at least ``keep_fraction`` of the best). Resolves what depth alone cannot:
+    a cube's faces, a box's ends."""
+    candidates = []
+    c = np.asarray(centre_obj, float)
+    for S in octahedral_rotations():
+        T = np.eye(4)
+        T[:3, :3] = T_cam_obj[:3, :3] @ S
+        T[:3, 3] = T_cam_obj[:3, :3] @ c + T_cam_obj[:3, 3] - T[:3, :3] @ c  # same centre in the camera
+        candidates.append(T)
+    scores = np.array([depth_score(T) for T in candidates])
+    good = [T for T, s in zip(candidates, scores, strict=True) if s >= keep_fraction * scores.max()]
+    return min(good, key=appearance)

@@ -30,7 +30,7 @@ from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points,
 from tracking.kalman import KalmanConfig, PoseKalman
 from tracking.model_card import load_tracker_model
 from tracking.network import decode_output, encode_rgbd
-from tracking.registration import RegistrationConfig, Workspace, register
+from tracking.registration import RegistrationConfig, Workspace, colour_error, disambiguate, register
 
 STATES = ("tracking", "lost", "recovered")
 
@@ -121,6 +121,8 @@ class Tracker:
                              self.rng)
             T_cam_obj, score = found.T_cam_obj, found.agreement
             state = "tracking" if found.success else "lost"
+            if found.success:
+                T_cam_obj = self._by_appearance(frame, T_cam_obj)
         T_cam_obj = np.asarray(T_cam_obj, float)
         self.kf = PoseKalman(T_cam_obj, self.cfg.kalman)
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
@@ -232,6 +234,20 @@ class Tracker:
         timings["icp"] = timings.get("icp", 0.0) + time.perf_counter() - t0
         return T_new
 
+    def _by_appearance(self, frame: Frame, T: np.ndarray) -> np.ndarray:
+        """Of T and its axis-permuted variants that the depth confirms, the one whose rendering matches the
+        frame's colours best (depth alone cannot tell a cube's faces apart)."""
+        cfg = self.tm.cfg
+        window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
+        crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
+        obs_rgb, _ = crop_frame(frame, window, cfg.crop_px)
+
+        def appearance(T_candidate: np.ndarray) -> float:
+            ren = render(self.model, T_candidate, crop_cam, light=self.light, nthreads=1)
+            return colour_error(obs_rgb, ren.rgb, ren.mask > 0)
+
+        return disambiguate(T, lambda T_c: self._score(frame, T_c), appearance, self.centre)
+
     def _score(self, frame: Frame, T: np.ndarray) -> float:
         """Depth agreement of the model's camera-facing samples at T with the frame's depth."""
         pts, _ = facing_points(self.points, self.normals, T)
@@ -268,7 +284,7 @@ class Tracker:
                              self.rng)
             timings["registration"] = time.perf_counter() - t0
             if found.success:
-                state, T_out, score = "recovered", found.T_cam_obj, found.agreement
+                state, T_out, score = "recovered", self._by_appearance(frame, found.T_cam_obj), found.agreement
                 self.kf.reset(T_out)
                 self.bad_frames = 0
                 self.last_good_T = T_out
