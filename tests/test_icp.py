@@ -1,0 +1,149 @@
+"""tracking.icp: back-projection by hand, camera-facing samples, ICP on a rendered cube, depth agreement."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from synth_data.intrinsics import D415_640x480, Intrinsics
+from synth_data.mesh import load_model
+from synth_data.pairs import perturb_pose
+from synth_data.renderer import render
+from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return load_model("cube")
+
+
+@pytest.fixture(scope="module")
+def samples(cube):
+    return cube.surface_samples(2500, seed=0)
+
+
+@pytest.fixture(scope="module")
+def scene(cube):
+    """The cube 0.45 m in front of a D415, turned so three faces show, and its clean rendering."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [30, 40, 10], degrees=True).as_matrix()
+    T[:3, 3] = [0.01, -0.005, 0.45]
+    return T, render(cube, T, D415_640x480)
+
+
+def pose_error(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation mm, rotation deg) between two poses."""
+    dt = np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) * 1000
+    dr = np.degrees(Rotation.from_matrix(T_a[:3, :3] @ T_b[:3, :3].T).magnitude())
+    return float(dt), float(dr)
+
+
+# ------------------------------------------------------------------------------------------- backproject
+
+def test_backproject_hand_made_depth():
+    cam = Intrinsics(fx=100.0, fy=200.0, cx=1.0, cy=0.5, width=3, height=2)
+    depth = np.array([[0.0, 1.0, 2.0], [0.5, 0.0, 1.0]], np.float32)
+    pts = backproject(depth, cam)
+    # row-major over valid pixels: (u, v) = (1, 0), (2, 0), (0, 1), (2, 1); x = (u - cx) z / fx, y = (v - cy) z / fy
+    expected = [[0.0, -0.0025, 1.0], [0.02, -0.005, 2.0], [-0.005, 0.00125, 0.5], [0.01, 0.0025, 1.0]]
+    np.testing.assert_allclose(pts, expected, atol=1e-12)
+
+
+def test_backproject_mask_selects_pixels():
+    cam = Intrinsics(fx=100.0, fy=100.0, cx=0.0, cy=0.0, width=2, height=2)
+    depth = np.ones((2, 2), np.float32)
+    mask = np.array([[False, True], [False, False]])
+    np.testing.assert_allclose(backproject(depth, cam, mask), [[0.01, 0.0, 1.0]])
+    assert backproject(np.zeros((2, 2), np.float32), cam).shape == (0, 3)
+
+
+def test_backprojected_points_project_back_to_their_pixels(scene):
+    _, ren = scene
+    pts = backproject(ren.depth, D415_640x480)
+    v, u = np.nonzero(ren.depth > 0)
+    np.testing.assert_allclose(D415_640x480.project(pts), np.stack([u, v], 1), atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------ facing_points
+
+def test_facing_points_keeps_the_two_faces_seen(cube, samples):
+    pts, nrm = samples
+    T = np.eye(4)
+    T[:3, 3] = [0.1, 0.0, 0.5]  # to the right of the optical axis: the -z face and the -x face face the camera
+    p, n = facing_points(pts, nrm, T)
+    seen = {tuple(np.round(x).astype(int)) for x in n}
+    assert seen == {(0, 0, -1), (-1, 0, 0)}
+    assert 0.28 < len(p) / len(pts) < 0.39  # two of six equal faces
+    # the kept samples are the model's, moved into the camera frame
+    keep = (np.isclose(nrm[:, 2], -1) | np.isclose(nrm[:, 0], -1))
+    np.testing.assert_allclose(p, pts[keep] + T[:3, 3], atol=1e-12)
+
+
+def test_facing_points_rotate_normals(samples):
+    pts, nrm = samples
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("y", 90, degrees=True).as_matrix()  # the model's +x face now looks along -z
+    T[:3, 3] = [0.0, 0.0, 0.5]
+    _, n = facing_points(pts, nrm, T)
+    np.testing.assert_allclose(n, np.tile([0.0, 0.0, -1.0], (len(n), 1)), atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------- refine
+
+def test_refine_recovers_a_small_offset(scene, samples):
+    T_true, ren = scene
+    obs = backproject(ren.depth, D415_640x480)
+    d = np.array([1.0, 2.0, -1.0]) / np.sqrt(6)
+    a = np.array([0.3, -1.0, 0.5]) / np.linalg.norm([0.3, -1.0, 0.5])
+    T_start = perturb_pose(T_true, 0.004 * d, np.radians(3.0) * a)
+    assert pose_error(T_start, T_true)[0] > 3.9
+    model_pts, model_nrm = facing_points(*samples, T_start)
+    result = refine(obs, model_pts, model_nrm, T_start, ICPConfig(), np.random.default_rng(0))
+    dt_mm, dr_deg = pose_error(result.T_cam_obj, T_true)
+    assert result.converged and result.fitness > 0.9
+    assert dt_mm < 1.0 and dr_deg < 1.0, (dt_mm, dr_deg)
+    assert result.n_points == ICPConfig().max_points  # the observed points were subsampled
+    np.testing.assert_allclose(result.T_cam_obj[3], [0, 0, 0, 1])
+
+
+def test_refine_with_too_few_points_leaves_the_pose(samples):
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.5]
+    model_pts, model_nrm = facing_points(*samples, T)
+    obs = model_pts[:10] + 0.002
+    result = refine(obs, model_pts, model_nrm, T, ICPConfig(min_points=40))
+    assert not result.converged and result.fitness == 0.0 and result.n_points == 10
+    np.testing.assert_array_equal(result.T_cam_obj, T)
+    assert result.T_cam_obj is not T  # a copy: the caller's pose is not aliased
+
+
+# ------------------------------------------------------------------------------------------ depth_agreement
+
+def test_depth_agreement_true_pose_and_shifted(scene, samples):
+    T_true, ren = scene
+    pts, _ = facing_points(*samples, T_true)
+    assert depth_agreement(pts, ren.depth, D415_640x480) > 0.97  # nothing occludes the cube: all of it is seen
+    back = T_true.copy()
+    back[2, 3] += 0.03
+    assert depth_agreement(facing_points(*samples, back)[0], ren.depth, D415_640x480) < 0.02
+    aside = T_true.copy()
+    aside[0, 3] += 0.03
+    assert depth_agreement(facing_points(*samples, aside)[0], ren.depth, D415_640x480) < 0.3
+
+
+def test_depth_agreement_counts_the_visible_fraction(scene, samples):
+    T_true, ren = scene
+    pts, _ = facing_points(*samples, T_true)
+    depth = ren.depth.copy()
+    depth[:, :320] = 0.0  # the left half of the image has no return (an occluder with no depth, say)
+    visible = float(np.mean(np.round(D415_640x480.project(pts)[:, 0]) >= 320))
+    assert 0.4 < visible < 0.9
+    assert depth_agreement(pts, depth, D415_640x480) == pytest.approx(visible, abs=0.02)
+
+
+def test_depth_agreement_tolerance_and_empty(scene, samples):
+    T_true, ren = scene
+    pts, _ = facing_points(*samples, T_true)
+    nearer = np.where(ren.depth > 0, ren.depth - 0.005, 0.0)  # a surface 5 mm in front of the model
+    assert depth_agreement(pts, nearer, D415_640x480, tolerance_m=0.01) > 0.97
+    assert depth_agreement(pts, nearer, D415_640x480, tolerance_m=0.003) < 0.02
+    assert depth_agreement(np.zeros((0, 3)), ren.depth, D415_640x480) == 0.0
