@@ -2,12 +2,13 @@
 
 The object is held over the palm of a Model Q-like hand (DESIGN.md hand frame: origin at the palm centre,
 z out of the palm, x along the coupled pair's contacts, y along the individually actuated pair). A
-trajectory is a series of gait strokes, each an extrinsic rotation about the hand's x axis (roll, finger
-pushing) or z axis (yaw, palm rotary) through the object's centre with a smooth (raised-cosine) speed
-profile, followed by a regrasp (the fingers switch contacts: the object jumps a few degrees within a few
-frames) and a pause. On top: a slow drift of the rotation about the uncontrolled y axis, small smooth
-translations, and a few sudden perturbations (a push of 1-2 cm that the compliant grasp then slowly
-absorbs, or a twist of 10-20 degrees that stays). Every draw comes from the Generator passed in.
+trajectory is a series of gaits, alternately about the hand's x axis (roll, finger pushing) and z axis
+(yaw, palm rotary), each of 1-4 strokes in one sense: a stroke is an extrinsic rotation about that axis
+through the object's centre with a smooth (raised-cosine) speed profile, followed by a regrasp (the
+fingers switch contacts: the object jumps a few degrees within a few frames) and a pause. On top: a
+slow drift of the rotation about the uncontrolled y axis, small smooth translations, and a few sudden
+perturbations, alternately a push of 1-2 cm that the compliant grasp then slowly absorbs and a twist of
+10-20 degrees that stays. Every draw comes from the Generator passed in.
 
 Per frame k the rotation is ``R_k = Rot(w_k) R_{k-1}`` with ``w_k`` a rotation vector in the hand frame
 (the increment between frames k-1 and k); the object's bounding-sphere centre is at ``centre_hand[k]``.
@@ -43,7 +44,6 @@ class SequenceConfig:
     gait_speed_deg_s: tuple[float, float] = (15.0, 45.0)  # mean angular speed of a stroke
     stroke_deg: tuple[float, float] = (10.0, 35.0)  # angle turned by one stroke
     strokes_per_gait: tuple[int, int] = (1, 4)  # strokes about the same axis and sense in a row
-    z_stroke_fraction: float = 0.5  # share of gaits about the hand z axis (the rest about x)
     pause_s: tuple[float, float] = (0.15, 0.6)  # still after each regrasp
     regrasp_deg: tuple[float, float] = (2.0, 5.0)  # slip when the fingers switch contacts
     regrasp_frames: int = 3  # frames the regrasp jump is spread over
@@ -145,8 +145,9 @@ def _gait_schedule(cfg: SequenceConfig, rng: np.random.Generator, inc: np.ndarra
     """Fill rotation increments (hand frame), phases and gait angles with strokes, regrasps and pauses."""
     n, fps = cfg.n_frames, cfg.fps_hz
     k = int(round(cfg.start_pause_s * fps))
+    axis = "z" if rng.random() < 0.5 else "x"
     while k < n:
-        axis = "z" if rng.random() < cfg.z_stroke_fraction else "x"
+        axis = "x" if axis == "z" else "z"  # gaits alternate between the two rotation modes
         sign = 1.0 if rng.random() < 0.5 else -1.0
         for _ in range(int(rng.integers(cfg.strokes_per_gait[0], cfg.strokes_per_gait[1] + 1))):
             if k >= n:
@@ -185,8 +186,8 @@ def _gait_schedule(cfg: SequenceConfig, rng: np.random.Generator, inc: np.ndarra
 
 def _perturbations(cfg: SequenceConfig, rng: np.random.Generator, inc: np.ndarray, push: np.ndarray,
                    phase: list[str], events: list[dict]) -> None:
-    """Add sudden twists (into the rotation increments) and pushes (offsets decaying back) at random times,
-    one in each of equal spans of the sequence after ``first_perturbation_s``."""
+    """Add sudden twists (into the rotation increments) and pushes (offsets decaying back), alternately (the
+    first drawn), at random times, one in each of equal spans of the sequence after ``first_perturbation_s``."""
     n, fps = cfg.n_frames, cfg.fps_hz
     lo, hi = cfg.first_perturbation_s, cfg.duration_s - 0.3
     count = int(round(cfg.perturbations_per_s * cfg.duration_s))
@@ -194,6 +195,7 @@ def _perturbations(cfg: SequenceConfig, rng: np.random.Generator, inc: np.ndarra
         return
     edges = np.linspace(lo, hi, count + 1)
     t = np.arange(n) / fps
+    first_push = rng.random() < 0.5
     for j in range(count):
         k0 = int(round(rng.uniform(edges[j], edges[j + 1]) * fps))
         m = int(rng.integers(cfg.perturbation_frames[0], cfg.perturbation_frames[1] + 1))
@@ -202,7 +204,7 @@ def _perturbations(cfg: SequenceConfig, rng: np.random.Generator, inc: np.ndarra
             continue
         direction = rng.standard_normal(3)
         direction /= np.linalg.norm(direction)
-        if rng.random() < 0.5:
+        if (j % 2 == 0) == first_push:
             size = rng.uniform(*cfg.perturbation_push_m)
             direction[2] *= 0.5  # pushes come mostly from the side
             direction /= np.linalg.norm(direction)

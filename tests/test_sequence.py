@@ -64,6 +64,7 @@ def test_perturbation_frames_show_the_jump():
     tr = long_track()
     perts = [e for e in tr.events if e["kind"] == "perturbation"]
     assert len(perts) == round(0.3 * 10)  # 0.3 per second over 10 s
+    assert {e["type"] for e in perts} == {"push", "twist"}  # they alternate
     T = tr.T_hand_obj
     for e in perts:
         a, b = e["frames"]
