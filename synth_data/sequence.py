@@ -174,6 +174,23 @@ def _clean_temporaries(out: Path) -> None:
                 p.unlink(missing_ok=True)
 
 
+def check_config(cfg: SequenceConfig) -> None:
+    """InputError naming the first setting a sequence cannot be made with."""
+    if cfg.n_frames < 1:
+        raise InputError(f"--frames {cfg.n_frames}: a sequence needs at least 1 frame")
+    lo, hi = cfg.perturbation_frames
+    checks = [("fps_hz", cfg.fps_hz > 0, "must be positive"),
+              ("depth_scale_mm", cfg.depth_scale_mm > 0, "must be positive"),
+              ("max_occlusion", 0 < cfg.max_occlusion < 1, "must be between 0 and 1"),
+              ("camera_distance_m", cfg.camera_distance_m > cfg.sensor.min_depth_m,
+               "must exceed the sensor's minimum range"),
+              ("regrasp_frames", cfg.regrasp_frames >= 1, "must be at least 1"),
+              ("perturbation_frames", 1 <= lo <= hi, "must be 1 <= lo <= hi")]
+    for name, ok, what in checks:
+        if not ok:
+            raise InputError(f"[sequence] {name} = {getattr(cfg, name)!r} {what}")
+
+
 def generate_sequence(model: ObjectModel, out: str | Path, cfg: SequenceConfig | None = None, seed: int = 0,
                       workers: int = 1, progress: bool = True) -> dict:
     """Make (or complete) the BOP scene of one sequence in ``out``; returns its sequence_meta.
@@ -184,8 +201,7 @@ def generate_sequence(model: ObjectModel, out: str | Path, cfg: SequenceConfig |
     cfg = cfg or SequenceConfig()
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; choose another --out")
-    if cfg.n_frames < 1:
-        raise InputError(f"--frames {cfg.n_frames}: a sequence needs at least 1 frame")
+    check_config(cfg)
     setup = make_setup(model, cfg, seed)
     meta = sequence_meta(setup)
     meta_path = out / "sequence_meta.json"

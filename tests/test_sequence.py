@@ -239,6 +239,10 @@ def test_cli_bad_input_exit_2(tmp_path, capsys):
     (tmp_path / "full" / "x.txt").write_text("not a sequence")
     code = run_cli(render.main, ["--mesh", "cube", "--sequence", "--frames", "2", "--out", str(tmp_path / "full")])
     assert code == 2 and "not empty" in capsys.readouterr().err
+    (tmp_path / "bad.toml").write_text("[sequence]\nmax_occlusion = 1.5\n")
+    code = run_cli(render.main, ["--mesh", "cube", "--sequence", "--out", str(tmp_path / "b"),
+                                 "--config", str(tmp_path / "bad.toml")])
+    assert code == 2 and "max_occlusion = 1.5" in capsys.readouterr().err and not (tmp_path / "b").exists()
 
 
 # ------------------------------------------------------------------------------------------ the benchmark
