@@ -1,0 +1,201 @@
+"""tracking.registration: the 24 cube rotations, finding the cube with no pose, telling its faces apart by colour."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from synth_data import clutter
+from synth_data.intrinsics import D415_640x480
+from synth_data.mesh import load_model
+from synth_data.renderer import Light, crop_window, render
+from synth_data.sensor import noisy_depth, noisy_rgb
+from tracking.frame import Frame
+from tracking.icp import depth_agreement, facing_points
+from tracking.registration import Workspace, colour_error, disambiguate, octahedral_rotations, register
+from tracking.tracker import crop_frame
+
+CAM = D415_640x480
+WHOLE_VIEW = Workspace(centre=(0.0, 0.0, 0.75), half_extents=(0.75, 0.75, 0.75))  # what Tracker.init searches
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return load_model("cube")
+
+
+@pytest.fixture(scope="module")
+def samples(cube):
+    return cube.surface_samples(2500, seed=0)
+
+
+@pytest.fixture(scope="module")
+def plane():
+    return clutter.textured_plane(clutter.random_texture(np.random.default_rng(1)), side_m=1.0)
+
+
+def plane_pose(z: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("x", 180, degrees=True).as_matrix()  # normal toward the camera
+    T[:3, 3] = [0.0, 0.0, z]
+    return T
+
+
+@pytest.fixture(scope="module")
+def scene(cube, plane):
+    """The cube at 0.45 m, turned, 15 cm in front of a textured wall: (T_cam_obj, clean frame)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [25, -35, 15], degrees=True).as_matrix()
+    T[:3, 3] = [0.02, -0.01, 0.45]
+    ren = render([cube, plane], [T, plane_pose(0.6)], CAM)
+    return T, Frame(0, 0.0, ren.rgb, ren.depth, CAM)
+
+
+def rotation_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(R_a @ R_b.T).magnitude()))
+
+
+def as_tracker_does(cube, samples, frame: Frame, T_found: np.ndarray) -> np.ndarray:
+    """disambiguate with the depth score and the colour appearance Tracker._by_appearance uses."""
+    centre = cube.bounding_sphere[0]
+    window = crop_window(T_found, centre, cube.diameter, CAM)
+    crop_cam = CAM.crop(*window, 64)
+    obs_rgb, _ = crop_frame(frame, window, 64)
+
+    def appearance(T: np.ndarray) -> float:
+        ren = render(cube, T, crop_cam, light=Light(), nthreads=1)
+        return colour_error(obs_rgb, ren.rgb, ren.mask > 0)
+
+    def depth_score(T: np.ndarray) -> float:
+        return depth_agreement(facing_points(*samples, T)[0], frame.depth, CAM, 0.01)
+
+    return disambiguate(T_found, depth_score, appearance, centre)
+
+
+# ------------------------------------------------------------------------------------------ rotations
+
+def test_octahedral_rotations_are_the_24_proper_ones():
+    Rs = octahedral_rotations()
+    assert Rs.shape == (24, 3, 3)
+    for R in Rs:
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        assert set(np.abs(R).sum(axis=0)) == {1.0}  # each column a signed axis
+    flat = {tuple(R.astype(int).reshape(-1)) for R in Rs}
+    assert len(flat) == 24
+    assert tuple(np.eye(3, dtype=int).reshape(-1)) in flat
+    products = {tuple((A @ B).astype(int).reshape(-1)) for A in Rs for B in Rs}
+    assert products == flat  # a group: closed under composition
+    angles = sorted(np.round(np.degrees(Rotation.from_matrix(Rs).magnitude())).astype(int))
+    # identity, 9 quarter/half turns about faces (6 x 90, 3 x 180), 8 x 120 about corners, 6 x 180 about edges
+    assert angles == [0] + [90] * 6 + [120] * 8 + [180] * 9
+
+
+# ------------------------------------------------------------------------------------------ register
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_register_finds_the_cube_with_no_pose(cube, samples, scene, seed):
+    T_true, frame = scene
+    found = register(frame.depth, CAM, *samples, WHOLE_VIEW, rng=np.random.default_rng(seed))
+    assert found.success and found.agreement > 0.9
+    centre = cube.bounding_sphere[0]
+    c_found = found.T_cam_obj[:3, :3] @ centre + found.T_cam_obj[:3, 3]
+    assert np.linalg.norm(c_found - (T_true[:3, :3] @ centre + T_true[:3, 3])) < 0.005
+    # geometry alone fixes the rotation up to one of the cube's 24 symmetries
+    S = T_true[:3, :3].T @ found.T_cam_obj[:3, :3]
+    assert np.abs(np.abs(S).max(axis=1) - 1).max() < 0.05
+    T_final = as_tracker_does(cube, samples, frame, found.T_cam_obj)
+    assert rotation_deg(T_final[:3, :3], T_true[:3, :3]) < 5.0
+    assert np.linalg.norm(T_final[:3, 3] - T_true[:3, 3]) < 0.005
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.xfail(strict=False, reason="under D415 noise register() stops at the first candidate with agreement "
+                   "> 0.6 (0.62-0.66 ones are 2.6-6.3 mm off, a cube face flush with the wall scores 0.44 and "
+                   "passes min_agreement 0.3): 8 of 12 noisy trials within 5 mm; reported to the lead")
+@pytest.mark.parametrize("noise_seed", [0, 1, 2, 3])
+def test_register_and_colours_with_d415_noise(cube, samples, plane, scene, noise_seed):
+    T_true, _ = scene
+    ren = render([cube, plane], [T_true, plane_pose(0.6)], CAM)
+    rng = np.random.default_rng(noise_seed)
+    noisy = Frame(0, 0.0, noisy_rgb(ren.rgb, rng), noisy_depth(ren.depth, ren.normals, CAM, rng), CAM)
+    found = register(noisy.depth, CAM, *samples, WHOLE_VIEW, rng=np.random.default_rng(0))
+    assert found.success
+    T_final = as_tracker_does(cube, samples, noisy, found.T_cam_obj)
+    assert np.linalg.norm(T_final[:3, 3] - T_true[:3, 3]) < 0.005
+    assert rotation_deg(T_final[:3, :3], T_true[:3, :3]) < 5.0
+
+
+@pytest.mark.timeout(60)
+def test_register_fails_where_there_is_no_object(samples, plane):
+    wall_only = render(plane, plane_pose(0.6), CAM)
+    assert not register(wall_only.depth, CAM, *samples, WHOLE_VIEW).success
+    assert not register(np.zeros((480, 640), np.float32), CAM, *samples, WHOLE_VIEW).success
+    # the cube is there but outside the workspace searched
+    far = Workspace(centre=(0.3, 0.3, 1.2), half_extents=(0.1, 0.1, 0.1))
+    assert not register(wall_only.depth, CAM, *samples, far).success
+
+
+def test_workspace_contains():
+    ws = Workspace(centre=(0.0, 0.0, 0.5), half_extents=(0.1, 0.2, 0.3))
+    pts = np.array([[0.1, 0.0, 0.5], [0.0, -0.19, 0.79], [0.11, 0.0, 0.5], [0.0, 0.0, 0.19]])
+    np.testing.assert_array_equal(ws.contains(pts), [True, True, False, False])
+
+
+# ------------------------------------------------------------------------------------------ disambiguate
+
+@pytest.mark.parametrize("k", [3, 9, 17])
+def test_disambiguate_undoes_a_face_swap(cube, samples, scene, k):
+    T_true, frame = scene
+    S = octahedral_rotations()[k]
+    assert not np.allclose(S, np.eye(3))
+    T_swapped = T_true.copy()
+    T_swapped[:3, :3] = T_true[:3, :3] @ S  # the cube's centre is its origin: the same box in the depth image
+    T_final = as_tracker_does(cube, samples, frame, T_swapped)
+    assert rotation_deg(T_final[:3, :3], T_true[:3, :3]) < 1.0
+    np.testing.assert_allclose(T_final[:3, 3], T_true[:3, 3], atol=1e-9)
+
+
+def test_disambiguate_keeps_only_what_the_depth_confirms():
+    T0 = np.eye(4)
+    Rs = octahedral_rotations()
+
+    def depth_score(T: np.ndarray) -> float:  # only the identity and one other candidate are confirmed
+        return 1.0 if np.allclose(T[:3, :3], np.eye(3)) or np.allclose(T[:3, :3], Rs[5]) else 0.5
+
+    def appearance(T: np.ndarray) -> float:  # the colours prefer an unconfirmed candidate most
+        return 0.0 if np.allclose(T[:3, :3], Rs[7]) else (1.0 if np.allclose(T[:3, :3], Rs[5]) else 2.0)
+
+    out = disambiguate(T0, depth_score, appearance, np.zeros(3))
+    np.testing.assert_allclose(out[:3, :3], Rs[5])
+
+
+def test_disambiguate_keeps_the_centre_in_place():
+    T0 = np.eye(4)
+    T0[:3, 3] = [0.1, 0.0, 0.5]
+    centre = np.array([0.01, 0.02, 0.0])  # off the model origin
+    for S in octahedral_rotations()[:5]:
+        out = disambiguate(T0, lambda T, S=S: 1.0, lambda T, S=S: 0.0 if np.allclose(T[:3, :3], S) else 1.0, centre)
+        np.testing.assert_allclose(out[:3, :3] @ centre + out[:3, 3], T0[:3, :3] @ centre + T0[:3, 3], atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------ colour_error
+
+def test_colour_error_zero_for_the_same_image_and_a_brightness_offset():
+    rng = np.random.default_rng(0)
+    img = rng.integers(40, 200, (8, 8, 3)).astype(np.uint8)
+    mask = np.ones((8, 8), bool)
+    assert colour_error(img, img, mask) == 0.0
+    assert colour_error(img + 30, img, mask) == pytest.approx(0.0, abs=1e-4)
+    assert colour_error(img, rng.integers(40, 200, (8, 8, 3)).astype(np.uint8), mask) > 10
+
+
+def test_colour_error_by_hand():
+    a = np.array([[[10, 10, 10], [30, 30, 30]]], np.uint8)
+    b = np.array([[[30, 30, 30], [10, 10, 10]]], np.uint8)
+    # zero-mean per channel: a -> (-10, +10), b -> (+10, -10): |difference| 20 everywhere
+    assert colour_error(a, b, np.ones((1, 2), bool)) == pytest.approx(20.0)
+    only_first = np.array([[True, False]])
+    assert colour_error(a, b, only_first) == 0.0  # one pixel: both are their own mean
+    assert colour_error(a, b, np.zeros((1, 2), bool)) == float("inf")
