@@ -281,7 +281,11 @@ class SimHand:
         plan = plan_action(action, before, self.params)
         self.modelq.execute(plan, action.mode, float(action.step))
         cfg, rng = self.cfg, self.rng
-        prevs = [before] + [w.state for w in plan.waypoints[:-1]]
+        prevs = ([before] + [w.state for w in plan.waypoints])[:len(plan.waypoints)]
+        if not plan.waypoints:  # nothing to do (e.g. a translation at the end of its range): nothing moves
+            self.log.append(SimActionRecord(len(self.log), action.mode, float(action.step), float(plan.achieved),
+                                            self._t, 0.0, 1.0, False, 0.0, (), 0, 0))
+            return 0.0
         motions = np.array([waypoint_motion(p, w.state, self.params) for p, w in zip(prevs, plan.waypoints,
                                                                                     strict=True)]).reshape(-1, 4)
         slip = bool(rng.random() < cfg.slip_prob)

@@ -326,3 +326,77 @@ def test_demo_with_the_trained_tracker_reaches_a_short_goal(tmp_path, capsys):
     assert code == 0, (s["status"], s["reason"], err)
     assert s["reached_by_ground_truth"] and s["time"]["frames_rendered"] > 0
     assert s["tracker"]["accuracy_vs_ground_truth"]["rotation_deg"]["median"] < 5.0
+
+
+def test_translation_past_the_gait_range_does_nothing():
+    world = SimHand(start_pose(), np.random.default_rng(0), QUIET)
+    world.mode_action(act("trans_y", 0.02))  # clipped to trans_y_max_m = 12 mm by the gait library
+    assert world.log[-1].achieved == pytest.approx(0.012)
+    T, t = world.T_hand_obj, world.t
+    assert world.mode_action(act("trans_y", 0.003)) == 0.0
+    assert world.t == t and np.array_equal(world.T_hand_obj, T) and world.log[-1].achieved == 0.0
+
+
+class FakeCamera:
+    """Stands in for SimCamera: no pixels, counts the frames asked for."""
+
+    def __init__(self, world):
+        from synth_data.intrinsics import D415_640x480
+
+        self.world, self.intrinsics, self.rendered = world, D415_640x480, []
+        self.T_cam_hand = np.eye(4)
+        self.T_cam_hand[2, 3] = 0.45
+
+    def render(self, k):
+        self.rendered.append(k)
+        z = np.zeros((2, 2), np.float32)
+        return SimpleNamespace(rgb=np.zeros((2, 2, 3), np.uint8), depth=z)
+
+
+class FakeTracker:
+    """Returns the camera-frame true pose until frame ``lose_at``, then 'lost'."""
+
+    def __init__(self, world, T_cam_hand, lose_at=10**9):
+        self.world, self.T_cam_hand, self.lose_at = world, T_cam_hand, lose_at
+
+    def init(self, frame, T_cam_obj=None):
+        return self.update(frame)
+
+    def update(self, frame):
+        state = "lost" if frame.index >= self.lose_at else "tracking"
+        T = self.T_cam_hand @ self.world.pose_at(frame.t)
+        return SimpleNamespace(T_cam_obj=T, state=state, score=1.0, flags=())
+
+
+def fake_loop(seed=0, lose_at=10**9, policy="adaptive"):
+    world = SimHand(start_pose(), np.random.default_rng(seed))
+    cam = FakeCamera(world)
+    loop = ClosedLoop(world, RunnerConfig(tracker="model", frame_policy=policy), camera=cam,
+                      tracker=FakeTracker(world, cam.T_cam_hand, lose_at))
+    return loop, cam
+
+
+@pytest.mark.timeout(60)
+def test_adaptive_frames_keep_motion_between_tracked_frames_small():
+    loop, cam = fake_loop()
+    res = loop.run(goal_60deg(), ObjectControlConfig(T_center=(0.0, 0.0, 0.07), max_actions=150))
+    assert res.control.status == "reached" and cam.rendered == [f.index for f in res.frames]
+    cfg = loop.cfg
+    step_R = 0.6 / 60 * 1.2 + 1e-6  # the most one 60 Hz frame can add: rot speed x gain (+ small drift)
+    for a, b in zip(res.frames[:-1], res.frames[1:], strict=True):
+        if b.action >= 0 and b.index != max(f.index for f in res.frames if f.action == b.action):
+            assert geodesic_angle(a.T_true[:3, :3], b.T_true[:3, :3]) <= cfg.max_frame_rot + 2 * step_R
+    all_loop, all_cam = fake_loop(policy="all")
+    all_loop.run(goal_60deg(), ObjectControlConfig(T_center=(0.0, 0.0, 0.07), max_actions=150))
+    assert len(cam.rendered) < 0.6 * len(all_cam.rendered)  # adaptive renders far fewer frames
+    assert all_cam.rendered == list(range(len(all_cam.rendered)))  # "all": every 60 Hz frame
+
+
+@pytest.mark.timeout(60)
+def test_lost_tracker_ends_the_run_lost_tracking_and_records_no_pose():
+    loop, _ = fake_loop(lose_at=40)
+    res = loop.run(goal_60deg(), ObjectControlConfig(T_center=(0.0, 0.0, 0.07)))
+    assert res.control.status == "lost_tracking"
+    lost = [f for f in res.frames if f.index >= 40]
+    assert lost and all(f.T_track is None and f.state == "lost" for f in lost)
+    assert tracker_accuracy(res.frames)["states"]["lost"] == len(lost)
