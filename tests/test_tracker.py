@@ -1,0 +1,335 @@
+"""tracking.tracker: training and tracking crops agree, tracking a rendered sequence (models/cube), bad input.
+
+Most tests use a throwaway model folder written here in a second: the real card format (tracking.train's
+model_card) with an untrained network whose output layers are zero, so the network step moves nothing and
+the tracker is ICP + Kalman on top of it. The accuracy test needs the trained models/cube and is skipped
+without it.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from synth_data import clutter
+from synth_data.errors import InputError
+from synth_data.intrinsics import D415_640x480
+from synth_data.mesh import load_model
+from synth_data.pairs import PairConfig
+from synth_data.renderer import crop_window, render, render_crop
+from synth_data.sensor import noisy_depth, noisy_rgb
+from synth_data.shards import write_json
+from tracking.frame import Frame
+from tracking.model_card import CARD_NAME, WEIGHTS_NAME
+from tracking.network import NetConfig, TrackNet, count_parameters
+from tracking.tracker import PoseEstimate, Tracker, TrackerConfig, crop_frame
+
+CAM = D415_640x480
+ROOT = Path(__file__).resolve().parents[1]
+TRAINED = ROOT / "models" / "cube"
+DT = 1 / 60
+
+
+def write_zero_motion_model(folder: Path) -> Path:
+    """A cube model folder (weights.pt + card.json) whose network always answers 'no motion'."""
+    from tracking.train import TrainConfig, model_card
+
+    cube = load_model("cube")
+    net_cfg = NetConfig()
+    torch.manual_seed(0)
+    net = TrackNet(net_cfg)
+    for head in (net.head_t, net.head_r):
+        torch.nn.init.zeros_(head[-1].weight)
+        torch.nn.init.zeros_(head[-1].bias)
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()},
+               folder / WEIGHTS_NAME)
+    pair_cfg = PairConfig(crop_px=net_cfg.crop_px)
+    card = model_card(cube, {"units_flag": None, "scale_flag": None, "size_flag": None}, net_cfg, pair_cfg,
+                      TrainConfig(epochs=0), {"note": "untrained, zero output layers (tests)"},
+                      count_parameters(net))
+    write_json(folder / CARD_NAME, card)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory) -> Path:
+    return write_zero_motion_model(tmp_path_factory.mktemp("models") / "cube")
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return load_model("cube")
+
+
+@pytest.fixture(scope="module")
+def wall():
+    return clutter.textured_plane(clutter.random_texture(np.random.default_rng(3)), side_m=1.2)
+
+
+def wall_pose(z: float = 0.6) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("x", 180, degrees=True).as_matrix()
+    T[:3, 3] = [0.0, 0.0, z]
+    return T
+
+
+AXIS = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+R0 = Rotation.from_euler("xyz", [25, -35, 15], degrees=True)
+
+
+def true_pose(k: int, deg_per_frame: float = 1.0) -> np.ndarray:
+    """The cube at 0.45 m turning about a fixed camera-frame axis through its centre."""
+    T = np.eye(4)
+    T[:3, :3] = (Rotation.from_rotvec(AXIS * np.radians(deg_per_frame * k)) * R0).as_matrix()
+    T[:3, 3] = [0.01, -0.005, 0.45]
+    return T
+
+
+def make_frame(cube, wall, T: np.ndarray, k: int, rng: np.random.Generator | None = None) -> Frame:
+    """Frame k (t = k / 60 s) of the cube at T before the wall, clean or through the D415 model."""
+    ren = render([cube, wall], [T, wall_pose()], CAM)
+    rgb, depth = ren.rgb, ren.depth
+    if rng is not None:
+        rgb, depth = noisy_rgb(rgb, rng), noisy_depth(depth, ren.normals, CAM, rng)
+    return Frame(k, k * DT, rgb, depth, CAM)
+
+
+def errors(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation mm, rotation deg)."""
+    dr = Rotation.from_matrix(T_a[:3, :3] @ T_b[:3, :3].T).magnitude()
+    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) * 1000), float(np.degrees(dr))
+
+
+@pytest.fixture(scope="module")
+def frames(cube, wall) -> list[Frame]:
+    return [make_frame(cube, wall, true_pose(k), k) for k in range(4)]
+
+
+@pytest.fixture()
+def tracker(model_dir, frames) -> Tracker:
+    t = Tracker(model_dir, CAM)
+    t.init(frames[0], true_pose(0))
+    return t
+
+
+def with_depth(frame: Frame, depth: np.ndarray, index: int | None = None, t: float | None = None) -> Frame:
+    return Frame(frame.index if index is None else index, frame.t if t is None else t, frame.rgb, depth,
+                 frame.intrinsics)
+
+
+# ------------------------------------------------------------------------------------------- crops
+
+def test_crop_frame_matches_render_crop(cube, wall):
+    """The tracker's crops of a full frame look like the renderer's crops that training used."""
+    T = true_pose(0)
+    full = render([cube, wall], [T, wall_pose()], CAM)
+    window = crop_window(T, cube.bounding_sphere[0], cube.diameter, CAM)
+    assert 129 < window[2] < 131  # 1.1 x 86.6 mm x 615 px / 0.45 m = 130.2 px, resampled to 64
+    rgb, depth = crop_frame(Frame(0, 0.0, full.rgb, full.depth, CAM), window, 64)
+    direct = render_crop([cube, wall], [T, wall_pose()], CAM, window, 64)
+    assert rgb.shape == (64, 64, 3) and rgb.dtype == np.uint8 and depth.shape == (64, 64)
+    diff = np.abs(rgb.astype(float) - direct.rgb.astype(float))
+    assert diff.mean() < 4.0, diff.mean()  # 3.3 here; a half-pixel misalignment gives 4.7
+    both = (depth > 0) & (direct.depth > 0)
+    assert both.mean() > 0.95
+    dz = np.abs(depth - direct.depth)[both]
+    assert np.median(dz) < 0.0005 and np.percentile(dz, 95) < 0.002
+
+
+def test_crop_frame_is_aligned_to_the_crop_intrinsics(cube):
+    """The object's silhouette lands on the same crop pixels (a half-pixel shift would move it 0.4 px)."""
+    T = true_pose(0)
+    full = render(cube, T, CAM)
+    window = crop_window(T, cube.bounding_sphere[0], cube.diameter, CAM)
+    _, depth = crop_frame(Frame(0, 0.0, full.rgb, full.depth, CAM), window, 64)
+    direct = render_crop(cube, T, CAM, window, 64)
+
+    def centroid(mask: np.ndarray) -> np.ndarray:
+        v, u = np.nonzero(mask)
+        return np.array([u.mean(), v.mean()])
+
+    np.testing.assert_allclose(centroid(depth > 0), centroid(direct.depth > 0), atol=0.1)
+    assert abs((depth > 0).sum() - (direct.depth > 0).sum()) < 0.03 * (direct.depth > 0).sum()
+
+
+def test_crop_frame_outside_the_image_is_empty(cube):
+    full = render(cube, true_pose(0), CAM)
+    rgb, depth = crop_frame(Frame(0, 0.0, full.rgb, full.depth, CAM), (700.0, 500.0, 80.0), 64)
+    assert not rgb.any() and not depth.any()
+
+
+# ------------------------------------------------------------------------------------------- init
+
+def test_init_at_a_pose(model_dir, frames):
+    tracker = Tracker(model_dir, CAM)
+    est = tracker.init(frames[0], true_pose(0))
+    assert isinstance(est, PoseEstimate)
+    assert est.state == "tracking" and est.frame_index == 0 and est.t == 0.0
+    np.testing.assert_allclose(est.T_cam_obj, true_pose(0))
+    assert est.covariance.shape == (6, 6) and np.all(np.diag(est.covariance) > 0)
+
+
+@pytest.mark.timeout(120)
+def test_init_without_a_pose_finds_the_cube_and_its_faces(model_dir, frames):
+    tracker = Tracker(model_dir, CAM)
+    est = tracker.init(frames[0])
+    assert est.state == "tracking" and est.score > 0.8
+    dt_mm, dr_deg = errors(est.T_cam_obj, true_pose(0))
+    assert dt_mm < 5.0 and dr_deg < 5.0, (dt_mm, dr_deg)
+
+
+def test_intrinsics_come_from_the_first_frame(model_dir, frames):
+    tracker = Tracker(model_dir)
+    tracker.init(frames[0], true_pose(0))
+    assert tracker.intrinsics == CAM
+    est = tracker.update(frames[1])
+    assert np.all(np.isfinite(est.T_cam_obj))
+
+
+def test_update_before_init_raises(model_dir, frames):
+    with pytest.raises(RuntimeError, match="before init"):
+        Tracker(model_dir, CAM).update(frames[0])
+
+
+# ------------------------------------------------------------------------------------------- tracking
+
+@pytest.mark.timeout(120)
+def test_icp_and_kalman_follow_a_slow_turn(model_dir, cube, wall):
+    """With the network answering 'no motion', ICP alone keeps a clean 1 deg/frame turn within 1 mm / 1 deg."""
+    tracker = Tracker(model_dir, CAM)
+    tracker.init(make_frame(cube, wall, true_pose(0), 0), true_pose(0))
+    for k in range(1, 9):
+        est = tracker.update(make_frame(cube, wall, true_pose(k), k))
+        assert est.state == "tracking" and est.score > 0.8
+        dt_mm, dr_deg = errors(est.T_cam_obj, true_pose(k))
+        assert dt_mm < 1.0 and dr_deg < 1.0, (k, dt_mm, dr_deg)
+        assert {"render", "network", "icp", "filter", "total"} <= set(est.timings)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not (TRAINED / WEIGHTS_NAME).is_file(),
+                    reason="models/cube/weights.pt absent: train it with python -m tracking.train --mesh cube "
+                           "--out models/cube")
+def test_trained_cube_tracks_a_noisy_turn():
+    """models/cube on 40 D415 frames of the cube turning 1 deg/frame at 0.45 m: within 3 mm / 3 deg."""
+    cube, wall = load_model("cube"), clutter.textured_plane(clutter.random_texture(np.random.default_rng(3)), 1.2)
+    rng = np.random.default_rng(11)
+    tracker = Tracker(TRAINED, CAM)
+    tracker.init(make_frame(cube, wall, true_pose(0), 0, rng), true_pose(0))
+    worst = (0.0, 0.0)
+    for k in range(1, 40):
+        est = tracker.update(make_frame(cube, wall, true_pose(k), k, rng))
+        assert est.state == "tracking", (k, est.state, est.score)
+        dt_mm, dr_deg = errors(est.T_cam_obj, true_pose(k))
+        worst = (max(worst[0], dt_mm), max(worst[1], dr_deg))
+    assert worst[0] < 3.0 and worst[1] < 3.0, worst
+
+
+# ------------------------------------------------------------------------------------------- bad input
+
+def test_nan_depth_is_flagged_and_tracked_through(tracker, frames):
+    depth = frames[1].depth.copy()
+    depth[100:200, 200:400] = np.nan
+    depth[0, 0] = -1.0
+    est = tracker.update(with_depth(frames[1], depth))
+    assert "nan_depth" in est.flags and "no_depth" not in est.flags
+    assert np.all(np.isfinite(est.T_cam_obj)) and est.state == "tracking"
+    assert errors(est.T_cam_obj, true_pose(1))[0] < 2.0
+
+
+def test_all_nan_depth_is_nan_and_no_depth(tracker, frames):
+    est = tracker.update(with_depth(frames[1], np.full_like(frames[1].depth, np.nan)))
+    assert {"nan_depth", "no_depth"} <= set(est.flags)
+    assert np.all(np.isfinite(est.T_cam_obj))
+
+
+def test_zero_depth_coasts_on_the_prediction_then_is_lost(tracker, frames):
+    tracker.update(frames[1])
+    expected = copy.deepcopy(tracker.kf).predict(frames[2].t - frames[1].t)
+    est = tracker.update(with_depth(frames[2], np.zeros_like(frames[2].depth)))
+    assert "no_depth" in est.flags and est.score == 0.0 and est.state == "tracking"
+    np.testing.assert_allclose(est.T_cam_obj, expected)
+    states = [tracker.update(with_depth(frames[2], np.zeros_like(frames[2].depth), index=k, t=k * DT)).state
+              for k in (3, 4, 5)]
+    assert states == ["tracking", "lost", "lost"]  # lost after 3 frames in a row with nothing to measure
+
+
+def test_repeated_frame_gives_the_same_estimate(tracker, frames):
+    first = tracker.update(frames[1])
+    again = tracker.update(frames[1])
+    assert "repeated" in again.flags
+    np.testing.assert_array_equal(again.T_cam_obj, first.T_cam_obj)
+    assert again.frame_index == first.frame_index and again.t == first.t and again.state == first.state
+    after = tracker.update(frames[2])
+    assert "repeated" not in after.flags and after.frame_index == 2
+
+
+def test_time_going_backwards_is_flagged(tracker, frames):
+    tracker.update(frames[1])
+    est = tracker.update(with_depth(frames[2], frames[2].depth, t=frames[1].t - 0.5))
+    assert "time_backwards" in est.flags
+    assert np.all(np.isfinite(est.T_cam_obj)) and errors(est.T_cam_obj, true_pose(2))[0] < 2.0
+
+
+def test_index_gap_is_flagged_as_dropped_frames(tracker, frames):
+    est = tracker.update(with_depth(frames[3], frames[3].depth, index=4, t=4 * DT))
+    assert "dropped:3" in est.flags
+    assert est.frame_index == 4
+
+
+def test_a_card_for_another_mesh_is_refused(model_dir, tmp_path):
+    other = tmp_path / "box.obj"
+    import trimesh
+
+    trimesh.creation.box(extents=(0.05, 0.05, 0.05)).export(other)
+    with pytest.raises(InputError) as info:
+        Tracker(model_dir, CAM, mesh=str(other))
+    message = str(info.value)
+    assert str(other) in message and str(model_dir / CARD_NAME) in message and "sha256" in message
+
+
+def test_a_card_with_a_changed_hash_is_refused(model_dir, tmp_path):
+    folder = tmp_path / "tampered"
+    folder.mkdir()
+    (folder / WEIGHTS_NAME).write_bytes((model_dir / WEIGHTS_NAME).read_bytes())
+    card = json.loads((model_dir / CARD_NAME).read_text())
+    card["mesh"]["sha256"] = "0" * 64
+    (folder / CARD_NAME).write_text(json.dumps(card))
+    with pytest.raises(InputError, match="does not match the model card"):
+        Tracker(folder, CAM)
+
+
+def test_a_folder_without_a_model_is_refused(tmp_path):
+    with pytest.raises(InputError, match="card.json"):
+        Tracker(tmp_path, CAM)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames):
+    """The cube jumps 4 cm between frames (beyond ICP's reach): lost, then found again by registration."""
+    tracker = Tracker(model_dir, CAM, TrackerConfig())
+    tracker.init(frames[0], true_pose(0))
+    moved = true_pose(0)
+    moved[0, 3] += 0.04
+    states = []
+    for k in range(1, 8):
+        est = tracker.update(make_frame(cube, wall, moved, k))
+        states.append(est.state)
+        if est.state == "recovered":
+            break
+    assert states[:3] == ["tracking", "tracking", "lost"] and states[-1] == "recovered", states
+    # the registration's pose is coarse (it stops at depth agreement 0.6: here about 9 mm off) ...
+    assert errors(est.T_cam_obj, moved)[0] < 15.0 and errors(est.T_cam_obj, moved)[1] < 5.0
+    # ... and the next tracked frame refines it
+    nxt = tracker.update(make_frame(cube, wall, moved, k + 1))
+    assert nxt.state == "tracking"
+    assert errors(nxt.T_cam_obj, moved)[0] < 1.0 and errors(nxt.T_cam_obj, moved)[1] < 1.0
