@@ -58,7 +58,8 @@ class DemoConfig:
     """The demo's own settings: object, model folder (default models/<object>), start and goal orientation
     (deg, hand frame, extrinsic x-y-z), goal position offset from the start (mm, hand frame; x is not
     controllable and left at 0), the object's centre height above the palm (m, raised if the object is too
-    big), seed, tracker kind, action limit and contact-sheet size."""
+    big), seed, tracker kind, action limit and contact-sheet size. The default model folder of a mesh file
+    is models/<file name without extension>."""
 
     object: str = "cube"
     model: str | None = None
@@ -88,7 +89,7 @@ class DemoConfig:
     @property
     def model_dir(self) -> Path:
         """The tracker's model folder."""
-        return Path(self.model) if self.model else Path("models") / self.object
+        return Path(self.model) if self.model else Path("models") / Path(self.object).stem
 
 
 SECTIONS = {"demo": DemoConfig, "sim": SimConfig, "runner": RunnerConfig, "object_control": ObjectControlConfig,

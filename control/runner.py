@@ -9,9 +9,10 @@
 - its hand is an adapter that runs the action in the world and then renders and tracks the frames that
   cover the action, so the controller acts on the tracker's pose at the end of the action. Frames are on the
   60 Hz grid (index k at k / 60 s); during an action, with ``frame_policy = "adaptive"`` only those where the
-  object has moved more than ``max_frame_rot`` / ``max_frame_trans`` since the last tracked frame are
-  rendered, plus the last frame of the action (every grid frame with ``"all"``); frames while the hand is
-  still (the controller's observations) are all rendered;
+  object has moved more than ``max_frame_rot`` / ``max_frame_trans``, or a finger or the rotary more than
+  ``max_frame_posture`` (rad, or bounding radii of pad travel), since the last tracked frame are rendered,
+  plus the last frame of the action (every grid frame with ``"all"``); frames while the hand is still (the
+  controller's observations) are all rendered;
 - the pose source gives ``T_hand_obj = inv(T_cam_hand) @ T_cam_obj`` with the estimate's time, or None while
   the tracker is ``lost`` (ObjectControl then waits, bounded, and ends ``lost_tracking``).
 
@@ -52,6 +53,7 @@ class RunnerConfig:
     frame_policy: str = "adaptive"
     max_frame_rot: float = math.radians(3.0)
     max_frame_trans: float = 0.0015
+    max_frame_posture: float = 0.1
     gt_noise_t: float = 0.0015
     gt_noise_R: float = math.radians(2.0)
     seed: int = 0
@@ -61,7 +63,7 @@ class RunnerConfig:
             raise ValueError(f"RunnerConfig.tracker must be one of {TRACKERS}, got {self.tracker!r}")
         if self.frame_policy not in FRAME_POLICIES:
             raise ValueError(f"RunnerConfig.frame_policy must be one of {FRAME_POLICIES}, got {self.frame_policy!r}")
-        for name in ("fps_hz", "max_frame_rot", "max_frame_trans"):
+        for name in ("fps_hz", "max_frame_rot", "max_frame_trans", "max_frame_posture"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RunnerConfig.{name} must be positive, got {getattr(self, name)!r}")
 
@@ -168,6 +170,7 @@ class ClosedLoop:
         self.frames: list[FrameRecord] = []
         self.next_index = 0
         self._last_tracked_T: np.ndarray | None = None
+        self._last_posture = np.zeros(7)
         self._started = False
         self.timings = {"render_s": 0.0, "track_s": 0.0}
 
@@ -193,7 +196,9 @@ class ClosedLoop:
                 T = self.world.pose_at(k / fps)
                 moved_R = geodesic_angle(self._last_tracked_T[:3, :3], T[:3, :3])
                 moved_t = float(np.linalg.norm(T[:3, 3] - self._last_tracked_T[:3, 3]))
-                if moved_R <= self.cfg.max_frame_rot and moved_t <= self.cfg.max_frame_trans:
+                moved_p = float(np.abs(self.world.posture_at(k / fps).as_vector() - self._last_posture).max())
+                if (moved_R <= self.cfg.max_frame_rot and moved_t <= self.cfg.max_frame_trans
+                        and moved_p <= self.cfg.max_frame_posture):
                     continue
             self._process(k, action_index)
         self.next_index = max(self.next_index, last + 1)
@@ -226,6 +231,7 @@ class ClosedLoop:
         self.timings["track_s"] += track_s
         self.source.set(t, T_track, state)
         self._last_tracked_T = T_true
+        self._last_posture = self.world.posture_at(t).as_vector()
         self.frames.append(FrameRecord(k, t, action_index, T_true, None if state == "lost" else T_track, state,
                                        score, flags, render_s, track_s))
         self.next_index = k + 1

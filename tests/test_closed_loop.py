@@ -400,3 +400,13 @@ def test_lost_tracker_ends_the_run_lost_tracking_and_records_no_pose():
     lost = [f for f in res.frames if f.index >= 40]
     assert lost and all(f.T_track is None and f.state == "lost" for f in lost)
     assert tracker_accuracy(res.frames)["states"]["lost"] == len(lost)
+
+
+def test_hand_sim_imports_neither_control_nor_tracking():
+    import ast
+
+    for name in ("sim.py", "sim_camera.py"):
+        tree = ast.parse((REPO / "hand" / name).read_text())
+        mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        assert not {m for m in mods if m.split(".")[0] in ("control", "tracking")}, name
