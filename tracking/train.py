@@ -220,6 +220,16 @@ def model_card(model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig, pair_cf
     }
 
 
+def same_run(a: dict, b: dict) -> bool:
+    """Whether two run configurations describe the same training apart from its length (``epochs``), so that
+    one can resume the other."""
+
+    def strip(c: dict) -> dict:
+        return {**c, "train": {k: v for k, v in c["train"].items() if k != "epochs"}}
+
+    return strip(a) == strip(b)
+
+
 def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
           mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
     """Train (or resume) a tracker for ``model`` into ``out``; returns the model card."""
@@ -239,12 +249,14 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
         if not ckpt_path.is_file():
             raise InputError(f"{ckpt_path}: no checkpoint to resume from; run without --resume")
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if ckpt["run_config"] != run_config:
+        if not same_run(ckpt["run_config"], run_config):
             raise InputError(f"{ckpt_path}: the checkpoint was made with another configuration; use the same "
-                             f"flags as before (see {out / 'train_config.json'}) or a new --out")
+                             f"flags as before (only --epochs may change; see {out / 'train_config.json'}) "
+                             "or a new --out")
         net.load_state_dict(ckpt["net"])
         opt.load_state_dict(ckpt["opt"])
         sched.load_state_dict(ckpt["sched"])
+        sched.T_max = total  # a run extended by --epochs anneals to the new end (unchanged otherwise)
         epoch, next_chunk, elapsed, log_rows = ckpt["epoch"], ckpt["next_chunk"], ckpt["elapsed"], ckpt["log"]
     elif ckpt_path.exists():
         raise InputError(f"{out}: holds a checkpoint of an earlier run; add --resume to continue it, "
