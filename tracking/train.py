@@ -235,7 +235,6 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     """Train (or resume) a tracker for ``model`` into ``out``; returns the model card."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
-    out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     run_config = {"train": asdict(cfg), "network": net_cfg.to_dict(), "pairs": pair_cfg.to_dict(),
                   "mesh": {"source": portable_source(model.source), "sha256": model.sha256, **mesh_flags},
@@ -261,6 +260,7 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     elif ckpt_path.exists():
         raise InputError(f"{out}: holds a checkpoint of an earlier run; add --resume to continue it, "
                          "or choose a new --out")
+    out.mkdir(parents=True, exist_ok=True)
     write_json(out / "train_config.json", run_config)
 
     centre, diameter = model.bounding_sphere[0], model.diameter
@@ -364,6 +364,10 @@ def main(argv: list[str] | None = None) -> int:
     for key, value in overrides.items():
         if key != "lr" and value < (0 if key == "seed" else 1):
             raise InputError(f"--{key} {value} is out of range")
+    if args.lr is not None and not args.lr > 0:
+        raise InputError(f"--lr {args.lr} must be a positive learning rate, e.g. 1e-3")
+    if args.out.exists() and not args.out.is_dir():
+        raise InputError(f"--out {args.out} exists and is not a folder; give a model folder, e.g. models/cube")
     cfg = replace(TrainConfig(), **overrides)
     net_cfg = NetConfig() if args.crop is None else NetConfig(crop_px=args.crop)
     if net_cfg.crop_px % 16:
