@@ -371,7 +371,18 @@ def main(argv: list[str] | None = None) -> int:
     if not args.quiet:
         print(f"demo: {cfgs['demo'].object}, tracker {cfgs['runner'].tracker}, goal rpy "
               f"{cfgs['demo'].goal_rpy_deg} deg ({final_errors(T0, T_goal)['rotation_deg']:.1f} deg away)", flush=True)
-    res = loop.run(T_goal, cfgs["object_control"], costs)
+    from tqdm import tqdm
+
+    with tqdm(total=cfgs["demo"].max_actions, unit="action", desc="closed loop", disable=args.quiet) as bar:
+        def progress(rec, frame) -> None:
+            bar.update(1)
+            if frame is not None:
+                err = final_errors(frame.T_true, T_goal)
+                bar.set_postfix_str(f"{rec.mode} | to goal {err['rotation_deg']:.1f} deg "
+                                    f"{err['translation_yz_mm']:.1f} mm | tracker {frame.state}")
+
+        loop.on_action = progress
+        res = loop.run(T_goal, cfgs["object_control"], costs)
     s = summary(res, cfgs, T0)
     title = (f"{cfgs['demo'].object}, {cfgs['runner'].tracker} tracker: {s['status']} after {s['actions']} actions, "
              f"{res.sim_time_s:.1f} s")

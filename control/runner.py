@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from itertools import zip_longest
 
@@ -148,6 +149,8 @@ class _LoopHand:
         t0 = self.loop.world.t
         duration = self.loop.world.mode_action(action)
         self.loop._track_action(t0, len(self.loop.world.log) - 1)
+        if self.loop.on_action is not None:
+            self.loop.on_action(self.loop.world.log[-1], self.loop.frames[-1] if self.loop.frames else None)
         return duration
 
 
@@ -155,14 +158,17 @@ class ClosedLoop:
     """SimHand + SimCamera + tracker + ObjectControl on the simulated clock (see the module docstring).
 
     ``tracker`` is a ``tracking.tracker.Tracker`` (needed for ``tracker = "model"``), ``camera`` a SimCamera
-    (needed then; with ``"gt"`` it is used only for its calibration ``T_cam_hand``, if given).
+    (needed then; with ``"gt"`` it is used only for its calibration ``T_cam_hand``, if given). ``on_action``
+    is called after each action with the hand's record of it and the last tracked frame (for progress).
     """
 
     def __init__(self, world: SimHand, cfg: RunnerConfig = RunnerConfig(), camera: SimCamera | None = None,
-                 tracker=None) -> None:
+                 tracker=None,
+                 on_action: Callable[[SimActionRecord, FrameRecord | None], None] | None = None) -> None:
         if cfg.tracker == "model" and (camera is None or tracker is None):
             raise ValueError("ClosedLoop: tracker='model' needs a camera and a tracker")
         self.world, self.cfg, self.camera, self.tracker = world, cfg, camera, tracker
+        self.on_action = on_action
         self.T_cam_hand = camera.T_cam_hand if camera is not None else np.eye(4)
         self.T_hand_cam = np.linalg.inv(self.T_cam_hand)
         self.source = TrackedPoseSource()
