@@ -180,8 +180,12 @@ def build_loop(cfgs: dict):
     world = SimHand(T0, np.random.default_rng([demo.seed, 11]), cfgs["sim"], centre_obj=centre_obj)
     camera = SimCamera(world, model, seed=demo.seed)
     if runner.tracker == "model":
+        import open3d as o3d
+
         from tracking.tracker import Tracker
 
+        # registration while the track is lost would flood the terminal with Open3D's correspondence warnings
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
         tracker = Tracker(demo.model_dir, camera.intrinsics, mesh=demo.object)
     loop = ClosedLoop(world, runner, camera=camera, tracker=tracker)
     if not cfgs.pop("_T_center_given", False):  # recovery returns the object to where it started
