@@ -260,8 +260,6 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     elif ckpt_path.exists():
         raise InputError(f"{out}: holds a checkpoint of an earlier run; add --resume to continue it, "
                          "or choose a new --out")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "train_config.json", run_config)
 
     centre, diameter = model.bounding_sphere[0], model.diameter
     fixed = None
@@ -276,6 +274,8 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
         n_chunks = -(-cfg.val_pairs // cfg.chunk_pairs)
         parts = [_make_chunk((VAL_STREAM + k, cfg.chunk_pairs, cfg.seed)) for k in range(n_chunks)]
         val = {k: np.concatenate([p[k] for p in parts])[:cfg.val_pairs] for k in parts[0]}
+    out.mkdir(parents=True, exist_ok=True)  # only now: a bad --data leaves nothing behind
+    write_json(out / "train_config.json", run_config)
     feed = PairFeed(model, pair_cfg, cfg, next_chunk, fixed)
     rng = np.random.default_rng([cfg.seed, 99, epoch])
     n_params = count_parameters(net)
@@ -363,7 +363,8 @@ def main(argv: list[str] | None = None) -> int:
                                    "seed": args.seed}.items() if v is not None}
     for key, value in overrides.items():
         if key != "lr" and value < (0 if key == "seed" else 1):
-            raise InputError(f"--{key} {value} is out of range")
+            flag = "steps" if key == "steps_per_epoch" else key
+            raise InputError(f"--{flag} {value} is out of range (at least {0 if key == 'seed' else 1})")
     if args.lr is not None and not args.lr > 0:
         raise InputError(f"--lr {args.lr} must be a positive learning rate, e.g. 1e-3")
     if args.out.exists() and not args.out.is_dir():
