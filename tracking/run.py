@@ -55,11 +55,19 @@ def read_pose_file(path: Path) -> np.ndarray:
     if text.startswith("frame,"):
         from tracking.poselog import read_pose_log
 
-        return read_pose_log(path)[0].T_cam_obj
+        records = read_pose_log(path)
+        if not records:
+            raise InputError(f"--init {path}: the pose log has no rows; give a log with at least one pose")
+        if not np.all(np.isfinite(records[0].T_cam_obj)):
+            raise InputError(f"--init {path}: the log's first row (frame {records[0].frame}, {records[0].state}) "
+                             "has no pose; give a pose file or --init registration")
+        return records[0].T_cam_obj
     try:
         T = np.array([float(x) for x in text.split()]).reshape(4, 4)
     except ValueError:
         raise InputError(f"--init {path}: expected 16 numbers (a 4x4 T_cam_obj in metres) or a pose log") from None
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"--init {path}: the matrix has NaN or infinite values")
     if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4) or not np.allclose(T[3], [0, 0, 0, 1]):
         raise InputError(f"--init {path}: the matrix is not a rigid transform")
     return T
