@@ -100,6 +100,10 @@ def open_camera(args: argparse.Namespace):
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     args = build_parser().parse_args(argv)
+    if args.frames is not None and args.frames < 1:
+        raise InputError(f"--frames {args.frames}: give at least 1 frame (or leave it out for all)")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise InputError(f"--out {args.out} exists and is not a folder; give an output folder")
     cfg = TrackerConfig(use_icp=not args.no_icp, use_kalman=not args.no_kalman)
     tracker = Tracker(args.model, cfg=cfg, mesh=args.mesh)
     source, gt_pose = open_camera(args)
@@ -133,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
                   end="", flush=True)
 
     frames = source.frames()
-    if args.frames:
+    if args.frames is not None:
         frames = _take(frames, args.frames)
     stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", on_estimate=show)
     try:
