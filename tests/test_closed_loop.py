@@ -410,3 +410,14 @@ def test_hand_sim_imports_neither_control_nor_tracking():
         mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
         mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
         assert not {m for m in mods if m.split(".")[0] in ("control", "tracking")}, name
+
+
+def test_plot_helpers_branch_and_crop():
+    from control.demo_plots import continuous_rpy, crop_around, near_branch
+
+    assert near_branch(np.array([350.0, 10.0]), np.array([5.0, 170.0])) == pytest.approx([-10.0, 10.0])
+    R = Rotation.from_euler("z", [[170.0], [179.0], [-179.0], [-170.0]], degrees=True).as_matrix()
+    assert continuous_rpy(R)[:, 2] == pytest.approx([170.0, 179.0, 181.0, 190.0])
+    img = np.arange(100 * 120 * 3, dtype=np.uint32).reshape(100, 120, 3).astype(np.uint8)
+    tile = crop_around(img, np.array([0.0, 0.0]), 40, 40)  # clamped into the image's top-left corner
+    assert tile.shape == (40, 40, 3) and np.array_equal(tile, img[:40, :40])
