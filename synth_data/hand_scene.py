@@ -89,7 +89,7 @@ class Setup:
     seed: int
     track: Track
     T_cam_hand: np.ndarray
-    rest: np.ndarray  # (4, 3) rest contact directions
+    rest: np.ndarray  # (n, 4, 3) rest contact directions per frame
     radius: float
     base_radius: float
     palm_half: float
@@ -119,7 +119,7 @@ def make_setup(model: ObjectModel, cfg: SequenceConfig, seed: int) -> Setup:
     centre_obj, radius = model.bounding_sphere
     track = motion.gait_track(cfg, np.random.default_rng([seed, 1]), radius, centre_obj)
     rng = np.random.default_rng([seed, 2])
-    rest = motion.rest_contacts(cfg, rng)
+    rest = motion.rest_contacts(cfg, rng, track)
     s = cfg.sensor
     travel = np.array([rng.uniform(-0.4, 0.4), rng.uniform(0.3, 0.8), 1.0])  # from above the camera, downward
     light = Light(direction=tuple((travel / np.linalg.norm(travel)).tolist()),
@@ -194,7 +194,7 @@ def finger_links(setup: Setup, k: int, dirs: np.ndarray, reach: np.ndarray,
     poses = []
     for i in np.nonzero(present)[0]:
         d = dirs[i]
-        az = np.arctan2(setup.rest[i, 1], setup.rest[i, 0]) + (rotary if i < 2 else 0.0)
+        az = np.arctan2(setup.rest[k, i, 1], setup.rest[k, i, 0]) + (rotary if i < 2 else 0.0)
         base = np.array([setup.base_radius * np.cos(az), setup.base_radius * np.sin(az), 0.0])
         contact = centre + d * dist[i]
         u = (base - contact) - d * ((base - contact) @ d)

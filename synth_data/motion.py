@@ -58,7 +58,7 @@ class SequenceConfig:
     perturbation_frames: tuple[int, int] = (1, 2)  # frames a perturbation happens within
     push_recovery_s: float = 0.6  # time constant of the compliant return after a push
     # ---- hand (synth_data.sequence)
-    contact_elevation_deg: tuple[float, float] = (-10.0, 15.0)  # finger contacts above the object's equator
+    contact_elevation_deg: tuple[float, float] = (-10.0, 40.0)  # contacts above the equator (new at each regrasp)
     release_factor: float = 1.3  # a released finger's pad sits this many radii from the centre
     max_occlusion: float = 0.4  # fingers never hide more than this fraction of the object
     # ---- camera and scene (synth_data.sequence)
@@ -262,17 +262,31 @@ FINGERS = ("coupled_a", "coupled_b", "single_3", "single_4")
 individually actuated pair (actuators 3 and 4, on +-y)."""
 
 
-def rest_contacts(cfg: SequenceConfig, rng: np.random.Generator) -> np.ndarray:
-    """Unit contact directions (4, 3) from the object's centre, hand frame, in FINGERS order: azimuths
-    0, 180, 90, 270 degrees (with a few degrees of jitter), elevations drawn from contact_elevation_deg."""
+def rest_contacts(cfg: SequenceConfig, rng: np.random.Generator, track: Track) -> np.ndarray:
+    """Per frame the fingers' rest contact directions (n, 4, 3) from the object's centre, hand frame, in
+    FINGERS order: azimuths 0, 180, 90, 270 degrees (with a few degrees of jitter, fixed per sequence);
+    elevations drawn from contact_elevation_deg at the start and anew at every regrasp (the fingers take
+    new contacts), moving there linearly over the regrasp's frames."""
+    n = len(track.phase)
     az = np.radians(np.array([0.0, 180.0, 90.0, 270.0]) + rng.uniform(-8, 8, 4))
-    el = np.radians(rng.uniform(*cfg.contact_elevation_deg, 4))
-    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    cur = np.radians(rng.uniform(*cfg.contact_elevation_deg, 4))
+    el = np.repeat(cur[None], n, axis=0)
+    for e in track.events:
+        if e["kind"] != "regrasp":
+            continue
+        a, b = e["frames"]
+        new = np.radians(rng.uniform(*cfg.contact_elevation_deg, 4))
+        w = (np.arange(a, b + 1) - a + 1) / (b - a + 1)
+        el[a:b + 1] = cur + (new - cur) * w[:, None]
+        el[b + 1:] = new
+        cur = new
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
 
 
 def finger_contacts(track: Track, rest: np.ndarray, release_factor: float) -> tuple[np.ndarray, np.ndarray]:
     """Per frame the fingers' contact directions (n, 4, 3), hand frame, and their reach (n, 4) in radii of the
-    bounding sphere (1 = touching, ``release_factor`` = lifted off), following the gait.
+    bounding sphere (1 = touching, ``release_factor`` = lifted off), following the gait from the per-frame
+    rest directions ``rest`` (n, 4, 3).
 
     A z stroke turns the coupled pair with the palm rotary (its directions rotate about z with the object)
     while the individually actuated pair lets go; an x stroke rolls the object on the coupled pair's axis
@@ -280,7 +294,7 @@ def finger_contacts(track: Track, rest: np.ndarray, release_factor: float) -> tu
     everything returns to rest (``gait_angle_rad`` goes back to 0).
     """
     n = len(track.gait_angle_rad)
-    dirs = np.repeat(rest[None], n, axis=0)
+    dirs = np.array(rest, dtype=float, copy=True)
     reach = np.ones((n, 4))
     for k in range(n):
         axis, angle = track.gait_axis[k], track.gait_angle_rad[k]
@@ -288,11 +302,11 @@ def finger_contacts(track: Track, rest: np.ndarray, release_factor: float) -> tu
             continue
         R = Rotation.from_rotvec(angle * AXES[axis]).as_matrix()
         if axis == "z":
-            dirs[k, :2] = rest[:2] @ R.T
+            dirs[k, :2] = rest[k, :2] @ R.T
             lift = 1.0 if track.phase[k] != "stroke_z" else release_factor
             reach[k, 2:] = lift
         else:
-            dirs[k, 2:] = rest[2:] @ R.T
+            dirs[k, 2:] = rest[k, 2:] @ R.T
     return dirs, reach
 
 

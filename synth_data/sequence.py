@@ -28,7 +28,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from synth_data import bop
+from synth_data import bop, motion
 from synth_data.errors import InputError
 from synth_data.hand_scene import Setup, make_setup, render_frame
 from synth_data.mesh import ObjectModel
@@ -83,7 +83,9 @@ def sequence_meta(setup: Setup) -> dict:
                    "hand": "DESIGN.md hand frame: origin palm centre, z out of the palm, x coupled pair, "
                            "y individually actuated pair"},
         "depth_scale_mm": cfg.depth_scale_mm,
-        "hand": {"rest_contact_dirs": setup.rest.tolist(), "base_radius_m": setup.base_radius,
+        "hand": {"contact_elevation_deg": np.round(np.degrees(np.arcsin(setup.rest[:, :, 2])), 3).tolist(),
+                 "contact_azimuth_deg": np.degrees(np.arctan2(setup.rest[0, :, 1], setup.rest[0, :, 0])).tolist(),
+                 "fingers": list(motion.FINGERS), "base_radius_m": setup.base_radius,
                  "palm_half_size_m": setup.palm_half, "object_height_m": tr.height_m},
         "light": {"direction": list(setup.light.direction), "diffuse": setup.light.diffuse,
                   "ambient": setup.light.ambient},

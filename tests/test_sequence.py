@@ -105,17 +105,22 @@ def test_track_is_seeded():
 def test_fingers_follow_the_gait():
     cfg = SequenceConfig()
     tr = long_track()
-    rest = motion.rest_contacts(cfg, np.random.default_rng(0))
+    rest = motion.rest_contacts(cfg, np.random.default_rng(0), tr)
     dirs, reach = motion.finger_contacts(tr, rest, cfg.release_factor)
     k = next(i for i in range(len(tr.phase)) if tr.phase[i] == "stroke_z" and abs(tr.gait_angle_rad[i]) > 0.1)
     Rz = Rotation.from_rotvec([0, 0, tr.gait_angle_rad[k]]).as_matrix()
-    assert np.allclose(dirs[k, :2], rest[:2] @ Rz.T)  # the coupled pair turns with the palm rotary
+    assert np.allclose(dirs[k, :2], rest[k, :2] @ Rz.T)  # the coupled pair turns with the palm rotary
     assert np.allclose(reach[k], [1, 1, cfg.release_factor, cfg.release_factor])  # the other pair lets go
     k = next(i for i in range(len(tr.phase)) if tr.phase[i] == "stroke_x" and abs(tr.gait_angle_rad[i]) > 0.1)
     Rx = Rotation.from_rotvec([tr.gait_angle_rad[k], 0, 0]).as_matrix()
-    assert np.allclose(dirs[k, 2:], rest[2:] @ Rx.T) and np.allclose(dirs[k, :2], rest[:2])
+    assert np.allclose(dirs[k, 2:], rest[k, 2:] @ Rx.T) and np.allclose(dirs[k, :2], rest[k, :2])
     pause = tr.phase.index("pause", 40)
-    assert np.allclose(dirs[pause], rest) and np.all(reach[pause] == 1)
+    assert np.allclose(dirs[pause], rest[pause]) and np.all(reach[pause] == 1)
+    # a regrasp takes new contacts: the elevations change over its frames and nowhere else
+    elevation = np.degrees(np.arcsin(rest[:, :, 2]))
+    changed = {k for k in range(1, len(elevation)) if not np.allclose(elevation[k], elevation[k - 1])}
+    assert changed and changed <= set(tr.event_frames("regrasp"))
+    assert elevation.min() >= -10.0 and elevation.max() <= 40.0 and elevation.max() > 25.0
 
 
 def test_camera_sees_the_palm_from_045_m():
