@@ -21,14 +21,14 @@ class KalmanConfig:
     """Noise levels in SI units: accelerations (m/s^2, rad/s^2) as white-noise spectral densities,
     measurement standard deviations (m, rad), and the gate (squared Mahalanobis distance, 6 dof)."""
 
-    accel_noise: float = 2.0
-    angular_accel_noise: float = 40.0
-    meas_pos_std: float = 0.001
-    meas_rot_std: float = float(np.radians(1.5))
+    accel_noise: float = 0.02  # in-hand motion is slow: these were tuned on the cube benchmark sequence
+    angular_accel_noise: float = 3.0
+    meas_pos_std: float = 0.0015
+    meas_rot_std: float = float(np.radians(2.5))
     init_pos_std: float = 0.002
     init_rot_std: float = float(np.radians(2.0))
-    init_vel_std: float = 0.2
-    init_angvel_std: float = 3.0
+    init_vel_std: float = 0.05
+    init_angvel_std: float = 0.5
     gate_chi2: float = 22.46  # chi-square 6 dof, p = 0.999
     reset_after_rejections: int = 3  # consecutive rejected measurements before the filter is re-seeded
 
