@@ -18,6 +18,7 @@ import argparse
 import csv
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from collections import deque
@@ -237,7 +238,8 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     torch.set_num_threads(cfg.threads)
     ckpt_path = out / "checkpoint.pt"
     run_config = {"train": asdict(cfg), "network": net_cfg.to_dict(), "pairs": pair_cfg.to_dict(),
-                  "mesh": {"source": portable_source(model.source), "sha256": model.sha256, **mesh_flags},
+                  "mesh": {"source": portable_source(model.source), "sha256": model.sha256,
+                           "symmetric": model.symmetric, **mesh_flags},
                   "data": str(data) if data else None}
     net = TrackNet(net_cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -278,7 +280,6 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     write_json(out / "train_config.json", run_config)
     feed = PairFeed(model, pair_cfg, cfg, next_chunk, fixed)
     rng = np.random.default_rng([cfg.seed, 99, epoch])
-    n_params = count_parameters(net)
     try:
         while epoch < cfg.epochs:
             t0 = time.time()
@@ -312,16 +313,25 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
             os.replace(tmp, ckpt_path)
     finally:
         feed.close()
+    return _finish(out, net, model, mesh_flags, net_cfg, pair_cfg, cfg, log_rows, feed.next_chunk, data,
+                   None if fixed is None else len(fixed["d_t"]))
+
+
+def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig,
+            pair_cfg: PairConfig, cfg: TrainConfig, log_rows: list[dict], chunks: int, data: Path | None,
+            n_fixed: int | None) -> dict:
+    """Write the weights (float16) and the model card from a training log; returns the card."""
     last = log_rows[-1]
-    figures = {"training_time_s": elapsed, "final_train_loss": last["train_loss"], "val_loss": last["val_loss"],
+    figures = {"training_time_s": last["elapsed_s"], "epochs_completed": last["epoch"],
+               "final_train_loss": last["train_loss"], "val_loss": last["val_loss"],
                "val_trans_mm": last["val_trans_mm"], "val_rot_deg": last["val_rot_deg"],
-               "pairs_seen": cfg.epochs * cfg.steps_per_epoch * cfg.batch,
-               "pairs_rendered": (feed.next_chunk * cfg.chunk_pairs) if data is None else len(fixed["d_t"]),
+               "pairs_seen": last["epoch"] * cfg.steps_per_epoch * cfg.batch,
+               "pairs_rendered": chunks * cfg.chunk_pairs if data is None else n_fixed,
                "validation": "held-out pairs from a separate seed stream, never trained on"}
     tmp = out / (WEIGHTS_NAME + ".partial")
     torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, tmp)
     os.replace(tmp, out / WEIGHTS_NAME)
-    card = model_card(model, mesh_flags, net_cfg, pair_cfg, cfg, figures, n_params)
+    card = model_card(model, mesh_flags, net_cfg, pair_cfg, cfg, figures, count_parameters(net))
     write_json(out / CARD_NAME, card)
     return card
 
@@ -343,6 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="model folder, e.g. models/cube")
     p.add_argument("--data", type=Path, help="train from pair shards in this folder instead of on the fly")
     p.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
+    p.add_argument("--export", action="store_true",
+                   help="write weights and card from the folder's latest checkpoint (a run stopped early)")
     p.add_argument("--epochs", type=int)
     p.add_argument("--steps", type=int, help="steps per epoch")
     p.add_argument("--batch", type=int)
@@ -355,9 +367,43 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    """SIGTERM ends training like Ctrl-C: the rendering processes are stopped, the checkpoint is kept."""
+    raise KeyboardInterrupt
+
+
+def export_checkpoint(out: Path) -> dict:
+    """Write weights.pt and card.json from the folder's latest checkpoint (a run stopped early)."""
+    ckpt_path = out / "checkpoint.pt"
+    if not ckpt_path.is_file():
+        raise InputError(f"{ckpt_path}: no checkpoint to export")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    rc = ckpt["run_config"]
+    cfg, net_cfg = TrainConfig(**rc["train"]), NetConfig(**rc["network"])
+    pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
+                          max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
+    if rc["pairs"] != pair_cfg.to_dict():
+        raise InputError(f"{ckpt_path}: made with a pair configuration this export cannot rebuild")
+    flags = {k: rc["mesh"].get(k) for k in ("units_flag", "scale_flag", "size_flag")}
+    from synth_data.mesh import load_model
+
+    spec = rc["mesh"]
+    source = spec["source"].split(":", 1)[1] if spec["source"].startswith("builtin:") else spec["source"]
+    model = load_model(source, units=flags["units_flag"], scale=flags["scale_flag"], size=flags["size_flag"],
+                       symmetric=bool(spec.get("symmetric", source == "sphere")))
+    net = TrackNet(net_cfg)
+    net.load_state_dict(ckpt["net"])
+    return _finish(out, net, model, flags, net_cfg, pair_cfg, cfg, ckpt["log"], ckpt["next_chunk"], None, None)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code."""
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     args = build_parser().parse_args(argv)
+    if args.export:
+        card = export_checkpoint(args.out)
+        print(f"exported {args.out / WEIGHTS_NAME} after {card['training']['epochs_completed']} epochs")
+        return 0
     overrides = {k: v for k, v in {"epochs": args.epochs, "steps_per_epoch": args.steps, "batch": args.batch,
                                    "lr": args.lr, "workers": args.workers, "threads": args.threads,
                                    "seed": args.seed}.items() if v is not None}
