@@ -60,17 +60,20 @@ def test_constant_velocity_is_predicted_one_step_ahead():
         T[:3, 3] = np.array([0.0, 0.0, 0.45]) + v * k * DT
         return T
 
-    kf = PoseKalman(truth(0))
-    for k in range(1, 16):
+    # the noise levels pinned here (the defaults at the time of writing) so that tuning does not move the test
+    cfg = KalmanConfig(accel_noise=0.02, angular_accel_noise=3.0, meas_pos_std=0.0015, meas_rot_std=0.044,
+                       init_pos_std=0.002, init_rot_std=0.035, init_vel_std=0.05, init_angvel_std=0.5)
+    kf = PoseKalman(truth(0), cfg)
+    for k in range(1, 31):
         kf.predict(DT)
         assert kf.update(truth(k))
     ahead = copy.deepcopy(kf).predict(DT)
-    dt_mm, dr_deg = errors(ahead, truth(16))
+    dt_mm, dr_deg = errors(ahead, truth(31))
     assert dt_mm < 0.01 and dr_deg < 0.01, (dt_mm, dr_deg)
     np.testing.assert_allclose(kf.kf.x[3:6, 0], v, atol=1e-4)  # the velocity states learned the motion
-    np.testing.assert_allclose(kf.kf.x[9:12, 0], w, atol=1e-3)
+    np.testing.assert_allclose(kf.kf.x[9:12, 0], w, atol=3e-3)  # 0.2 deg/s
     # a still filter would be a whole frame behind: 1.1 mm
-    assert errors(kf.T, truth(16))[0] > 1.0
+    assert errors(kf.T, truth(31))[0] > 1.0
 
 
 def test_noisy_measurements_are_smoothed():

@@ -127,6 +127,18 @@ def test_register_and_colours_with_d415_noise(cube, samples, plane, scene, noise
     assert rotation_deg(T_final[:3, :3], T_true[:3, :3]) < 5.0
 
 
+@pytest.mark.timeout(120)
+@pytest.mark.xfail(strict=False, reason="open3d's RANSAC does not repeat itself under o3d.utility.random.seed: the "
+                   "same depth and seed gave agreements 0.93, 0.99, 0.99, 0.62 in four calls (DESIGN.md: same seed, "
+                   "same numbers); reported to the lead")
+def test_register_is_repeatable(samples, scene):
+    _, frame = scene
+    ws = Workspace(centre=(0.02, -0.01, 0.45), half_extents=(0.15, 0.15, 0.15))
+    poses = [register(frame.depth, CAM, *samples, ws, rng=np.random.default_rng(0)).T_cam_obj for _ in range(4)]
+    for T in poses[1:]:
+        np.testing.assert_allclose(T, poses[0], atol=1e-9)
+
+
 @pytest.mark.timeout(60)
 def test_register_fails_where_there_is_no_object(samples, plane):
     wall_only = render(plane, plane_pose(0.6), CAM)

@@ -201,15 +201,17 @@ def test_update_before_init_raises(model_dir, frames):
 # ------------------------------------------------------------------------------------------- tracking
 
 @pytest.mark.timeout(120)
-def test_icp_and_kalman_follow_a_slow_turn(model_dir, cube, wall):
-    """With the network answering 'no motion', ICP alone keeps a clean 1 deg/frame turn within 1 mm / 1 deg."""
-    tracker = Tracker(model_dir, CAM)
+@pytest.mark.parametrize("use_kalman, limit", [(False, 1.0), (True, 3.0)])
+def test_icp_follows_a_slow_turn(model_dir, cube, wall, use_kalman, limit):
+    """With the network answering 'no motion', ICP keeps a clean 1 deg/frame turn within 1 mm / 1 deg; behind
+    the Kalman filter, which takes a few frames to learn the turn's velocity, within 3 mm / 3 deg."""
+    tracker = Tracker(model_dir, CAM, TrackerConfig(use_kalman=use_kalman))
     tracker.init(make_frame(cube, wall, true_pose(0), 0), true_pose(0))
     for k in range(1, 9):
         est = tracker.update(make_frame(cube, wall, true_pose(k), k))
         assert est.state == "tracking" and est.score > 0.8
         dt_mm, dr_deg = errors(est.T_cam_obj, true_pose(k))
-        assert dt_mm < 1.0 and dr_deg < 1.0, (k, dt_mm, dr_deg)
+        assert dt_mm < limit and dr_deg < limit, (k, dt_mm, dr_deg)
         assert {"render", "network", "icp", "filter", "total"} <= set(est.timings)
 
 
@@ -329,7 +331,8 @@ def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames):
     assert states[:3] == ["tracking", "tracking", "lost"] and states[-1] == "recovered", states
     # the registration's pose is coarse (it stops at depth agreement 0.6: here about 9 mm off) ...
     assert errors(est.T_cam_obj, moved)[0] < 15.0 and errors(est.T_cam_obj, moved)[1] < 5.0
-    # ... and the next tracked frame refines it
-    nxt = tracker.update(make_frame(cube, wall, moved, k + 1))
-    assert nxt.state == "tracking"
+    # ... and tracking refines it within a few frames (the re-seeded filter blends in the ICP measurements)
+    for j in range(k + 1, k + 5):
+        nxt = tracker.update(make_frame(cube, wall, moved, j))
+        assert nxt.state == "tracking"
     assert errors(nxt.T_cam_obj, moved)[0] < 1.0 and errors(nxt.T_cam_obj, moved)[1] < 1.0
