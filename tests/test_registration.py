@@ -131,10 +131,14 @@ def test_register_and_colours_with_d415_noise(cube, samples, plane, scene, noise
 @pytest.mark.xfail(strict=False, reason="open3d's RANSAC does not repeat itself under o3d.utility.random.seed: the "
                    "same depth and seed gave agreements 0.93, 0.99, 0.99, 0.62 in four calls (DESIGN.md: same seed, "
                    "same numbers); reported to the lead")
-def test_register_is_repeatable(samples, scene):
-    _, frame = scene
-    ws = Workspace(centre=(0.02, -0.01, 0.45), half_extents=(0.15, 0.15, 0.15))
-    poses = [register(frame.depth, CAM, *samples, ws, rng=np.random.default_rng(0)).T_cam_obj for _ in range(4)]
+def test_register_is_repeatable(cube, samples):
+    wall = clutter.textured_plane(clutter.random_texture(np.random.default_rng(3)), side_m=1.2)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [25, -35, 15], degrees=True).as_matrix()
+    T[:3, 3] = [0.05, -0.005, 0.45]
+    depth = render([cube, wall], [T, plane_pose(0.6)], CAM).depth
+    ws = Workspace(centre=(0.01, -0.005, 0.45), half_extents=(0.15, 0.15, 0.15))
+    poses = [register(depth, CAM, *samples, ws, rng=np.random.default_rng(0)).T_cam_obj for _ in range(4)]
     for T in poses[1:]:
         np.testing.assert_allclose(T, poses[0], atol=1e-9)
 
