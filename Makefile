@@ -31,7 +31,7 @@ bench-planner: $(STAMP)
 
 bench-tracker: $(STAMP)
 	$(PY) -m tracking.benchmark make
-	$(PY) -m tracking.benchmark run --models models/
+	$(PY) -m tracking.benchmark run --models models/ --ablation
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -221,12 +221,25 @@ def table(rows: dict[str, dict], skipped: dict[str, str]) -> str:
     return text
 
 
+ABLATION = {"network": {"use_icp": False, "use_kalman": False},
+            "network+ICP": {"use_icp": True, "use_kalman": False},
+            "network+ICP+Kalman": {"use_icp": True, "use_kalman": True}}
+"""The ablation's tracker variants (TrackerConfig fields); the last is the shipped configuration."""
+
+
+def make_variant(model_dir: Path, variant: str) -> PoseTracker:
+    """A tracker for a model folder with one ablation variant's stages switched on."""
+    from tracking.tracker import Tracker, TrackerConfig
+
+    return Tracker(model_dir, cfg=dataclasses.replace(TrackerConfig(), **ABLATION[variant]))
+
+
 def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = None,
-        out: Path = DEFAULT_OUT) -> dict:
+        out: Path = DEFAULT_OUT, ablation: bool = False) -> dict:
     """Score every object's shipped tracker on its benchmark sequence; print the table, write out/tracker.json."""
     from synth_data.sequence import is_complete
 
-    rows, skipped = {}, {}
+    rows, skipped, ablation_rows = {}, {}, {}
     if not models.is_dir():
         raise InputError(f"--models {models}: folder not found (expected models/<object>/ folders)")
     for name in _objects(objects):
@@ -244,11 +257,17 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
             continue
         try:
             rows[name] = score_scene(scene, tracker, out / name)
+            if ablation:
+                for variant in list(ABLATION)[:-1]:
+                    ablation_rows[f"{name} {variant}"] = score_scene(scene, make_variant(model_dir, variant),
+                                                                     out / name / variant.replace("+", "_"))
+                ablation_rows[f"{name} {list(ABLATION)[-1]}"] = rows[name]
         except bop.BopFormatError as e:
             raise InputError(str(e)) from None
         print(f"{name}: scored", file=sys.stderr)
     report = {
         "objects": rows,
+        "ablation": ablation_rows,
         "skipped": skipped,
         "cache": str(cache),
         "models": str(models),
@@ -258,6 +277,9 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
     }
     bop.atomic_write_text(out / "tracker.json", json.dumps(evaluate._jsonable(report), indent=2) + "\n")
     print(table(rows, skipped))
+    if ablation_rows:
+        print("\nablation (same sequences):")
+        print(table(ablation_rows, {}))
     print(f"wrote {out / 'tracker.json'}")
     return report
 
@@ -277,11 +299,13 @@ def main(argv: list[str] | None = None) -> int:
     rn.add_argument("--cache", type=Path, default=DEFAULT_CACHE, help="folder of the sequences")
     rn.add_argument("--objects", nargs="+", help=f"subset of {', '.join(BENCHMARK_OBJECTS)}")
     rn.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (tracker.json)")
+    rn.add_argument("--ablation", action="store_true",
+                    help="also score network only and network + ICP (without the Kalman filter)")
     args = ap.parse_args(argv)
     if args.cmd == "make":
         make(args.cache, args.frames, args.workers, args.objects, progress=not args.quiet)
     else:
-        run(args.models, args.cache, args.objects, args.out)
+        run(args.models, args.cache, args.objects, args.out, ablation=args.ablation)
     return 0
 
 
