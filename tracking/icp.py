@@ -24,7 +24,7 @@ class ICPConfig:
     max_correspondence_m: float = 0.006
     iterations: int = 15
     kernel_scale_m: float = 0.003  # Tukey kernel on point-to-plane residuals
-    depth_gate_m: float = 0.025  # observed points farther than this from the rendered surface are ignored
+    depth_gate_m: float = 0.015  # observed points farther than this from the rendered surface are ignored
     max_points: int = 1200
     min_points: int = 40
     min_fitness: float = 0.25

@@ -44,6 +44,7 @@ class TrackerConfig:
     extra_iterations: int = 2  # further network (+ICP) steps on a frame whose result the depth does not confirm
     samples: int = 2500  # model surface samples for ICP and scoring
     score_tolerance_m: float = 0.01
+    icp_score_margin: float = 0.02  # ICP's pose is kept unless the depth agrees with it this much less
     min_score: float = 0.2  # depth agreement below this is a bad frame
     lost_after: int = 3  # bad frames in a row before the track is declared lost
     workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
@@ -220,10 +221,9 @@ class Tracker:
         """ICP of the crop's depth points (near the rendered surface) onto the model at T."""
         t0 = time.perf_counter()
         ren_depth, obs = crop["ren_depth"], crop["depth"]
-        near_render = crop["ren_mask"] & (np.abs(obs - ren_depth) < self.cfg.icp.depth_gate_m)
-        grown = cv2.dilate(crop["ren_mask"].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-        border = grown & ~crop["ren_mask"] & (np.abs(obs - crop["z_centre"]) < self.model.diameter / 2)
-        points = backproject(obs, crop["cam"], near_render | border)
+        inner = cv2.erode(crop["ren_mask"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        near_render = inner & (np.abs(obs - ren_depth) < self.cfg.icp.depth_gate_m)  # not fingers, not palm
+        points = backproject(obs, crop["cam"], near_render)
         model_pts, model_nrm = facing_points(self.points, self.normals, T)
         result = refine(points, model_pts, model_nrm, T, self.cfg.icp, self.rng)
         T_new = result.T_cam_obj if result.converged else T
@@ -259,11 +259,14 @@ class Tracker:
         score = -1.0
         for _ in range(1 + self.cfg.extra_iterations):
             T_step, crop = self._net_step(frame, T, timings)
-            if self.cfg.use_icp:
-                T_step = self._icp(T_step, crop, timings)
             t0 = time.perf_counter()
             step_score = self._score(frame, T_step)
             timings["score"] = timings.get("score", 0.0) + time.perf_counter() - t0
+            if self.cfg.use_icp:  # keep ICP's pose only where the depth confirms it at least as well
+                T_icp = self._icp(T_step, crop, timings)
+                icp_score = self._score(frame, T_icp)
+                if icp_score >= step_score - self.cfg.icp_score_margin:
+                    T_step, step_score = T_icp, icp_score
             if step_score > score:
                 T, score = T_step, step_score
             if score >= self.cfg.min_score * 2:
