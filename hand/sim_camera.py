@@ -67,6 +67,9 @@ class SimCamera:
         self.world, self.model, self.cfg, self.seed = world, model, cfg, int(seed)
         self.setup: Setup = make_setup(model, cfg, self.seed)
         self.centre_obj = np.asarray(model.bounding_sphere[0], float)
+        rest = np.asarray(self.setup.rest, float)  # (4, 3), or (n, 4, 3) where hand_scene keeps it per frame
+        self.rest = rest[0] if rest.ndim == 3 else rest
+        self._rest_per_frame = rest.ndim == 3
 
     @property
     def T_cam_hand(self) -> np.ndarray:
@@ -93,9 +96,10 @@ class SimCamera:
         s = self.setup
         centre = T_hand_obj[:3, :3] @ self.centre_obj + T_hand_obj[:3, 3]
         track = dataclasses.replace(s.track, centre_hand=np.broadcast_to(centre, (n, 3)))
+        rest = np.broadcast_to(self.rest, (n, 4, 3)) if self._rest_per_frame else self.rest
         return dataclasses.replace(
-            s, track=track, T_hand_obj=np.broadcast_to(T_hand_obj, (n, 4, 4)),
-            contact_dirs=np.broadcast_to(contact_directions(s.rest, posture), (n, 4, 3)),
+            s, track=track, T_hand_obj=np.broadcast_to(T_hand_obj, (n, 4, 4)), rest=rest,
+            contact_dirs=np.broadcast_to(contact_directions(self.rest, posture), (n, 4, 3)),
             contact_reach=np.broadcast_to(np.asarray(posture.reach, float), (n, 4)),
             rotary=np.broadcast_to(np.float64(posture.rotary_rad), (n,)))
 
