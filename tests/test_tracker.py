@@ -235,6 +235,34 @@ def test_trained_cube_tracks_a_noisy_turn():
     assert worst[0] < 3.0 and worst[1] < 3.0, worst
 
 
+def moving_pose(k: int, deg_per_frame: float, m_per_frame: tuple[float, float, float]) -> np.ndarray:
+    """true_pose turning faster, and drifting in the camera frame."""
+    T = true_pose(k, deg_per_frame)
+    T[:3, 3] += np.asarray(m_per_frame) * k
+    return T
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not (TRAINED / WEIGHTS_NAME).is_file(), reason="models/cube/weights.pt absent")
+@pytest.mark.parametrize("name, cfg, deg, drift, limits", [
+    # no Kalman prediction to lean on: 2 deg and 1 mm per frame (the zero-motion model drifts to 34 deg)
+    ("network + ICP", TrackerConfig(use_kalman=False), 2.0, (0.001, 0.0, 0.0), (5.0, 4.0)),
+    # the network alone, the ablation's first row (the zero-motion model ends 39 deg behind)
+    ("network only", TrackerConfig(use_kalman=False, use_icp=False), 1.0, (0.0, 0.0, 0.0), (4.0, 4.0)),
+])
+def test_trained_network_carries_the_motion(name, cfg, deg, drift, limits):
+    cube, wall = load_model("cube"), clutter.textured_plane(clutter.random_texture(np.random.default_rng(3)), 1.2)
+    rng = np.random.default_rng(11)
+    tracker = Tracker(TRAINED, CAM, cfg)
+    tracker.init(make_frame(cube, wall, moving_pose(0, deg, drift), 0, rng), moving_pose(0, deg, drift))
+    worst = np.zeros(2)
+    for k in range(1, 40):
+        est = tracker.update(make_frame(cube, wall, moving_pose(k, deg, drift), k, rng))
+        worst = np.maximum(worst, errors(est.T_cam_obj, moving_pose(k, deg, drift)))
+    assert worst[0] < limits[0] and worst[1] < limits[1], (name, worst)
+
+
 # ------------------------------------------------------------------------------------------- bad input
 
 def test_nan_depth_is_flagged_and_tracked_through(tracker, frames):
