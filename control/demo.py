@@ -55,13 +55,16 @@ from synth_data.errors import InputError, run_cli
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """The demo's own settings: object, model folder (default models/<object>), start and goal orientation
-    (deg, hand frame, extrinsic x-y-z), goal position offset from the start (mm, hand frame; x is not
-    controllable and left at 0), the object's centre height above the palm (m, raised if the object is too
-    big), seed, tracker kind, action limit and contact-sheet size. The default model folder of a mesh file
-    is models/<file name without extension>."""
+    """The demo's own settings: the object (a builtin name or a mesh file, with ``units``/``scale`` as
+    synth_data.mesh.load_model takes them; the model tracker uses its model card's), the model folder
+    (default models/<object>; for a mesh file models/<file name without extension>), start and goal
+    orientation (deg, hand frame, extrinsic x-y-z), goal position offset from the start (mm, hand frame; x is
+    not controllable and left at 0), the object's centre height above the palm (m, raised if the object is
+    too big), seed, tracker kind, action limit and contact-sheet size."""
 
-    object: str = "cube"
+    object: str | None = None
+    units: str | None = None
+    scale: float | None = None
     model: str | None = None
     start_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     goal_rpy_deg: tuple[float, float, float] = (45.0, 0.0, 80.0)
@@ -89,7 +92,12 @@ class DemoConfig:
     @property
     def model_dir(self) -> Path:
         """The tracker's model folder."""
-        return Path(self.model) if self.model else Path("models") / Path(self.object).stem
+        return Path(self.model) if self.model else Path("models") / Path(self.object_name).stem
+
+    @property
+    def object_name(self) -> str:
+        """The object given, else the cube (with the model tracker, None lets the model card say)."""
+        return self.object or "cube"
 
 
 SECTIONS = {"demo": DemoConfig, "sim": SimConfig, "runner": RunnerConfig, "object_control": ObjectControlConfig,
@@ -133,8 +141,8 @@ def load_config(args: argparse.Namespace) -> dict:
         if section not in SECTIONS:
             raise InputError(f"--set {text!r}: unknown section {section!r}; known: {sorted(SECTIONS)}")
         raw.setdefault(section, {})[key] = value
-    flags = {"object": args.object, "model": args.model, "goal_rpy_deg": args.goal_rpy_deg, "seed": args.seed,
-             "tracker": args.tracker, "max_actions": args.max_actions}
+    flags = {"object": args.object, "units": args.units, "model": args.model, "goal_rpy_deg": args.goal_rpy_deg,
+             "seed": args.seed, "tracker": args.tracker, "max_actions": args.max_actions}
     raw.setdefault("demo", {}).update({k: v for k, v in flags.items() if v is not None})
     cfgs = {name: _build(cls, None, raw.get(name, {}), where) for name, cls in SECTIONS.items()}
     demo = cfgs["demo"]
@@ -162,15 +170,26 @@ def build_loop(cfgs: dict):
     """
     from hand.sim_camera import SimCamera
     from synth_data.mesh import load_model
+    from synth_data.motion import SequenceConfig
 
     demo, runner = cfgs["demo"], cfgs["runner"]
-    model = load_model(demo.object)
     tracker = None
     if runner.tracker == "model":
         weights = demo.model_dir / "weights.pt"
         if not weights.is_file():
-            raise InputError(f"{weights}: no trained tracker; run `python -m tracking.train --mesh {demo.object} "
+            raise InputError(f"{weights}: no trained tracker; run `python -m tracking.train --mesh {demo.object_name} "
                              f"--out {demo.model_dir}` first, or use --tracker gt")
+        import open3d as o3d
+
+        from tracking.tracker import Tracker
+
+        # registration while the track is lost would flood the terminal with Open3D's correspondence warnings
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+        # the object as the model card describes it (units, scale), checked against the card's sha256
+        tracker = Tracker(demo.model_dir, SequenceConfig().intrinsics, mesh=demo.object)
+        model = tracker.model
+    else:
+        model = load_model(demo.object_name, units=demo.units, scale=demo.scale)
     centre_obj, radius = model.bounding_sphere
     height = max(demo.object_height_m, float(radius) + demo.palm_clearance_m)
     T0 = pose(demo.start_rpy_deg, [0.0, 0.0, height])
@@ -179,14 +198,6 @@ def build_loop(cfgs: dict):
     T_goal = pose(demo.goal_rpy_deg, goal_xyz)
     world = SimHand(T0, np.random.default_rng([demo.seed, 11]), cfgs["sim"], centre_obj=centre_obj)
     camera = SimCamera(world, model, seed=demo.seed)
-    if runner.tracker == "model":
-        import open3d as o3d
-
-        from tracking.tracker import Tracker
-
-        # registration while the track is lost would flood the terminal with Open3D's correspondence warnings
-        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-        tracker = Tracker(demo.model_dir, camera.intrinsics, mesh=demo.object)
     loop = ClosedLoop(world, runner, camera=camera, tracker=tracker)
     if not cfgs.pop("_T_center_given", False):  # recovery returns the object to where it started
         cfgs["object_control"] = dataclasses.replace(cfgs["object_control"], T_center=tuple(T0[:3, 3].tolist()))
@@ -343,7 +354,10 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m control.demo", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="output folder (created; files in it are replaced)")
-    p.add_argument("--object", default=None, help="builtin object name or mesh path (default: cube)")
+    p.add_argument("--object", default=None, help="builtin object name or mesh path (default: cube, or the "
+                                                   "object of --model's card)")
+    p.add_argument("--units", default=None, help="units of a mesh file (mm, cm, m) for --tracker gt; the model "
+                                                  "tracker takes them from its model card")
     p.add_argument("--model", default=None, help="tracker model folder (default: models/<object>)")
     p.add_argument("--goal-rpy-deg", type=float, nargs=3, metavar=("R", "P", "Y"), default=None,
                    help="goal orientation, hand frame, extrinsic x-y-z degrees (default: 45 0 80)")
@@ -373,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     costs = cfgs["planner_costs"] or costs_from_hand(loop.world.description)
     cfgs["planner_costs"] = costs
     if not args.quiet:
-        print(f"demo: {cfgs['demo'].object}, tracker {cfgs['runner'].tracker}, goal rpy "
+        print(f"demo: {model.name}, tracker {cfgs['runner'].tracker}, goal rpy "
               f"{cfgs['demo'].goal_rpy_deg} deg ({final_errors(T0, T_goal)['rotation_deg']:.1f} deg away)", flush=True)
     from tqdm import tqdm
 
@@ -388,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         loop.on_action = progress
         res = loop.run(T_goal, cfgs["object_control"], costs)
     s = summary(res, cfgs, T0)
-    title = (f"{cfgs['demo'].object}, {cfgs['runner'].tracker} tracker: {s['status']} after {s['actions']} actions, "
+    title = (f"{model.name}, {cfgs['runner'].tracker} tracker: {s['status']} after {s['actions']} actions, "
              f"{res.sim_time_s:.1f} s")
     run_config = {name: dataclasses.asdict(c) for name, c in cfgs.items()}
     run_config["camera"] = {"T_cam_hand": loop.T_cam_hand.tolist(), "seed": cfgs["demo"].seed,
