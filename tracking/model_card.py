@@ -55,7 +55,8 @@ def resolve_mesh_source(source: str, folder: Path) -> str:
     directory, the model folder, or the repository root (the folder above ``models/``)."""
     if source.startswith("builtin:"):
         return source.split(":", 1)[1]
-    candidates = [Path(source), folder / source, folder.resolve().parents[1] / source]
+    above_models = folder.resolve().parents[1:2]  # empty for a folder just under the filesystem root
+    candidates = [Path(source), folder / source, *(p / source for p in above_models)]
     for c in candidates:
         if c.is_file():
             return str(c)
