@@ -370,3 +370,13 @@ def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames):
         nxt = tracker.update(make_frame(cube, wall, moved, j))
         assert nxt.state == "tracking"
     assert errors(nxt.T_cam_obj, moved)[0] < 1.0 and errors(nxt.T_cam_obj, moved)[1] < 1.0
+
+
+def test_card_mesh_lookup_in_a_folder_under_the_root(tmp_path, monkeypatch):
+    from tracking.model_card import resolve_mesh_source
+
+    monkeypatch.chdir(tmp_path)  # not found relative to the working directory
+
+    assert resolve_mesh_source("meshes/duck.ply", Path("/cube")) == "meshes/duck.ply"  # not found: as given
+    assert resolve_mesh_source("builtin:cube", Path("/cube")) == "cube"
+    assert resolve_mesh_source("tracking/icp.py", ROOT / "models" / "cube") == str(ROOT / "tracking" / "icp.py")
