@@ -165,8 +165,6 @@ def test_covariance_grows_on_predict_and_shrinks_on_update_by_hand():
     assert np.trace(kf.pose_covariance()) < np.trace(cov)
 
 
-@pytest.mark.xfail(strict=True, reason="PoseKalman.update(T, R) keeps R as the filter's noise for later updates "
-                                       "(tracking/kalman.py: self.kf.R = R); reported to the lead")
 def test_a_per_call_measurement_noise_does_not_stick():
     kf = PoseKalman(pose())
     default_R = kf.kf.R.copy()

@@ -102,11 +102,11 @@ class PoseKalman:
             self._fold()
         return self.T
 
-    def innovation(self, T_meas: np.ndarray) -> tuple[np.ndarray, float]:
-        """The measurement residual (6,) and its squared Mahalanobis distance."""
+    def innovation(self, T_meas: np.ndarray, R: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """The measurement residual (6,) and its squared Mahalanobis distance (noise R, default the filter's)."""
         z = self._measurement(T_meas)
         y = z - self.kf.H @ self.kf.x
-        S = self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R
+        S = self.kf.H @ self.kf.P @ self.kf.H.T + (self.kf.R if R is None else R)
         return y[:, 0], float((y.T @ np.linalg.solve(S, y))[0, 0])
 
     def _measurement(self, T_meas: np.ndarray) -> np.ndarray:
@@ -119,9 +119,7 @@ class PoseKalman:
         """Fuse a pose measurement (optionally with its own 6x6 noise covariance); returns False when the
         gate rejected it. After ``reset_after_rejections`` rejections in a row the filter is re-seeded at
         the measurement (the object really moved: a push, a regrasp)."""
-        if R is not None:
-            self.kf.R = R
-        _, d2 = self.innovation(T_meas)
+        _, d2 = self.innovation(T_meas, R)
         if d2 > self.cfg.gate_chi2:
             self.rejections += 1
             if self.rejections >= self.cfg.reset_after_rejections:
@@ -129,6 +127,6 @@ class PoseKalman:
                 return True
             return False
         self.rejections = 0
-        self.kf.update(self._measurement(T_meas))
+        self.kf.update(self._measurement(T_meas), R=R)  # filterpy uses R for this call only
         self._fold()
         return True

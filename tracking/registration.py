@@ -40,7 +40,8 @@ class RegistrationConfig:
     voxel_m: float = 0.004
     ransac_iterations: int = 60_000
     ransac_confidence: float = 0.999
-    attempts: int = 3
+    attempts: int = 5
+    good_enough: float = 0.95  # stop trying once a candidate's depth agreement reaches this
     min_agreement: float = 0.3
     remove_plane: bool = True  # drop the dominant plane (palm, table, wall) before matching
 
@@ -105,7 +106,7 @@ def register(depth: np.ndarray, intrinsics: Intrinsics, points_obj: np.ndarray, 
         score = depth_agreement(pts, depth, intrinsics)
         if score > best.agreement:
             best = RegistrationResult(T, score, float(result.fitness), score >= cfg.min_agreement)
-        if best.agreement > 0.6:
+        if best.agreement >= cfg.good_enough:
             break
     return best
 

@@ -125,6 +125,10 @@ class Tracker:
             if found.success:
                 T_cam_obj = self._by_appearance(frame, T_cam_obj)
         T_cam_obj = np.asarray(T_cam_obj, float)
+        R = T_cam_obj[:3, :3] if T_cam_obj.shape == (4, 4) else None
+        if R is None or not np.all(np.isfinite(T_cam_obj)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
+                or np.linalg.det(R) <= 0:
+            raise ValueError("Tracker.init: the first pose must be a finite 4x4 rigid transform (T_cam_obj, metres)")
         self.kf = PoseKalman(T_cam_obj, self.cfg.kalman)
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
@@ -142,9 +146,10 @@ class Tracker:
         if frame.index > self.last.frame_index + 1:
             flags += (f"dropped:{frame.index - self.last.frame_index - 1}",)
         dt = frame.t - self.last.t
-        if dt <= 0:
+        if dt <= 0:  # the frame keeps a time just after the last good one, so the next dt stays sane
             flags += ("time_backwards",)
             dt = self.cfg.nominal_dt_s
+            frame = Frame(frame.index, self.last.t + dt, frame.rgb, frame.depth, frame.intrinsics)
         timings: dict[str, float] = {}
         T_prior = self.kf.predict(dt) if self.cfg.use_kalman else self.last.T_cam_obj
         if "no_depth" in flags and self.last.state != "lost":  # nothing to measure: coast on the prediction
