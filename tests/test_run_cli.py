@@ -11,44 +11,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from synth_data.bop import read_scene
 from synth_data.errors import run_cli
 from synth_data.mesh import load_model
-from synth_data.pairs import PairConfig
-from synth_data.shards import write_json
-from tracking.model_card import CARD_NAME, WEIGHTS_NAME
-from tracking.network import NetConfig, TrackNet, count_parameters
 from tracking.poselog import POSE_LOG_HEADER, read_pose_log
 from tracking.run import main
 
 ROOT = Path(__file__).resolve().parents[1]
 N_FRAMES = 8
-
-
-def write_zero_motion_model(folder: Path) -> Path:
-    """A cube model folder in the real card format whose untrained network always answers 'no motion'
-    (the tracker is then ICP + Kalman): enough to run the CLI, in a second."""
-    from tracking.train import TrainConfig, model_card
-
-    net_cfg = NetConfig()
-    torch.manual_seed(0)
-    net = TrackNet(net_cfg)
-    for head in (net.head_t, net.head_r):
-        torch.nn.init.zeros_(head[-1].weight)
-        torch.nn.init.zeros_(head[-1].bias)
-    folder.mkdir(parents=True, exist_ok=True)
-    torch.save(net.state_dict(), folder / WEIGHTS_NAME)
-    card = model_card(load_model("cube"), {"units_flag": None, "scale_flag": None, "size_flag": None}, net_cfg,
-                      PairConfig(crop_px=net_cfg.crop_px), TrainConfig(epochs=0), {}, count_parameters(net))
-    write_json(folder / CARD_NAME, card)
-    return folder
-
-
-@pytest.fixture(scope="module")
-def model_dir(tmp_path_factory) -> Path:
-    return write_zero_motion_model(tmp_path_factory.mktemp("models") / "cube")
 
 
 @pytest.fixture(scope="module")

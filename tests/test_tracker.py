@@ -14,53 +14,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 
 from synth_data import clutter
 from synth_data.errors import InputError
 from synth_data.intrinsics import D415_640x480
 from synth_data.mesh import load_model
-from synth_data.pairs import PairConfig
 from synth_data.renderer import crop_window, render, render_crop
 from synth_data.sensor import noisy_depth, noisy_rgb
-from synth_data.shards import write_json
 from tracking.frame import Frame
 from tracking.model_card import CARD_NAME, WEIGHTS_NAME
-from tracking.network import NetConfig, TrackNet, count_parameters
 from tracking.tracker import PoseEstimate, Tracker, TrackerConfig, crop_frame
 
 CAM = D415_640x480
 ROOT = Path(__file__).resolve().parents[1]
 TRAINED = ROOT / "models" / "cube"
 DT = 1 / 60
-
-
-def write_zero_motion_model(folder: Path) -> Path:
-    """A cube model folder (weights.pt + card.json) whose network always answers 'no motion'."""
-    from tracking.train import TrainConfig, model_card
-
-    cube = load_model("cube")
-    net_cfg = NetConfig()
-    torch.manual_seed(0)
-    net = TrackNet(net_cfg)
-    for head in (net.head_t, net.head_r):
-        torch.nn.init.zeros_(head[-1].weight)
-        torch.nn.init.zeros_(head[-1].bias)
-    folder.mkdir(parents=True, exist_ok=True)
-    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()},
-               folder / WEIGHTS_NAME)
-    pair_cfg = PairConfig(crop_px=net_cfg.crop_px)
-    card = model_card(cube, {"units_flag": None, "scale_flag": None, "size_flag": None}, net_cfg, pair_cfg,
-                      TrainConfig(epochs=0), {"note": "untrained, zero output layers (tests)"},
-                      count_parameters(net))
-    write_json(folder / CARD_NAME, card)
-    return folder
-
-
-@pytest.fixture(scope="module")
-def model_dir(tmp_path_factory) -> Path:
-    return write_zero_motion_model(tmp_path_factory.mktemp("models") / "cube")
 
 
 @pytest.fixture(scope="module")
