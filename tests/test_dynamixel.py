@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass
 
 import pytest
@@ -210,7 +211,12 @@ def test_overload_holds_at_the_present_position(emu, desc):
         assert abs(event.held_at_ticks - 2300) <= 2
         assert emu.settle()
         assert abs(emu.servos[3].get(xm430.GOAL_POSITION) - 2300) <= 2
-        assert abs(hand.read_state().actuators[3].current_a) < desc.servo.overload_threshold_a
+        # the servo's profile set-point ran on past the obstacle and returns to the hold at profile speed,
+        # so the load falls within a bounded time (longer on a busy machine), not at once
+        deadline = time.monotonic() + 5.0
+        while abs(hand.read_state().actuators[3].current_a) >= desc.servo.overload_threshold_a:
+            assert time.monotonic() < deadline, "the held servo still draws overload current after 5 s"
+            time.sleep(0.05)
 
 
 @pytest.mark.timeout(60)
