@@ -42,7 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-icp", action="store_true", help="network only (ablation)")
     p.add_argument("--no-kalman", action="store_true", help="no Kalman filter (ablation)")
     p.add_argument("--out", type=Path, help="output folder (default runs/track/<time>)")
-    p.add_argument("--viz", action="store_true", help="live 3D view in rerun (needs rerun-sdk)")
+    p.add_argument("--viz", action="store_true",
+                   help="3D view in rerun (needs rerun-sdk): OUT/track.rrd, live too when a display is available")
     p.add_argument("--quiet", action="store_true", help="no live line")
     return p
 
@@ -120,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "run_config.json", {"argv": sys.argv[1:] if argv is None else argv, "init": init,
                                          "tracker": asdict(cfg), "model_card": tracker.tm.card})
-    viz = _rerun_logger(tracker) if args.viz else None
+    viz = _rerun_logger(tracker, out / "track.rrd") if args.viz else None
     last_print = [0.0]
     t0 = time.perf_counter()
 
@@ -164,20 +165,25 @@ def _take(frames, n: int):
         yield f
 
 
-def _rerun_logger(tracker: Tracker):
-    """A callback logging each estimate to rerun, or an InputError when rerun-sdk is not installed."""
+def _rerun_logger(tracker: Tracker, recording: Path):
+    """A callback logging each estimate to rerun: saved to ``recording`` (.rrd, open it with ``rerun FILE``),
+    and shown live when a display is available; InputError when rerun-sdk is not installed."""
     try:
         import rerun as rr
     except ImportError:
         raise InputError("--viz needs rerun-sdk: pip install 'qgait[viz]'") from None
-    rr.init("qgait-tracker", spawn=True)
+    import os
+
+    rr.init("qgait-tracker", spawn=bool(os.environ.get("DISPLAY")))
+    rr.save(str(recording))
     pts, _ = tracker.model.surface_samples(1500, seed=1)
 
     def log(est) -> None:
         T = est.T_cam_obj
-        rr.set_time_seconds("t", est.t)
+        rr.set_time("t", duration=float(est.t))
         rr.log("camera/object", rr.Points3D(pts @ T[:3, :3].T + T[:3, 3]))
-        rr.log("state", rr.TextLog(f"{est.state} {est.score:.2f}"))
+        rr.log("camera/object_origin", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        rr.log("state", rr.TextLog(f"{est.state} score {est.score:.2f}"))
 
     return log
 
