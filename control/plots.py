@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -21,6 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from control.demo_plots import atomic_save  # noqa: E402
 from control.object_control import ControlResult, ObjectControlConfig  # noqa: E402
 
 _MODE_STYLE = {"rot_x": ("o", "tab:red"), "rot_z": ("s", "tab:blue"), "trans_y": ("^", "tab:green"),
@@ -55,18 +54,7 @@ def plot_action_log(result: ControlResult, config: ObjectControlConfig, path: st
     ax1.set_title(title or f"ObjectControl: {result.status} after {result.n_actions} actions, "
                            f"{result.elapsed_s:.1f} s")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.stem, suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return atomic_save(fig, path)
 
 
 def _demo_run(seed: int, config: ObjectControlConfig) -> ControlResult:
