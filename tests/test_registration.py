@@ -111,9 +111,9 @@ def test_register_finds_the_cube_with_no_pose(cube, samples, scene, seed):
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-@pytest.mark.xfail(strict=False, reason="under D415 noise register() stops at the first candidate with agreement "
-                   "> 0.6 (0.62-0.66 ones are 2.6-6.3 mm off, a cube face flush with the wall scores 0.44 and "
-                   "passes min_agreement 0.3): 8 of 12 noisy trials within 5 mm; reported to the lead")
+@pytest.mark.xfail(strict=False, reason="under D415 noise register() is not always within 5 mm: with up to 5 RANSAC "
+                   "runs (stopping at 0.95 agreement) 11 of 12 trials were, and open3d's RANSAC is not repeatable "
+                   "under a seed (see test_register_is_repeatable), so a trial may still land 3-6 mm off")
 @pytest.mark.parametrize("noise_seed", [0, 1, 2, 3])
 def test_register_and_colours_with_d415_noise(cube, samples, plane, scene, noise_seed):
     T_true, _ = scene
