@@ -81,6 +81,11 @@ class PoseKalman:
         idx = [0, 1, 2, 6, 7, 8]
         return self.kf.P[np.ix_(idx, idx)].copy()
 
+    def set_rotation(self, R: np.ndarray) -> None:
+        """Replace the rotation estimate (3x3) and zero the angular velocity, keeping the translation state."""
+        self.R_ref = np.asarray(R, float).copy()
+        self.kf.x[6:12, 0] = 0.0
+
     def _fold(self) -> None:
         """Move the rotation error into the reference rotation."""
         self.R_ref = Rotation.from_rotvec(self.kf.x[6:9, 0]).as_matrix() @ self.R_ref
