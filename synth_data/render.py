@@ -92,10 +92,15 @@ def main(argv: list[str] | None = None) -> int:
     cfg = pair_config(args)
     if args.preview:
         from synth_data.preview import pair_sheet, write_png
+        from synth_data.shards import write_json
 
         maker = PairMaker(model, cfg, args.seed)
         rng = np.random.default_rng([args.seed, 1_000_003])
         write_png(args.out / "preview.png", pair_sheet([maker.make(rng) for _ in range(args.preview)]))
+        write_json(args.out / "preview_config.json",
+                   {"mesh": {"source": model.source, "sha256": model.sha256, "units": model.units,
+                             "scale": model.scale},
+                    "seed": args.seed, "pairs": args.preview, "pair_config": cfg.to_dict()})
         print(f"wrote {args.out / 'preview.png'}")
     if args.pairs:
         from synth_data.dataset import DatasetSpec, generate

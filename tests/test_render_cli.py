@@ -128,7 +128,9 @@ def test_preview_writes_a_contact_sheet_of_the_expected_size(tmp_path):
     img = cv2.imread(str(tmp_path / "preview.png"))
     # a 22 px header, then one row per pair of four 128 px tiles each with a 1 px frame
     assert img.shape == (22 + 4 * 130, 4 * 130, 3)
-    assert [p.name for p in tmp_path.iterdir()] == ["preview.png"]  # no .partial left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["preview.png", "preview_config.json"]  # no .partial
+    config = json.loads((tmp_path / "preview_config.json").read_text())
+    assert config["pairs"] == 4 and config["seed"] == 0 and config["pair_config"]["crop_px"] == 128
 
 
 def test_preview_in_process_for_the_sphere_at_a_smaller_crop(tmp_path):
