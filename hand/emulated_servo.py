@@ -119,6 +119,11 @@ class EmulatedServo:
         set_reg(self.table, reg, value)
 
 
+def reported_temperature(s: EmulatedServo) -> int:
+    """The Present Temperature register value (whole degrees Celsius) of a servo's modelled temperature."""
+    return int(np.clip(round(s.temperature), 0, 255))
+
+
 def step_servo(s: EmulatedServo, dt: float, model: ServoModel, rng: np.random.Generator) -> None:
     """Advance one servo by ``dt`` emulated seconds: motion, current, temperature, registers."""
     vmax = rpm_to_ticks_s(model.max_speed_rpm)
@@ -155,7 +160,7 @@ def step_servo(s: EmulatedServo, dt: float, model: ServoModel, rng: np.random.Ge
     amps = xm.current_units_to_amps(s.current)
     t_inf = model.ambient_c + model.thermal_rise_c_per_a2 * amps * amps
     s.temperature += (t_inf - s.temperature) * (1.0 - math.exp(-dt / model.thermal_tau_s))
-    if s.temperature >= s.get(xm.TEMPERATURE_LIMIT):
+    if reported_temperature(s) >= s.get(xm.TEMPERATURE_LIMIT):  # the servo compares what it reports
         raise_hardware_error(s, OVERHEATING_BIT)
     refresh_registers(s, model)
 
@@ -177,7 +182,7 @@ def refresh_registers(s: EmulatedServo, model: ServoModel) -> None:
     s.set(xm.PRESENT_CURRENT, round(s.current))
     pwm_limit = s.get(xm.PWM_LIMIT)
     s.set(xm.PRESENT_PWM, round(np.clip(s.current / xm.CURRENT_LIMIT.default * 885, -pwm_limit, pwm_limit)))
-    s.set(xm.PRESENT_TEMPERATURE, int(np.clip(round(s.temperature), 0, 255)))
+    s.set(xm.PRESENT_TEMPERATURE, reported_temperature(s))
     arrived = abs(s.get(xm.GOAL_POSITION) - s.position) < 1.0
     profiling = s.torque and abs(s.get(xm.GOAL_POSITION) - s.trajectory) >= 0.5
     # e-Manual: 1 while |Present Velocity| > Moving Threshold, and always while a profile is in progress

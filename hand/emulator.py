@@ -166,7 +166,7 @@ class BusEmulator:
         with self._lock:
             s = self._servo(servo_id)
             s.temperature = float(celsius)
-            if s.temperature >= s.get(xm.TEMPERATURE_LIMIT):
+            if es.reported_temperature(s) >= s.get(xm.TEMPERATURE_LIMIT):
                 es.raise_hardware_error(s, es.OVERHEATING_BIT)
             es.refresh_registers(s, self.model)
 

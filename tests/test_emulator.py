@@ -347,9 +347,14 @@ def test_sustained_stall_current_heats_the_servo_until_it_shuts_down():
         emu.block(1, 2048)
         ok_write(ph, port, 1, xm.GOAL_POSITION, 3000)  # stalled at Current Limit: 3.2 A
         temps = []
-        assert wait_until(lambda: temps.append(read(ph, port, 1, xm.PRESENT_TEMPERATURE)) or temps[-1] >= 80)
-        assert temps == sorted(temps) and temps[0] < 80
-        assert read(ph, port, 1, xm.HARDWARE_ERROR_STATUS) == 1 << 2
+
+        def latched() -> bool:  # at 600x the servo cools fast once it shuts down: wait for the latch itself
+            temps.append(read(ph, port, 1, xm.PRESENT_TEMPERATURE))
+            return read(ph, port, 1, xm.HARDWARE_ERROR_STATUS) == 1 << 2
+
+        assert wait_until(latched)
+        assert temps[0] < 60 and max(temps) >= 75  # it heated up to the limit (80 C) before it latched
+        assert temps[: temps.index(max(temps)) + 1] == sorted(temps[: temps.index(max(temps)) + 1])
         assert read(ph, port, 1, xm.TORQUE_ENABLE) == 0
         # torque off: no current, it cools back toward ambient
         assert wait_until(lambda: read(ph, port, 1, xm.PRESENT_TEMPERATURE) < 40)
