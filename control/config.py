@@ -40,15 +40,16 @@ class ConfigError(ValueError):
     """A config file or override is unreadable or names something that does not exist."""
 
 
-def _build(cls: type, values: dict[str, Any], where: str):
-    """Instantiate dataclass ``cls`` from ``values`` (lists become tuples), naming ``where`` in errors."""
+def build(cls: type, values: dict[str, Any], where: str, base: Any = None):
+    """Dataclass ``cls`` from ``values`` over ``base`` (or the defaults); lists become tuples; an unknown key
+    or a bad value is a ConfigError naming ``where``."""
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown} for {cls.__name__}; known: {sorted(names)}")
     clean = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     try:
-        return cls(**clean)
+        return dataclasses.replace(base, **clean) if base is not None else cls(**clean)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from None
 
@@ -87,7 +88,7 @@ def load_configs(path: str | Path | None = None, overrides: list[str] | None = N
         if section not in SECTIONS:
             raise ConfigError(f"override {text!r}: unknown section {section!r}; known: {sorted(SECTIONS)}")
         raw.setdefault(section, {})[key] = value
-    return {name: _build(cls, raw.get(name, {}), where) for name, cls in SECTIONS.items()}
+    return {name: build(cls, raw.get(name, {}), where) for name, cls in SECTIONS.items()}
 
 
 def config_dict(cfg: Any) -> dict[str, Any]:

@@ -44,7 +44,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from control import demo_plots
-from control.config import parse_override
+from control.config import ConfigError, build, parse_override
 from control.object_control import ObjectControlConfig
 from control.plots import plot_action_log
 from control.runner import ClosedLoop, LoopResult, RunnerConfig, costs_from_hand, final_errors, tracker_accuracy
@@ -105,16 +105,11 @@ SECTIONS = {"demo": DemoConfig, "sim": SimConfig, "runner": RunnerConfig, "objec
 
 
 def _build(cls: type, base, values: dict, where: str):
-    """``base`` (or the defaults) with ``values`` replaced; lists become tuples; unknown keys are errors."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise InputError(f"{where}: unknown key(s) {unknown} for [{cls.__name__}]; known: {sorted(names)}")
-    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    """``base`` (or the defaults) with ``values`` replaced (control.config.build), bad input as InputError."""
     try:
-        return dataclasses.replace(base, **clean) if base is not None else cls(**clean)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{where}: {e}") from None
+        return build(cls, values, where, base)
+    except ConfigError as e:
+        raise InputError(str(e)) from None
 
 
 def load_config(args: argparse.Namespace) -> dict:

@@ -40,3 +40,15 @@ def write_zero_motion_model(folder: Path) -> Path:
 def model_dir(tmp_path_factory) -> Path:
     """A zero-motion cube model (see write_zero_motion_model), made once per test session."""
     return write_zero_motion_model(tmp_path_factory.mktemp("models") / "cube")
+
+
+@pytest.fixture(scope="session")
+def cube():
+    """The builtin cube model."""
+    return load_model("cube")
+
+
+@pytest.fixture(scope="session")
+def samples(cube):
+    """2500 surface samples (points, normals) of the cube, seed 0."""
+    return cube.surface_samples(2500, seed=0)

@@ -5,20 +5,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from synth_data.intrinsics import D415_640x480, Intrinsics
-from synth_data.mesh import load_model
 from synth_data.pairs import perturb_pose
 from synth_data.renderer import render
 from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
-
-
-@pytest.fixture(scope="module")
-def cube():
-    return load_model("cube")
-
-
-@pytest.fixture(scope="module")
-def samples(cube):
-    return cube.surface_samples(2500, seed=0)
 
 
 @pytest.fixture(scope="module")

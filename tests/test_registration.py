@@ -6,7 +6,6 @@ from scipy.spatial.transform import Rotation
 
 from synth_data import clutter
 from synth_data.intrinsics import D415_640x480
-from synth_data.mesh import load_model
 from synth_data.renderer import Light, crop_window, render
 from synth_data.sensor import noisy_depth, noisy_rgb
 from tracking.frame import Frame
@@ -16,16 +15,6 @@ from tracking.tracker import crop_frame
 
 CAM = D415_640x480
 WHOLE_VIEW = Workspace(centre=(0.0, 0.0, 0.75), half_extents=(0.75, 0.75, 0.75))  # what Tracker.init searches
-
-
-@pytest.fixture(scope="module")
-def cube():
-    return load_model("cube")
-
-
-@pytest.fixture(scope="module")
-def samples(cube):
-    return cube.surface_samples(2500, seed=0)
 
 
 @pytest.fixture(scope="module")
