@@ -8,10 +8,9 @@ from synth_data import clutter
 from synth_data.intrinsics import D415_640x480
 from synth_data.renderer import Light, crop_window, render
 from synth_data.sensor import noisy_depth, noisy_rgb
-from tracking.frame import Frame
+from tracking.frame import Frame, crop_frame
 from tracking.icp import depth_agreement, facing_points
 from tracking.registration import Workspace, colour_error, disambiguate, octahedral_rotations, register
-from tracking.tracker import crop_frame
 
 CAM = D415_640x480
 WHOLE_VIEW = Workspace(centre=(0.0, 0.0, 0.75), half_extents=(0.75, 0.75, 0.75))  # what Tracker.init searches

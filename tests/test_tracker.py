@@ -22,9 +22,9 @@ from synth_data.intrinsics import D415_640x480
 from synth_data.mesh import load_model
 from synth_data.renderer import crop_window, render, render_crop
 from synth_data.sensor import noisy_depth, noisy_rgb
-from tracking.frame import Frame
+from tracking.frame import Frame, crop_frame
 from tracking.model_card import CARD_NAME, WEIGHTS_NAME
-from tracking.tracker import PoseEstimate, Tracker, TrackerConfig, crop_frame
+from tracking.tracker import PoseEstimate, Tracker, TrackerConfig
 
 CAM = D415_640x480
 ROOT = Path(__file__).resolve().parents[1]

@@ -221,10 +221,12 @@ def table(rows: dict[str, dict], skipped: dict[str, str]) -> str:
     return text
 
 
-ABLATION = {"network": {"use_icp": False, "use_kalman": False},
-            "network+ICP": {"use_icp": True, "use_kalman": False},
-            "network+ICP+Kalman": {"use_icp": True, "use_kalman": True}}
-"""The ablation's tracker variants (TrackerConfig fields); the last is the shipped configuration."""
+ABLATION = {"network": {"use_icp": False, "use_photometric": False, "use_kalman": False},
+            "network+ICP": {"use_icp": True, "use_photometric": False, "use_kalman": False},
+            "network+ICP+photometric": {"use_icp": True, "use_photometric": True, "use_kalman": False},
+            "network+ICP+photometric+Kalman": {"use_icp": True, "use_photometric": True, "use_kalman": True}}
+"""The ablation's tracker variants (TrackerConfig fields); the last is the shipped configuration. The
+photometric step acts only on textured symmetric objects (the sphere): elsewhere its row repeats ICP's."""
 
 
 def make_variant(model_dir: Path, variant: str) -> PoseTracker:

@@ -1,9 +1,10 @@
-"""The unit of data between a camera and the tracker: one aligned RGB-D frame with its timestamp."""
+"""The unit of data between a camera and the tracker: one aligned RGB-D frame with its timestamp, and its crops."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from synth_data.intrinsics import Intrinsics
@@ -23,3 +24,16 @@ class Frame:
     rgb: np.ndarray
     depth: np.ndarray
     intrinsics: Intrinsics
+
+
+def crop_frame(frame: Frame, window: tuple[float, float, float], out_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """The square window (x0, y0, side) of a frame resampled to out_px: RGB bilinear, depth nearest."""
+    x0, y0, side = window
+    s = side / out_px
+    M = np.array([[s, 0.0, x0 + 0.5 * s - 0.5], [0.0, s, y0 + 0.5 * s - 0.5]])
+    flags = cv2.WARP_INVERSE_MAP
+    rgb = cv2.warpAffine(frame.rgb, M, (out_px, out_px), flags=cv2.INTER_LINEAR | flags,
+                         borderMode=cv2.BORDER_CONSTANT)
+    depth = cv2.warpAffine(frame.depth, M, (out_px, out_px), flags=cv2.INTER_NEAREST | flags,
+                           borderMode=cv2.BORDER_CONSTANT)
+    return rgb, depth

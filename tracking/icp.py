@@ -22,7 +22,8 @@ class ICPConfig:
     """ICP settings: distances in metres."""
 
     max_correspondence_m: float = 0.006
-    iterations: int = 15
+    iterations: int = 30
+    relative_rmse: float = 1e-5  # stop once an iteration changes the inlier RMSE (and fitness) by less than this
     kernel_scale_m: float = 0.003  # Tukey kernel on point-to-plane residuals
     depth_gate_m: float = 0.015  # observed points farther than this from the rendered surface are ignored
     max_points: int = 1200
@@ -79,7 +80,9 @@ def refine(obs_points: np.ndarray, model_points: np.ndarray, model_normals: np.n
     target.normals = o3d.utility.Vector3dVector(model_normals)
     estimation = _REG.TransformationEstimationPointToPlane(_REG.TukeyLoss(k=cfg.kernel_scale_m))
     result = _REG.registration_icp(source, target, cfg.max_correspondence_m, np.eye(4), estimation,
-                                   _REG.ICPConvergenceCriteria(max_iteration=cfg.iterations))
+                                   _REG.ICPConvergenceCriteria(relative_fitness=cfg.relative_rmse,
+                                                                               relative_rmse=cfg.relative_rmse,
+                                                                               max_iteration=cfg.iterations))
     T_corr = np.asarray(result.transformation)  # maps observed points onto the model at T_cam_obj
     T_new = np.linalg.inv(T_corr) @ T_cam_obj
     return ICPResult(T_new, float(result.fitness), float(result.inlier_rmse), len(obs_points),

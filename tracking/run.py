@@ -41,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, help="stop after this many frames")
     p.add_argument("--no-icp", action="store_true", help="network only (ablation)")
     p.add_argument("--no-kalman", action="store_true", help="no Kalman filter (ablation)")
+    p.add_argument("--no-photometric", action="store_true",
+                   help="no colour alignment of a textured symmetric object's rotation (ablation)")
     p.add_argument("--out", type=Path, help="output folder (default runs/track/<time>)")
     p.add_argument("--viz", action="store_true",
                    help="3D view in rerun (needs rerun-sdk): OUT/track.rrd, live too when a display is available")
@@ -105,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError(f"--frames {args.frames}: give at least 1 frame (or leave it out for all)")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out {args.out} exists and is not a folder; give an output folder")
-    cfg = TrackerConfig(use_icp=not args.no_icp, use_kalman=not args.no_kalman)
+    cfg = TrackerConfig(use_icp=not args.no_icp, use_kalman=not args.no_kalman,
+                        use_photometric=not args.no_photometric)
     tracker = Tracker(args.model, cfg=cfg, mesh=args.mesh)
     source, gt_pose = open_camera(args)
     init = args.init or ("gt" if gt_pose is not None else "registration")

@@ -25,11 +25,12 @@ import torch
 from synth_data.intrinsics import Intrinsics
 from synth_data.pairs import perturb_pose
 from synth_data.renderer import Light, crop_window, render
-from tracking.frame import Frame
+from tracking.frame import Frame, crop_frame
 from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 from tracking.kalman import KalmanConfig, PoseKalman
 from tracking.model_card import load_tracker_model
 from tracking.network import decode_output, encode_rgbd
+from tracking.photometric import PhotometricConfig, has_texture, refine_rotation
 from tracking.registration import RegistrationConfig, Workspace, colour_error, disambiguate, register
 
 STATES = ("tracking", "lost", "recovered")
@@ -41,7 +42,9 @@ class TrackerConfig:
 
     use_icp: bool = True
     use_kalman: bool = True
-    extra_iterations: int = 2  # further network (+ICP) steps on a frame whose result the depth does not confirm
+    use_photometric: bool = True  # colour alignment of the rotation, for textured symmetric objects only
+    extra_iterations: int = 1  # further network (+ICP) steps on a frame whose result the depth does not confirm
+    retry_below_score: float = 0.2  # ... that is, whose depth agreement is below this
     samples: int = 2500  # model surface samples for ICP and scoring
     score_tolerance_m: float = 0.01
     icp_score_margin: float = 0.02  # ICP's pose is kept unless the depth agrees with it this much less
@@ -53,6 +56,7 @@ class TrackerConfig:
     icp: ICPConfig = field(default_factory=ICPConfig)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
 
 
 @dataclass
@@ -70,19 +74,6 @@ class PoseEstimate:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def crop_frame(frame: Frame, window: tuple[float, float, float], out_px: int) -> tuple[np.ndarray, np.ndarray]:
-    """The square window (x0, y0, side) of a frame resampled to out_px: RGB bilinear, depth nearest."""
-    x0, y0, side = window
-    s = side / out_px
-    M = np.array([[s, 0.0, x0 + 0.5 * s - 0.5], [0.0, s, y0 + 0.5 * s - 0.5]])
-    flags = cv2.WARP_INVERSE_MAP
-    rgb = cv2.warpAffine(frame.rgb, M, (out_px, out_px), flags=cv2.INTER_LINEAR | flags,
-                         borderMode=cv2.BORDER_CONSTANT)
-    depth = cv2.warpAffine(frame.depth, M, (out_px, out_px), flags=cv2.INTER_NEAREST | flags,
-                           borderMode=cv2.BORDER_CONSTANT)
-    return rgb, depth
-
-
 class Tracker:
     """Tracks one object with a trained model (see module docstring)."""
 
@@ -98,6 +89,8 @@ class Tracker:
         self.centre = self.model.bounding_sphere[0]
         self.light = Light()
         self.rng = np.random.default_rng(0)
+        # depth cannot see a symmetric object's rotation; its texture can
+        self.photometric = cfg.use_photometric and self.model.symmetric and has_texture(self.model)
         self.kf: PoseKalman | None = None
         self.last: PoseEstimate | None = None
         self.last_good_T: np.ndarray | None = None
@@ -276,8 +269,12 @@ class Tracker:
                     T_step, step_score = T_icp, icp_score
             if step_score > score:
                 T, score = T_step, step_score
-            if score >= self.cfg.min_score * 2:
+            if score >= self.cfg.retry_below_score:
                 break
+        if self.photometric and score >= self.cfg.min_score:
+            t0 = time.perf_counter()
+            T = refine_rotation(self.model, T, frame, self.intrinsics, self.centre, self.cfg.photometric).T_cam_obj
+            timings["photometric"] = time.perf_counter() - t0
         return T, score
 
     def _lost_or_recover(self, frame: Frame, T_prior: np.ndarray, flags: tuple[str, ...],

@@ -1,0 +1,148 @@
+"""tracking.photometric: the rotation Jacobian, recovering a textured sphere's rotation from colour alone
+under another light and the D415 noise, refusing what colour cannot show, and the tracker using it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from synth_data import clutter
+from synth_data.intrinsics import D415_640x480
+from synth_data.mesh import load_model
+from synth_data.renderer import Light, render
+from synth_data.sensor import noisy_depth, noisy_rgb
+from tracking.frame import Frame
+from tracking.model_card import WEIGHTS_NAME
+from tracking.photometric import has_texture, refine_rotation, rotate_about, rotation_jacobian
+from tracking.tracker import Tracker, TrackerConfig
+
+CAM = D415_640x480
+SPHERE_MODEL = Path(__file__).resolve().parents[1] / "models" / "sphere"
+OBS_LIGHT = Light(direction=(-0.4, 0.3, 1.0), diffuse=0.8, ambient=0.3)  # not the tracker's default light
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return load_model("sphere")
+
+
+def sphere_pose(seed: int, z: float = 0.5) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = [0.02, -0.01, z]
+    return T
+
+
+def observed(model, T: np.ndarray, rng: np.random.Generator, index: int = 0, occluder: bool = False) -> Frame:
+    """A D415-noisy frame of the model at T under OBS_LIGHT, optionally with a finger across its front."""
+    models, poses = [model], [T]
+    if occluder:
+        finger = clutter.finger_model()
+        F = np.eye(4)
+        F[:3, :3] = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+        F[:3, 3] = T[:3, 3] + [0.0, 0.0, -0.045]
+        models.append(finger)
+        poses.append(F)
+    ren = render(models, poses, CAM, light=OBS_LIGHT)
+    return Frame(index, index / 60, noisy_rgb(ren.rgb, rng), noisy_depth(ren.depth, ren.normals, CAM, rng), CAM)
+
+
+def angle_deg(A: np.ndarray, B: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(A[:3, :3] @ B[:3, :3].T).magnitude()))
+
+
+def test_rotation_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    c = np.array([0.01, -0.02, 0.5])
+    pts = c + rng.normal(scale=0.02, size=(20, 3))
+    J = rotation_jacobian(pts, c, CAM)
+    for axis in range(3):
+        w = np.zeros(3)
+        w[axis] = 1e-6
+        moved = c + (pts - c) @ Rotation.from_rotvec(w).as_matrix().T
+        numeric = (CAM.project(moved) - CAM.project(pts)) / 1e-6
+        np.testing.assert_allclose(J[:, :, axis], numeric, rtol=1e-4, atol=1e-3)
+
+
+def test_rotate_about_keeps_the_centre_in_place():
+    T = sphere_pose(1)
+    centre = np.array([0.01, 0.0, -0.02])
+    out = rotate_about(T, np.array([0.1, -0.2, 0.05]), centre)
+    np.testing.assert_allclose(out[:3, :3] @ centre + out[:3, 3], T[:3, :3] @ centre + T[:3, 3], atol=1e-12)
+    assert angle_deg(out, T) == pytest.approx(np.degrees(np.linalg.norm([0.1, -0.2, 0.05])), rel=1e-6)
+
+
+def test_has_texture(sphere):
+    assert has_texture(sphere) and has_texture(load_model("cube"))
+    assert not has_texture(clutter.finger_model())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_recovers_the_rotation_of_the_sphere_from_colour(sphere, seed):
+    """Started 3-7 deg off about a random axis, under another light than the albedo's, through the D415 model:
+    back within 1 deg, the centre untouched."""
+    rng = np.random.default_rng(seed)
+    T_true = sphere_pose(seed, z=rng.uniform(0.35, 0.7))
+    frame = observed(sphere, T_true, rng)
+    axis = rng.normal(size=3)
+    start = rotate_about(T_true, axis / np.linalg.norm(axis) * np.radians(rng.uniform(3, 7)), np.zeros(3))
+    res = refine_rotation(sphere, start, frame, CAM, np.zeros(3))
+    assert res.accepted and res.residual_after < res.residual_before
+    assert angle_deg(res.T_cam_obj, T_true) < 1.0, (angle_deg(start, T_true), angle_deg(res.T_cam_obj, T_true))
+    np.testing.assert_allclose(res.T_cam_obj[:3, 3], start[:3, 3], atol=1e-12)
+
+
+def test_a_finger_in_front_is_left_out(sphere):
+    rng = np.random.default_rng(7)
+    T_true = sphere_pose(7)
+    frame = observed(sphere, T_true, rng, occluder=True)
+    start = rotate_about(T_true, np.radians([4.0, -2.0, 1.0]), np.zeros(3))
+    res = refine_rotation(sphere, start, frame, CAM, np.zeros(3))
+    assert res.accepted and angle_deg(res.T_cam_obj, T_true) < 1.0, angle_deg(res.T_cam_obj, T_true)
+
+
+def test_nothing_to_align_leaves_the_pose_alone(sphere):
+    """No object in the frame (only far background depth): no pixel passes the depth gate, the pose is kept."""
+    T = sphere_pose(3)
+    frame = Frame(0, 0.0, np.full((480, 640, 3), 128, np.uint8), np.full((480, 640), 1.5, np.float32), CAM)
+    res = refine_rotation(sphere, T, frame, CAM, np.zeros(3))
+    assert not res.accepted and res.pixels == 0
+    np.testing.assert_array_equal(res.T_cam_obj, T)
+
+
+def test_a_blank_object_is_not_turned(sphere):
+    """Depth says the sphere is there but its colours are flat grey: the residual cannot go down, so the pose
+    stays what it was (a rotation colour cannot see is not made up)."""
+    T = sphere_pose(5)
+    ren = render(sphere, T, CAM)
+    frame = Frame(0, 0.0, np.full((480, 640, 3), 128, np.uint8), ren.depth, CAM)
+    start = rotate_about(T, np.radians([3.0, 0.0, 0.0]), np.zeros(3))
+    res = refine_rotation(sphere, start, frame, CAM, np.zeros(3))
+    assert angle_deg(res.T_cam_obj, start) < 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not (SPHERE_MODEL / WEIGHTS_NAME).is_file(), reason="models/sphere/weights.pt absent")
+def test_tracker_follows_a_turning_sphere_only_with_photometric(sphere):
+    """models/sphere on 30 frames of the sphere turning 1.5 deg/frame: the network alone falls several degrees
+    behind; with the photometric step the rotation stays within 1.5 deg on average."""
+    axis = np.array([0.2, 1.0, 0.3]) / np.linalg.norm([0.2, 1.0, 0.3])
+
+    def pose(k: int) -> np.ndarray:
+        T = sphere_pose(11, z=0.45)
+        T[:3, :3] = Rotation.from_rotvec(axis * np.radians(1.5 * k)).as_matrix() @ T[:3, :3]
+        return T
+
+    rng = np.random.default_rng(11)
+    frames = [observed(sphere, pose(k), rng, index=k) for k in range(30)]
+    mean_err = {}
+    for use in (False, True):
+        tracker = Tracker(SPHERE_MODEL, CAM, TrackerConfig(use_photometric=use))
+        tracker.init(frames[0], pose(0))
+        errs = [angle_deg(tracker.update(f).T_cam_obj, pose(f.index)) for f in frames[1:]]
+        mean_err[use] = float(np.mean(errs))
+    assert mean_err[True] < 1.5 and mean_err[False] > 2 * mean_err[True], mean_err
