@@ -148,6 +148,12 @@ def distractor_model(rng: np.random.Generator) -> ObjectModel:
     return model
 
 
+def distractor_pool(rng: np.random.Generator, n: int) -> list[ObjectModel]:
+    """``n`` random distractors (distractor_model), drawn once per data set and reused across pairs, so that
+    each has its ray-casting structure built once per process rather than once per pair."""
+    return [distractor_model(rng) for _ in range(n)]
+
+
 def distractor_pose(centre_cam: np.ndarray, radius: float, rng: np.random.Generator) -> np.ndarray:
     """A random pose near an object (centre, radius in metres), beside, behind, or now and then in front."""
     T = np.eye(4)

@@ -21,6 +21,11 @@ from synth_data.shards import json_round_trip, read_npz, write_json, write_npz
 
 FORMAT = "qgait-pairs/1"
 
+PAIR_SHARD_STORED = frozenset({"obs_rgb"})
+"""Pair arrays written uncompressed: the noisy observed colour crop deflates by only ~25 % for ~0.9 ms a pair."""
+PAIR_SHARD_LEVEL = 1
+"""zlib level of the other pair arrays: ~2.5x cheaper than the default 6 for a file ~2 % larger."""
+
 
 @dataclass(frozen=True)
 class DatasetSpec:
@@ -64,7 +69,8 @@ def _make_shard(job: tuple[int, int, int, str]) -> int:
     index, size, seed, path = job
     rng = np.random.default_rng([seed, index])
     maker: PairMaker = _WORKER["maker"]
-    write_npz(path, stack_pairs([maker.make(rng) for _ in range(size)]))
+    write_npz(path, stack_pairs([maker.make(rng) for _ in range(size)]), level=PAIR_SHARD_LEVEL,
+              stored=PAIR_SHARD_STORED)
     return size
 
 

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from synth_data import clutter
 from synth_data.intrinsics import D415_640x480, Intrinsics
 from synth_data.mesh import ObjectModel
-from synth_data.renderer import Light, crop_window, render
+from synth_data.renderer import Light, cast_target, crop_window, render
 from synth_data.sensor import D415Model, noisy_depth, noisy_rgb
 
 
@@ -34,6 +34,7 @@ class PairConfig:
     centre_region: float = 0.6  # the object's centre projects inside this central fraction of the image
     fingers: tuple[int, int] = (0, 4)  # number of Model Q fingertips, inclusive range
     distractors: tuple[int, int] = (0, 3)
+    distractor_pool: int = 256  # distinct random distractor objects per data set, drawn from per pair
     background_prob: float = 0.9  # else no background (no return, black)
     background_pool: int = 24  # distinct random background textures per data set
     light_diffuse: tuple[float, float] = (0.3, 1.0)
@@ -102,7 +103,8 @@ def random_light(cfg: PairConfig, rng: np.random.Generator) -> Light:
 
 
 class PairMaker:
-    """Draws training pairs of one object; holds the background pool, which depends only on the seed."""
+    """Draws training pairs of one object; holds the background and distractor pools, which depend only on
+    the seed, and builds their ray-casting structures once."""
 
     def __init__(self, model: ObjectModel, cfg: PairConfig, seed: int):
         self.model, self.cfg = model, cfg
@@ -110,8 +112,11 @@ class PairMaker:
         self.backgrounds = [clutter.textured_plane(clutter.random_texture(pool_rng), name=f"bg{k}",
                                                    repeats=float(pool_rng.uniform(1, 8)))
                             for k in range(cfg.background_pool)]
+        self.distractors = clutter.distractor_pool(np.random.default_rng([seed, 7_778]), max(cfg.distractor_pool, 1))
         self.finger = clutter.finger_model()
         self.render_light = Light()
+        for m in [model, self.finger, *self.backgrounds, *self.distractors]:
+            cast_target(m)  # built now, not during the first pairs
 
     def make(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """One pair: obs_rgb, obs_depth (metres), ren_rgb, ren_depth (metres), d_t, d_rot, T_A, T_B, window
@@ -131,7 +136,7 @@ class PairMaker:
             models.append(self.finger)
             poses.append(clutter.place_finger(centre_B, radius, rng))
         for _ in range(int(rng.integers(cfg.distractors[0], cfg.distractors[1] + 1))):
-            models.append(clutter.distractor_model(rng))
+            models.append(self.distractors[int(rng.integers(len(self.distractors)))])
             poses.append(clutter.distractor_pose(centre_B, radius, rng))
         if rng.random() < cfg.background_prob:
             models.append(self.backgrounds[int(rng.integers(len(self.backgrounds)))])
@@ -140,8 +145,8 @@ class PairMaker:
         ren = render(model, T_A, crop_cam, light=self.render_light, nthreads=1)
         pixel_scale = crop_cam.fx / cfg.intrinsics.fx
         return {
-            "obs_rgb": noisy_rgb(obs.rgb, rng, cfg.sensor, pixel_scale),
-            "obs_depth": noisy_depth(obs.depth, obs.normals, crop_cam, rng, cfg.sensor),
+            "obs_rgb": noisy_rgb(obs.rgb, rng, cfg.sensor, pixel_scale, fast_noise=True),
+            "obs_depth": noisy_depth(obs.depth, obs.normals, crop_cam, rng, cfg.sensor, fast_noise=True),
             "ren_rgb": ren.rgb,
             "ren_depth": ren.depth,
             "d_t": d_t.astype(np.float32),

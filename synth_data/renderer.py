@@ -2,8 +2,10 @@
 
 Each model is put in its own ray-casting scene once per process, in its model frame; a render
 transforms the camera rays into each object's frame instead of moving geometry, so a new pose costs
-nothing to set up. Rays are cast only inside each object's projected bounding sphere, and a crop
-window is rendered directly at its own resolution (rays only for its pixels).
+nothing to set up. Rays are cast only inside the cone that each object's bounding sphere subtends,
+and a crop window is rendered directly at its own resolution (rays only for its pixels). Flat textured
+rectangles (background planes) are not ray cast at all: their depth and texture coordinates are worked
+out analytically for the whole pixel grid (synth_data.plane_cast). Models are composited by nearest depth.
 
 Depth is z in the camera frame (OpenCV: x right, y down, z forward), metres, 0 where no surface is
 hit. Shading is Lambertian plus ambient under one directional light, on the texture, vertex colour or
@@ -12,6 +14,7 @@ plain colour of the hit triangle (sampled through the hit's barycentric coordina
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -21,6 +24,10 @@ import open3d as o3d
 
 from synth_data.intrinsics import Intrinsics
 from synth_data.mesh import ObjectModel
+from synth_data.plane_cast import cast_rectangle, rectangle_of
+from synth_data.shading import colour_lut, face_shading, sample_texture, shade_hits, texture_maps
+
+__all__ = ["Light", "RenderResult", "cast_target", "crop_window", "render", "render_crop", "sample_texture"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,7 @@ class _CastTarget:
         self.face_texture = model.face_texture
         self.textures = [np.ascontiguousarray(t, dtype=np.uint8) for t in model.textures]
         self.centre, self.radius = model.bounding_sphere
+        self.hull = _hull_vertices(model.vertices)
         # precomputed for shading: per-corner normals, or per-face normals where the mesh is flat shaded
         # (every corner normal equals its face's normal: boxes with split vertices, planes, the cube)
         tri = model.vertices[model.faces]
@@ -78,6 +86,19 @@ class _CastTarget:
             fuv = self.face_uv.astype(np.float32)
             self.uv_basis = np.ascontiguousarray(np.concatenate([fuv[:, 0], fuv[:, 1] - fuv[:, 0],
                                                                  fuv[:, 2] - fuv[:, 0]], axis=1))
+        # a flat rectangle with at most one texture is intersected analytically instead of by Embree
+        self.rectangle = rectangle_of(model) if self.flat and (self.face_texture is None
+                                                               or self.single_texture) else None
+
+
+def _hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """The vertices (K, 3) of the convex hull of a mesh's vertices (all of them for flat or degenerate sets)."""
+    try:
+        from scipy.spatial import ConvexHull
+
+        return np.ascontiguousarray(vertices[ConvexHull(vertices).vertices], dtype=float)
+    except Exception:  # flat point sets (planes) have no 3D hull
+        return np.ascontiguousarray(vertices, dtype=float)
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -91,37 +112,22 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 _TARGETS: dict[str, _CastTarget] = {}
+_MAX_TARGETS = 512
+"""Cached models per process: a pair maker's object, finger, background pool and distractor pool fit."""
+_MAX_CACHED_FACES = 4_000_000
+"""Beyond this many triangles in the cache, the least recently used models are dropped."""
 
 
 def cast_target(model: ObjectModel) -> _CastTarget:
     """The cached ray-casting structures of a model in this process (built on first use)."""
     target = _TARGETS.pop(model.uid, None)
     if target is None:
-        while len(_TARGETS) >= 64:  # least recently used first: the object, used every pair, stays
-            _TARGETS.pop(next(iter(_TARGETS)))
         target = _CastTarget(model)
+        faces = sum(len(t.faces) for t in _TARGETS.values()) + len(target.faces)
+        while _TARGETS and (len(_TARGETS) >= _MAX_TARGETS or faces > _MAX_CACHED_FACES):
+            faces -= len(_TARGETS.pop(next(iter(_TARGETS))).faces)  # least recently used first
     _TARGETS[model.uid] = target  # (re)inserted last = most recently used
     return target
-
-
-def sample_texture(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples (N, 3) float32 in [0, 1] of a uint8 image (H, W, 3) at texture coordinates uv (N, 2),
-    OpenGL convention (v up), wrapping at the borders."""
-    h, w = image.shape[:2]
-    n = len(uv)
-    # cv2.remap wants maps under 32767 in each dimension: lay the N samples out as rows of _REMAP_ROW
-    rows = max(1, -(-n // _REMAP_ROW))
-    width = _REMAP_ROW if n > _REMAP_ROW else max(n, 1)
-    map_x = np.zeros(rows * width, np.float32)
-    map_y = np.zeros(rows * width, np.float32)
-    map_x[:n] = (uv[:, 0].astype(np.float32) % 1.0) * w - 0.5
-    map_y[:n] = ((1.0 - uv[:, 1].astype(np.float32)) % 1.0) * h - 0.5
-    out = cv2.remap(image, map_x.reshape(rows, width), map_y.reshape(rows, width), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_WRAP)
-    return out.reshape(-1, 3)[:n].astype(np.float32) * (1.0 / 255.0)
-
-
-_REMAP_ROW = 4096
 
 
 def _sphere_window(centre_cam: np.ndarray, radius: float, cam: Intrinsics) -> tuple[int, int, int, int] | None:
@@ -147,81 +153,143 @@ def _sphere_window(centre_cam: np.ndarray, radius: float, cam: Intrinsics) -> tu
     return x0, x1, y0, y1
 
 
-def _shade(target: _CastTarget, prim: np.ndarray, bary: np.ndarray, R_cam_obj: np.ndarray,
-           dirs_cam: np.ndarray, light: Light, origin_obj: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Colour (N, 3) float in [0, 1] and camera-frame unit normals (N, 3) of hits on one model.
-
-    ``origin_obj`` is the camera centre in the model frame (needed for flat-shaded models, whose side
-    facing the camera is then decided once per face)."""
-    u, v = bary[:, :1], bary[:, 1:2]
-    R32 = R_cam_obj.T.astype(np.float32)
-    to_light = -np.asarray(light.direction, np.float32)
-    to_light /= np.linalg.norm(to_light)
-    if target.flat and origin_obj is not None:
-        # one normal per face: rotate, turn toward the camera and light each face once, then gather
-        fn_cam = target.face_normals @ R32
-        back = np.einsum("md,md->m", origin_obj[None, :] - target.face_point, target.face_normals) < 0
-        fn_cam[back] *= -1.0
-        shade = (light.ambient + light.diffuse * np.clip(fn_cam @ to_light, 0.0, None)).astype(np.float32)
-        n_cam = np.take(fn_cam, prim, axis=0)
-        shade_px = shade[prim][:, None]
-    else:
-        w0 = 1.0 - u - v
-        cn = target.corner_normals if target.corner_normals is not None else target.vertex_normals[target.faces]
-        c = np.take(cn, prim, axis=0)
-        n_obj = w0 * c[:, 0] + u * c[:, 1] + v * c[:, 2]
-        n_cam = _rows_times(n_obj, R32)
-        n_cam /= np.maximum(np.linalg.norm(n_cam, axis=1, keepdims=True), 1e-12)
-        facing = (n_cam[:, 0] * dirs_cam[:, 0] + n_cam[:, 1] * dirs_cam[:, 1] + n_cam[:, 2] * dirs_cam[:, 2]) > 0
-        n_cam[facing] *= -1.0
-        lit = n_cam[:, 0] * to_light[0] + n_cam[:, 1] * to_light[1] + n_cam[:, 2] * to_light[2]
-        shade_px = light.ambient + light.diffuse * np.clip(lit, 0.0, None)[:, None]
-    if target.plain_white:
-        colour = None
-    elif target.vertex_colours is not None:
-        vc = target.vertex_colours
-        tri = np.take(target.faces, prim, axis=0)
-        w0 = 1.0 - u - v
-        colour = (w0 * np.take(vc, tri[:, 0], axis=0) + u * np.take(vc, tri[:, 1], axis=0)
-                  + v * np.take(vc, tri[:, 2], axis=0))
-    else:
-        colour = np.take(target.face_colour, prim, axis=0)
-    if target.face_texture is not None:
-        if target.single_texture:
-            groups = [(0, None)]
-        else:
-            tex_id = target.face_texture[prim]
-            groups = [(k, np.nonzero(tex_id == k)[0]) for k in range(len(target.textures))]
-        for k, sel in groups:
-            if sel is not None and not len(sel):
-                continue
-            basis = np.take(target.uv_basis, prim if sel is None else prim[sel], axis=0)
-            us, vs = (u, v) if sel is None else (u[sel], v[sel])
-            uv = basis[:, 0:2] + us * basis[:, 2:4] + vs * basis[:, 4:6]
-            sample = sample_texture(target.textures[k], uv)
-            if colour is None:
-                colour = np.ones((len(prim), 3), np.float32) if sel is not None else sample
-                if sel is None:
-                    continue
-            if sel is None:
-                colour = colour * sample
-            else:
-                colour[sel] = colour[sel] * sample
-    if colour is None:
-        colour = np.ones((len(prim), 3), np.float32)
-    return colour * shade_px, n_cam
-
-
-def _rows_times(a: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """a @ M for a tall (N, 3) array and a 3 x 3 matrix, as three scaled row sums (numpy's matmul is slow
-    for such shapes)."""
-    return a[:, 0:1] * M[0] + a[:, 1:2] * M[1] + a[:, 2:3] * M[2]
-
-
 def _put_rows(dst: np.ndarray, idx: np.ndarray, src: np.ndarray) -> None:
     """dst[idx] = src for C-contiguous (N, k) arrays, one row as one item (much faster than row indexing)."""
     item = np.dtype((np.void, dst.dtype.itemsize * dst.shape[1]))
     dst.view(item).reshape(-1)[idx] = np.ascontiguousarray(src, dtype=dst.dtype).view(item).reshape(-1)
+
+
+@functools.lru_cache(maxsize=64)
+def _pixel_rays(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Normalized image coordinates of the pixel centres, xs (W,) and ys (H,) float32: pixel (c, r) has the
+    camera-frame ray (xs[c], ys[r], 1). Read-only (cached per intrinsics)."""
+    xs = (np.arange(intrinsics.width).astype(np.float32) - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
+    ys = (np.arange(intrinsics.height).astype(np.float32) - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
+    xs.setflags(write=False)
+    ys.setflags(write=False)
+    return xs, ys
+
+
+def _cone_mask(centre_cam: np.ndarray, radius: float, window: tuple[int, int, int, int], xs: np.ndarray,
+               ys: np.ndarray) -> np.ndarray:
+    """Which pixels of ``window`` (bool, window-sized) have rays through a sphere (centre (3,) camera frame,
+    radius, metres), slightly enlarged so that no ray that could hit it is left out."""
+    x0, x1, y0, y1 = window
+    c = np.asarray(centre_cam, float)
+    r = radius * 1.002 + 1e-6
+    k = float(c @ c) - r * r
+    if k <= 0:  # the camera is inside the sphere: every ray
+        return np.ones((y1 - y0, x1 - x0), bool)
+    gx, gy = xs[x0:x1].astype(np.float64)[None, :], ys[y0:y1].astype(np.float64)[:, None]
+    dc = gx * c[0] + (gy * c[1] + c[2])  # the ray d meets the sphere iff d . c > 0, (d . c)^2 >= |d|^2 k
+    return (dc > 0) & (dc * dc >= (gx * gx + (gy * gy + 1.0)) * k)
+
+
+def _hull_mask(hull_cam: np.ndarray, window: tuple[int, int, int, int], intrinsics: Intrinsics) -> np.ndarray | None:
+    """Which pixels of ``window`` (bool, window-sized) the projection of a convex hull (K, 3 vertices, camera
+    frame, metres) covers, grown by a pixel so that none is left out; None when the hull reaches behind or
+    too near the camera (then only the bounding sphere can tell)."""
+    z = hull_cam[:, 2]
+    if z.min() < 1e-3:
+        return None
+    x0, x1, y0, y1 = window
+    px = np.stack([intrinsics.fx * hull_cam[:, 0] / z + (intrinsics.cx - x0),
+                   intrinsics.fy * hull_cam[:, 1] / z + (intrinsics.cy - y0)], axis=1)
+    if np.abs(px).max() > 1e5:
+        return None
+    shift = 4  # sub-pixel bits of the polygon's corners
+    poly = cv2.convexHull(np.round(px * (1 << shift)).astype(np.int32))
+    inside = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.fillConvexPoly(inside, poly, 1, lineType=cv2.LINE_8, shift=shift)
+    return cv2.dilate(inside, np.ones((3, 3), np.uint8)).view(bool)
+
+
+@dataclass
+class _Frame:
+    """The image being composited: flat (H*W, ...) depth (inf = nothing yet), rgb, instance mask, normals."""
+
+    depth: np.ndarray
+    rgb: np.ndarray
+    mask: np.ndarray
+    normals: np.ndarray
+
+
+def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, intrinsics: Intrinsics,
+               light: Light, nthreads: int) -> None:
+    """Ray cast one model (Embree) where its bounding sphere can be and keep the hits nearer than the frame's."""
+    R, t = T[:3, :3], T[:3, 3]
+    centre_cam = R @ target.centre + t
+    window = _sphere_window(centre_cam, target.radius, intrinsics)
+    if window is None:
+        return
+    xs, ys = _pixel_rays(intrinsics)
+    # only rays through the projection of the convex hull (or, failing that, the bounding sphere's cone)
+    cand = _hull_mask(target.hull @ R.T + t, window, intrinsics)
+    if cand is None:
+        cand = _cone_mask(centre_cam, target.radius, window, xs, ys)
+    # rays whose pixel already holds a surface nearer than this model's bounding sphere cannot hit it
+    # nearer: leave them out (exact, whatever the order of the models)
+    x0, x1, y0, y1 = window
+    near = np.float32(centre_cam[2] - target.radius - 1e-6)
+    cand &= frame.depth.reshape(intrinsics.height, intrinsics.width)[y0:y1, x0:x1] > near
+    rows, cols = np.nonzero(cand)
+    if len(rows) == 0:
+        return
+    rows += y0
+    cols += x0
+    pix, x, y = rows * intrinsics.width + cols, xs[cols], ys[rows]
+    rays = np.empty((len(pix), 6), np.float32)
+    origin_obj = -R.T @ t
+    rays[:, :3] = origin_obj.astype(np.float32)
+    R32 = R.astype(np.float32)
+    for k in range(3):  # R^T (x, y, 1) for each ray
+        rays[:, 3 + k] = x * R32[0, k] + y * R32[1, k] + R32[2, k]
+    hit = target.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=nthreads)
+    t_hit = hit["t_hit"].numpy()
+    closer = np.flatnonzero(t_hit < frame.depth[pix])
+    if len(closer) == 0:
+        return
+    prim = hit["primitive_ids"].numpy()[closer].astype(np.int64)
+    bary = np.take(hit["primitive_uvs"].numpy(), closer, axis=0)
+    colour, n_cam = shade_hits(target, prim, bary, R, x[closer], y[closer], light, origin_obj)
+    idx = pix[closer]
+    frame.depth[idx] = t_hit[closer]
+    _put_rows(frame.rgb, idx, np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8))
+    frame.mask[idx] = inst
+    _put_rows(frame.normals, idx, n_cam)
+
+
+def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, intrinsics: Intrinsics,
+                    light: Light) -> None:
+    """Intersect a flat rectangle with every pixel's ray analytically and keep the hits nearer than the frame's."""
+    xs, ys = _pixel_rays(intrinsics)
+    textured = target.face_texture is not None
+    hits = cast_rectangle(target.rectangle, T, xs, ys, textured)
+    depth = hits.depth.reshape(-1)  # inf where missed
+    closer = depth < frame.depth
+    everywhere = bool(closer.all())
+    if not everywhere and not closer.any():
+        return
+    R, t = T[:3, :3], T[:3, 3]
+    fn_cam, shade = face_shading(target, R, -R.T @ t, light)  # the same for both triangles
+    if textured:
+        texture = target.textures[0]
+        map_x, map_y = texture_maps(hits.u, hits.v, texture.shape)
+        sample = cv2.remap(texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        colour = cv2.LUT(sample, colour_lut(target, shade[0])).reshape(-1, 3)
+    else:
+        base = np.ones(3, np.float32) if target.plain_white else target.face_colour[0]
+        colour = np.clip(base * shade[0] * 255.0 + 0.5, 0, 255).astype(np.uint8)[None, :]
+    if everywhere:  # the usual background: whole arrays, no masked copies
+        frame.depth = depth
+        frame.rgb = colour if len(colour) == len(depth) else np.repeat(colour, len(depth), axis=0)
+        frame.mask.fill(inst)
+        frame.normals = np.tile(fn_cam[0], (len(depth), 1))  # (much faster than a broadcast assignment)
+        return
+    np.copyto(frame.depth, depth, where=closer)
+    np.copyto(frame.rgb, colour, where=closer[:, None])
+    np.copyto(frame.mask, np.uint16(inst), where=closer)
+    np.copyto(frame.normals, fn_cam[0][None, :], where=closer[:, None])
 
 
 def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray | Sequence[np.ndarray],
@@ -236,61 +304,28 @@ def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray |
         models, T_cam_objs = [models], [T_cam_objs]
     if len(models) != len(T_cam_objs):
         raise ValueError(f"{len(models)} models but {len(T_cam_objs)} poses")
+    if instance_ids is not None and len(instance_ids) != len(models):
+        raise ValueError(f"{len(models)} models but {len(instance_ids)} instance ids")
     light = light or Light()
     ids = list(instance_ids) if instance_ids is not None else list(range(1, len(models) + 1))
     h, w = intrinsics.height, intrinsics.width
-    depth = np.full(h * w, np.inf, np.float32)
     rgb = np.zeros((h * w, 3), np.uint8) if background is None else \
         np.ascontiguousarray(background, dtype=np.uint8).reshape(h * w, 3).copy()
-    mask = np.zeros(h * w, np.uint16)
-    normals = np.zeros((h * w, 3), np.float32)
-    for model, T, inst in zip(models, T_cam_objs, ids, strict=True):
-        target = cast_target(model)
-        T = np.asarray(T, dtype=float)
-        R, t = T[:3, :3], T[:3, 3]
-        centre_cam = R @ target.centre + t
-        window = _sphere_window(centre_cam, target.radius, intrinsics)
-        if window is None:
-            continue
-        x0, x1, y0, y1 = window
-        ww = x1 - x0
-        pix = (np.arange(y0, y1)[:, None] * w + np.arange(x0, x1)[None, :]).reshape(-1)
-        # rays whose pixel already holds a surface nearer than this model's bounding sphere cannot hit it
-        # nearer: leave them out (exact, whatever the order of the models)
-        near = np.float32(centre_cam[2] - target.radius - 1e-6)
-        todo = np.nonzero(depth[pix] > near)[0] if np.isfinite(depth[pix]).any() else None
-        if todo is not None:
-            if len(todo) == 0:
-                continue
-            pix = pix[todo]
-            cols, rows = todo % ww + x0, todo // ww + y0
+    frame = _Frame(depth=np.full(h * w, np.inf, np.float32), rgb=rgb, mask=np.zeros(h * w, np.uint16),
+                   normals=np.zeros((h * w, 3), np.float32))
+    targets = [cast_target(model) for model in models]
+    # rectangles first: a background plane then fills whole arrays, and meshes behind it are culled; the
+    # nearest surface wins whatever the order (only exactly equal depths could tell the order apart)
+    for k in sorted(range(len(targets)), key=lambda k: targets[k].rectangle is None):
+        T = np.asarray(T_cam_objs[k], dtype=float)
+        if targets[k].rectangle is not None:
+            _draw_rectangle(frame, targets[k], T, ids[k], intrinsics, light)
         else:
-            cols, rows = np.tile(np.arange(x0, x1), y1 - y0), np.repeat(np.arange(y0, y1), ww)
-        dirs_cam = np.empty((len(pix), 3), np.float32)
-        dirs_cam[:, 0] = (cols.astype(np.float32) - np.float32(intrinsics.cx)) / np.float32(intrinsics.fx)
-        dirs_cam[:, 1] = (rows.astype(np.float32) - np.float32(intrinsics.cy)) / np.float32(intrinsics.fy)
-        dirs_cam[:, 2] = 1.0
-        rays = np.empty((len(dirs_cam), 6), np.float32)
-        origin_obj = -R.T @ t
-        rays[:, :3] = origin_obj.astype(np.float32)
-        rays[:, 3:] = _rows_times(dirs_cam, R.astype(np.float32))  # R^T d for each row
-        hit = target.scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)
-        t_hit = hit["t_hit"].numpy()
-        closer = np.nonzero(t_hit < depth[pix])[0]
-        if len(closer) == 0:
-            continue
-        prim = hit["primitive_ids"].numpy()[closer].astype(np.int64)
-        bary = np.take(hit["primitive_uvs"].numpy(), closer, axis=0)
-        colour, n_cam = _shade(target, prim, bary, R, np.take(dirs_cam, closer, axis=0), light, origin_obj)
-        idx = pix[closer]
-        depth[idx] = t_hit[closer]
-        _put_rows(rgb, idx, np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8))
-        mask[idx] = inst
-        _put_rows(normals, idx, n_cam)
-    depth[~np.isfinite(depth)] = 0.0
-    depth, mask = depth.reshape(h, w), mask.reshape(h, w)
-    rgb8, normals = rgb.reshape(h, w, 3), normals.reshape(h, w, 3)
-    return RenderResult(rgb=rgb8, depth=depth, mask=mask, normals=normals, intrinsics=intrinsics)
+            _draw_mesh(frame, targets[k], T, ids[k], intrinsics, light, nthreads)
+    depth = frame.depth
+    depth[np.isinf(depth)] = 0.0
+    return RenderResult(rgb=frame.rgb.reshape(h, w, 3), depth=depth.reshape(h, w), mask=frame.mask.reshape(h, w),
+                        normals=frame.normals.reshape(h, w, 3), intrinsics=intrinsics)
 
 
 def crop_window(T_cam_obj: np.ndarray, centre_obj: np.ndarray, diameter: float, intrinsics: Intrinsics,

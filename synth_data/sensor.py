@@ -60,6 +60,23 @@ class D415Model:
         return asdict(self)
 
 
+def standard_normal(rng: np.random.Generator, shape: tuple[int, ...], fast: bool = False) -> np.ndarray:
+    """Standard normal draws (float32) of ``shape``: numpy's own (``fast`` False, the stream earlier data was
+    made with), or by the Box-Muller transform of float32 uniforms (``fast``: about 4x cheaper on this
+    machine; the tails end at 5.8 sigma, where a float32 uniform stops)."""
+    if not fast:
+        return rng.standard_normal(shape).astype(np.float32)
+    n = int(np.prod(shape))
+    m = (n + 1) // 2
+    u = rng.random((2, m), dtype=np.float32)
+    r = np.sqrt(np.float32(-2.0) * np.log1p(-u[0]))  # 1 - u lies in (0, 1]
+    theta = np.float32(2.0 * np.pi) * u[1]
+    out = np.empty(2 * m, np.float32)
+    np.multiply(r, np.cos(theta), out=out[:m])
+    np.multiply(r, np.sin(theta), out=out[m:])
+    return out[:n].reshape(shape)
+
+
 def _smooth_noise(shape: tuple[int, int], length_px: float, rng: np.random.Generator) -> np.ndarray:
     """Zero-mean, unit-variance Gaussian noise (H, W) correlated over about ``length_px`` pixels."""
     h, w = shape
@@ -73,43 +90,38 @@ def depth_edges(depth: np.ndarray, jump_m: float) -> np.ndarray:
     d = depth.astype(np.float32)
     valid = d > 0
     edge = np.zeros(d.shape, bool)
-    for axis in (0, 1):
-        a = np.take(d, range(1, d.shape[axis]), axis=axis)
-        b = np.take(d, range(0, d.shape[axis] - 1), axis=axis)
-        va = np.take(valid, range(1, d.shape[axis]), axis=axis)
-        vb = np.take(valid, range(0, d.shape[axis] - 1), axis=axis)
-        jump = (np.abs(a - b) > jump_m) | (va != vb)
-        if axis == 0:
-            edge[1:] |= jump
-            edge[:-1] |= jump
-        else:
-            edge[:, 1:] |= jump
-            edge[:, :-1] |= jump
+    down = (np.abs(d[1:] - d[:-1]) > jump_m) | (valid[1:] != valid[:-1])  # between rows r and r + 1
+    edge[1:] |= down
+    edge[:-1] |= down
+    right = (np.abs(d[:, 1:] - d[:, :-1]) > jump_m) | (valid[:, 1:] != valid[:, :-1])  # columns c and c + 1
+    edge[:, 1:] |= right
+    edge[:, :-1] |= right
     return edge & valid
 
 
 def incidence_cosine(normals: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
-    """|cos| of the angle between each pixel's viewing ray and its surface normal (H, W)."""
+    """|cos| of the angle between each pixel's viewing ray and its surface normal (H, W) float32."""
     h, w = normals.shape[:2]
     x = (np.arange(w, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
     y = (np.arange(h, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
-    rays = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((1, 1), np.float32)), -1)
-    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-    return np.abs(np.einsum("hwc,hwc->hw", rays, normals))
+    inv_len = 1.0 / np.sqrt(x[None, :] * x[None, :] + (y[:, None] * y[:, None] + np.float32(1.0)))
+    dot = normals[..., 0] * x[None, :] + normals[..., 1] * y[:, None] + normals[..., 2]
+    return np.abs(dot * inv_len)
 
 
 def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, rng: np.random.Generator,
-                model: D415Model = D415Model()) -> np.ndarray:
+                model: D415Model = D415Model(), fast_noise: bool = False) -> np.ndarray:
     """The D415's depth image (float32 metres, 0 = no return) of a clean rendered depth image.
 
     ``normals`` are the rendered camera-frame surface normals; ``intrinsics`` those of ``depth``
-    (a crop's own intrinsics for a crop: pixel sizes are scaled by its focal length).
+    (a crop's own intrinsics for a crop: pixel sizes are scaled by its focal length). ``fast_noise``
+    draws the white noise through ``standard_normal(fast=True)`` (same distribution, other numbers).
     """
     scale = intrinsics.fx / model.focal_px  # image pixels per sensor pixel
     h, w = depth.shape
     valid = depth > 0
     sigma = model.axial_sigma(depth).astype(np.float32)
-    white = rng.standard_normal((h, w)).astype(np.float32)
+    white = standard_normal(rng, (h, w), fast_noise)
     smooth = _smooth_noise((h, w), model.correlation_px * scale, rng)
     cf = model.correlated_fraction
     out = depth + sigma * (np.sqrt(1 - cf) * white + np.sqrt(cf) * smooth)
@@ -139,13 +151,26 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
 
 
 def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: D415Model = D415Model(),
-              pixel_scale: float = 1.0) -> np.ndarray:
-    """The colour image (uint8) after exposure, gamma, white balance, blur and read noise."""
-    img = rgb.astype(np.float32) / 255.0
+              pixel_scale: float = 1.0, fast_noise: bool = False) -> np.ndarray:
+    """The colour image (uint8) after exposure, gamma, white balance, blur and read noise (``fast_noise``:
+    read noise through ``standard_normal(fast=True)``)."""
     gain = rng.uniform(*model.exposure_gain) * (1.0 + rng.uniform(-1, 1, 3) * model.white_balance)
-    img = np.power(np.clip(img * gain.astype(np.float32), 0, 1), rng.uniform(*model.gamma))
+    gamma = rng.uniform(*model.gamma)
+    # exposure, white balance and gamma act on each 8-bit level of each channel: a 256-entry table each
+    level = np.arange(256, dtype=np.uint8).astype(np.float32) / 255.0
+    lut = np.power(np.clip(level[:, None] * gain.astype(np.float32), 0, 1), gamma)  # (256, 3) float32
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if rgb.ndim == 3 and rgb.shape[2] == 3:
+        img = cv2.LUT(rgb, np.ascontiguousarray(lut[None]))
+    else:
+        img = lut[rgb, np.arange(3)]
     sigma = rng.uniform(*model.blur_sigma_px) * pixel_scale
     if sigma > 0.25:
         img = cv2.GaussianBlur(img, (0, 0), sigma)
-    img = img * 255.0 + rng.standard_normal(img.shape).astype(np.float32) * model.rgb_noise_sigma
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    noise = standard_normal(rng, img.shape, fast_noise)
+    noise *= model.rgb_noise_sigma
+    img = img * 255.0
+    img += noise
+    img += 0.5
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)

@@ -17,18 +17,23 @@ import numpy as np
 _FIXED_DATE = (1980, 1, 1, 0, 0, 0)
 
 
-def write_npz(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = True) -> None:
-    """Write arrays to ``path`` as a numpy .npz with fixed timestamps, via a temporary name and a rename."""
+def write_npz(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = True, level: int = 6,
+              stored: frozenset[str] = frozenset()) -> None:
+    """Write arrays to ``path`` as a numpy .npz with fixed timestamps, via a temporary name and a rename.
+
+    With ``compress`` every entry is deflated at zlib ``level`` except the names in ``stored`` (arrays
+    such as noisy images that deflate by little for much CPU time); without it nothing is."""
     path = Path(path)
     tmp = path.with_name(path.name + ".partial")
-    mode = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    with zipfile.ZipFile(tmp, "w", compression=mode) as zf:
+    with zipfile.ZipFile(tmp, "w") as zf:
         for name in sorted(arrays):
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_DATE)
-            info.compress_type = mode
-            zf.writestr(info, buf.getvalue())
+            if compress and name not in stored:
+                zf.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=level)
+            else:
+                zf.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_STORED)
     os.replace(tmp, path)
 
 

@@ -185,3 +185,31 @@ def test_a_folder_made_with_another_seed_is_refused(cube, tmp_path):
     (tmp_path / "metadata.json").write_text("{not json")
     with pytest.raises(InputError, match="not valid JSON"):
         generate(cube, tmp_path, spec, workers=1, progress=False)
+
+
+def test_distractors_come_from_a_seeded_pool_built_once(cube):
+    a, b = PairMaker(cube, CFG, seed=3), PairMaker(cube, CFG, seed=3)
+    assert len(a.distractors) == CFG.distractor_pool
+    assert [m.uid for m in a.distractors] == [m.uid for m in b.distractors]  # the pool depends on the seed only
+    assert len({m.uid for m in a.distractors}) == CFG.distractor_pool  # all different
+    other = PairMaker(cube, CFG, seed=4)
+    assert [m.uid for m in other.distractors] != [m.uid for m in a.distractors]
+
+
+def test_pair_shards_read_back_as_written_and_repeat_byte_for_byte(tmp_path):
+    from synth_data.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED
+    from synth_data.shards import read_npz, write_npz
+
+    def write_pair_shard(path, arrays):
+        write_npz(path, arrays, level=PAIR_SHARD_LEVEL, stored=PAIR_SHARD_STORED)
+
+    rng = np.random.default_rng(0)
+    arrays = {"obs_rgb": rng.integers(0, 256, (2, 8, 8, 3), dtype=np.uint8),
+              "obs_depth": rng.integers(0, 9000, (2, 8, 8), dtype=np.uint16), "d_t": rng.random((2, 3), np.float32)}
+    write_pair_shard(tmp_path / "a.npz", arrays)
+    write_pair_shard(tmp_path / "b.npz", arrays)
+    back = read_npz(tmp_path / "a.npz")
+    assert sorted(back) == sorted(arrays)
+    assert all(np.array_equal(back[k], v) and back[k].dtype == v.dtype for k, v in arrays.items())
+    assert sha(tmp_path / "a.npz") == sha(tmp_path / "b.npz")
+    assert not list(tmp_path.glob("*.partial"))

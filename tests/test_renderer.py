@@ -238,3 +238,32 @@ def test_lambert_shading_darkens_a_surface_turned_away_from_the_light():
     R = Rotation.from_euler("y", 75, degrees=True).as_matrix() @ FACING
     grazing = render(plane_model(), pose(R, (0, 0, 0.5)), SMALL)
     assert lit.rgb[60, 80].mean() > grazing.rgb[60, 80].mean() + 20
+
+
+def test_a_plane_is_intersected_analytically_with_the_depth_embree_finds():
+    from synth_data.renderer import cast_target
+
+    plane = plane_model()
+    assert cast_target(plane).rectangle is not None  # flat textured rectangles skip Embree
+    R = Rotation.from_euler("xy", (25.0, -15.0), degrees=True).as_matrix() @ FACING
+    T = pose(R, (0.01, 0.02, 0.7))
+    res = render(plane, T, SMALL)
+    # Embree on the same rays, cast by hand in the plane's frame
+    import open3d as o3d
+
+    rays = pixel_rays(SMALL).reshape(-1, 3).astype(np.float32)
+    origin = -R.T @ T[:3, 3]
+    o3d_rays = np.concatenate([np.tile(origin, (len(rays), 1)), rays @ R.astype(np.float32)], 1).astype(np.float32)
+    t_hit = cast_target(plane).scene.cast_rays(o3d.core.Tensor(o3d_rays))["t_hit"].numpy().reshape(SMALL.height,
+                                                                                                   SMALL.width)
+    assert np.all(np.isfinite(t_hit)) and np.all(res.mask == 1)
+    assert np.abs(res.depth - t_hit).max() < 1e-6
+
+
+def test_a_plane_edge_in_view_ends_the_mask_where_the_plane_ends():
+    # a 2 m plane facing the camera at 0.5 m, shifted 1.1 m right: its left edge x = 0.1 m projects to
+    # u = 615 * 0.1 / 0.5 + 319.5 = 442.5, so columns 443.. see it and 0..442 do not
+    res = render(plane_model(), pose(FACING, (1.1, 0.0, 0.5)), CAM)
+    cols = np.nonzero((res.mask == 1).all(axis=0))[0]
+    assert cols.min() == 443 and cols.max() == 639
+    assert not (res.mask[:, :443] != 0).any() and np.all(res.depth[:, :443] == 0)

@@ -111,3 +111,26 @@ def test_noisy_rgb_keeps_shape_changes_pixels_and_is_deterministic_for_a_seed():
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     assert 0.5 < np.abs(a.astype(int) - rgb).mean() < 60
     assert a[:, :16].mean() > a[:, 48:].mean() + 40  # the picture is still there
+
+
+def test_fast_standard_normal_is_a_standard_normal_and_repeats_for_a_seed():
+    from synth_data.sensor import standard_normal
+
+    z = standard_normal(np.random.default_rng(0), (400, 500), fast=True)
+    assert z.shape == (400, 500) and z.dtype == np.float32
+    assert np.array_equal(z, standard_normal(np.random.default_rng(0), (400, 500), fast=True))
+    # 200k draws: mean 0 +- 0.0022 (1 sigma), variance 1 +- 0.0032, 4.55 % beyond 2 sigma, 0.27 % beyond 3
+    assert abs(z.mean()) < 0.01 and z.var() == pytest.approx(1.0, abs=0.015)
+    assert np.mean(np.abs(z) > 2) == pytest.approx(0.0455, abs=0.003)
+    assert np.mean(np.abs(z) > 3) == pytest.approx(0.0027, abs=0.0006)
+
+
+def test_noisy_rgb_applies_gain_and_gamma_level_by_level():
+    # without blur and read noise, level k becomes 255 (k / 255 * gain)^gamma, rounded
+    quiet = D415Model(blur_sigma_px=(0.0, 0.0), rgb_noise_sigma=0.0, white_balance=0.0, exposure_gain=(1.2, 1.2),
+                      gamma=(0.9, 0.9))
+    rgb = np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, axis=2)
+    out = noisy_rgb(rgb, np.random.default_rng(0), quiet)
+    expected = np.clip(np.round(255 * np.minimum(np.arange(256) / 255 * 1.2, 1.0) ** 0.9), 0, 255)
+    assert np.abs(out[..., 0].reshape(-1).astype(int) - expected).max() <= 1
+    assert out[0, 1, 0] == 2  # level 1: 255 * (1.2 / 255)^0.9 = 1.6 -> 2
