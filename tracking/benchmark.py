@@ -130,6 +130,7 @@ class TimedTracker:
     def __init__(self, tracker: PoseTracker):
         self.tracker = tracker
         self.update_s: list[float] = []
+        self.stages: dict[str, list[float]] = {}  # the tracker's own per-stage times (s), where it reports them
 
     def init(self, frame: Frame, T_cam_obj: np.ndarray) -> None:
         """Start the wrapped tracker (not timed)."""
@@ -141,7 +142,36 @@ class TimedTracker:
         t0 = time.perf_counter()
         est = self.tracker.update(frame)
         self.update_s.append(time.perf_counter() - t0)
+        for stage, seconds in (getattr(est, "timings", None) or {}).items():
+            self.stages.setdefault(stage, []).append(seconds)
         return est
+
+
+def network_inference_ms(model_dir: Path, repeats: int = 300, threads: int = 1) -> dict[str, float]:
+    """Median and p99 time (ms) of the bare network forward pass on one pair of crops (``threads`` torch
+    threads, after a warm-up): what the issue's 3 ms inference target is about, without cropping,
+    rendering or encoding."""
+    import torch
+
+    from tracking.model_card import load_tracker_model
+
+    tm = load_tracker_model(model_dir)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        x = [torch.randn(1, 4, tm.cfg.crop_px, tm.cfg.crop_px, generator=gen) for _ in range(2)]
+        times = []
+        with torch.inference_mode():
+            for k in range(repeats + 30):
+                t0 = time.perf_counter()
+                tm.net(*x)
+                if k >= 30:
+                    times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(previous)
+    return {"median": float(np.median(times) * 1e3), "p99": float(np.percentile(times, 99) * 1e3),
+            "threads": threads, "repeats": repeats}
 
 
 def perturbation_starts(scene_dir: Path) -> list[int]:
@@ -195,6 +225,8 @@ def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalC
         "lost_after_perturbation_mean": float(np.mean(lost)) if lost else 0.0,
         "rate_hz": float(len(times) / times.sum()) if times.size and times.sum() > 0 else None,
         "p99_latency_ms": float(np.percentile(times, 99) * 1000) if times.size else None,
+        "median_latency_ms": float(np.median(times) * 1000) if times.size else None,
+        "stage_ms_mean": {k: float(np.mean(v) * 1000) for k, v in timed.stages.items()},
         "symmetric": model.symmetric,
         "summary": m,
     }
@@ -204,6 +236,21 @@ COLUMNS = [("frames", "frames", "{:d}"), ("add_auc", "ADD AUC", "{:.1f}"), ("add
            ("rot_err_mean_deg", "rot deg", "{:.2f}"), ("trans_err_mean_mm", "trans mm", "{:.2f}"),
            ("within_2deg_2mm_pct", "<2deg2mm %", "{:.1f}"), ("lost_after_perturbation_mean", "lost/pert", "{:.1f}"),
            ("rate_hz", "Hz", "{:.1f}"), ("p99_latency_ms", "p99 ms", "{:.1f}")]
+
+
+def stage_table(rows: dict[str, dict]) -> str:
+    """Mean time per stage (ms) of each object's tracker, its median latency, and the bare network forward."""
+    stages = sorted({k for row in rows.values() for k in row.get("stage_ms_mean", {}) if k != "total"})
+    lines = ["stage means (ms): " + "  ".join(stages) + "  | median latency  | network forward median/p99"]
+    for name, row in rows.items():
+        st = row.get("stage_ms_mean", {})
+        net = row.get("network_inference_ms") or {}
+        cells = "  ".join(f"{st[k]:.2f}" if k in st else "-" for k in stages)
+        med = row.get("median_latency_ms")
+        lines.append(f"{name}: {cells}  | {med:.1f}" if med is not None else f"{name}: {cells}  | -")
+        if net:
+            lines[-1] += f"  | {net['median']:.2f} / {net['p99']:.2f}"
+    return "\n".join(lines)
 
 
 def table(rows: dict[str, dict], skipped: dict[str, str]) -> str:
@@ -259,6 +306,7 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
             continue
         try:
             rows[name] = score_scene(scene, tracker, out / name)
+            rows[name]["network_inference_ms"] = network_inference_ms(model_dir)
             if ablation:
                 for variant in list(ABLATION)[:-1]:
                     ablation_rows[f"{name} {variant}"] = score_scene(scene, make_variant(model_dir, variant),
@@ -279,6 +327,7 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
     }
     bop.atomic_write_text(out / "tracker.json", json.dumps(evaluate._jsonable(report), indent=2) + "\n")
     print(table(rows, skipped))
+    print(stage_table(rows))
     if ablation_rows:
         print("\nablation (same sequences):")
         print(table(ablation_rows, {}))

@@ -102,25 +102,32 @@ def _huber_weights(r: np.ndarray, k: float) -> tuple[np.ndarray, float]:
     return 1.0 / np.maximum(a, 1.0), scale
 
 
-def _fit_shading(obs: np.ndarray, albedo: np.ndarray, normals: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _shading_basis(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The shading model's basis (1, n_x, n_y, n_z) per pixel, (N, 4), and its outer products, (N, 16)."""
+    basis = np.concatenate([np.ones((len(normals), 1)), normals], axis=1)
+    return basis, (basis[:, :, None] * basis[:, None, :]).reshape(len(basis), 16)
+
+
+def _fit_shading(obs: np.ndarray, albedo: np.ndarray, basis: tuple[np.ndarray, np.ndarray],
+                 w: np.ndarray) -> np.ndarray:
     """Per-channel shading S (N, 3) = k_c + n . L_c fitted by weighted least squares to obs ~ S * albedo
     (normal equations of the four unknowns per channel, all channels at once)."""
-    basis = np.concatenate([np.ones((len(normals), 1)), normals], axis=1)  # (N, 4)
-    outer = (basis[:, :, None] * basis[:, None, :]).reshape(len(basis), 16)
+    b, outer = basis
     wa = w * albedo
     G = ((wa * albedo).T @ outer).reshape(3, 4, 4)
-    rhs = (wa * obs).T @ basis  # (3, 4)
+    rhs = (wa * obs).T @ b  # (3, 4)
     G += (1e-6 * (np.trace(G, axis1=1, axis2=2) + 1.0))[:, None, None] * np.eye(4)
     coef = np.linalg.solve(G, rhs[..., None])[..., 0]  # (3, 4)
-    return basis @ coef.T
+    return b @ coef.T
 
 
-def _fit(obs: np.ndarray, albedo: np.ndarray, normals: np.ndarray, huber: float) -> tuple[np.ndarray, ...]:
-    """Shading fit with Huber reweighting: shading S, residuals r = obs - S * albedo, weights, and the
-    robust RMS residual (residuals clipped at 3 robust sigma)."""
+def _fit(obs: np.ndarray, albedo: np.ndarray, basis: tuple[np.ndarray, np.ndarray], huber: float,
+         passes: int = 2) -> tuple[np.ndarray, ...]:
+    """Shading fit with ``passes`` rounds of Huber reweighting: shading S, residuals r = obs - S * albedo,
+    weights, and the robust RMS residual (residuals clipped at 3 robust sigma)."""
     w = np.ones_like(obs)
-    for _ in range(2):  # shading, robust weights from its residuals, shading again
-        S = _fit_shading(obs, albedo, normals, w)
+    for _ in range(passes):  # shading, robust weights from its residuals, (shading again, ...)
+        S = _fit_shading(obs, albedo, basis, w)
         r = obs - S * albedo
         w, scale = _huber_weights(r, huber)
     rms = float(np.sqrt(np.mean(np.minimum(r**2, (3 * scale) ** 2))))
@@ -178,8 +185,8 @@ def refine_rotation(model: ObjectModel, T_cam_obj: np.ndarray, frame: Frame, int
         pixels = int(valid.sum())
         if pixels < cfg.min_pixels:
             break
-        n = n0[valid] @ R_w.T
-        fit_fine = _fit(_sample(obs_fine, uv[valid]), A_fine[valid], n, cfg.huber)
+        basis = _shading_basis(n0[valid] @ R_w.T)
+        fit_fine = _fit(_sample(obs_fine, uv[valid]), A_fine[valid], basis, cfg.huber)
         rms = fit_fine[3]
         if it == 1:
             first = rms
@@ -196,7 +203,7 @@ def refine_rotation(model: ObjectModel, T_cam_obj: np.ndarray, frame: Frame, int
             S, r, w, _ = fit_fine
         else:
             obs = _sample(cv2.GaussianBlur(obs_rgb, (0, 0), sigma), uv[valid])
-            S, r, w, _ = _fit(obs, albedo[inner][valid].astype(float), n, cfg.huber)
+            S, r, w, _ = _fit(obs, albedo[inner][valid].astype(float), basis, cfg.huber)
         J = rotation_jacobian(q[valid], c, cam)  # (N, 2, 3) pixel motion per rad about c
         # r(delta) ~ r + grad(O) . J delta, with grad(O) ~ S grad(A) once aligned: solve for delta
         rows = np.concatenate([(S[:, k:k + 1] * gx[:, k:k + 1]) * J[:, 0] + (S[:, k:k + 1] * gy[:, k:k + 1]) * J[:, 1]
