@@ -17,7 +17,7 @@ from synth_data.errors import run_cli
 from synth_data.mesh import load_model
 from tracking.model_card import load_tracker_model
 from tracking.network import count_parameters
-from tracking.train import main
+from tracking.train import TrainConfig, cosine_lr, main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--mesh", "cube", "--epochs", "1", "--steps", "3", "--batch", "8", "--workers", "1", "--quiet"]
@@ -95,14 +95,26 @@ def test_resume_with_more_epochs_continues(tiny, tmp_path):
     shutil.copytree(tiny, out)
     first = read_log(out / "train_log.csv")
     args = list(TINY)
-    args[args.index("--epochs") + 1] = "2"
+    args[args.index("--epochs") + 1] = "3"
     result = train_cli(*args, "--out", str(out), "--resume")
     assert result.returncode == 0, result.stderr
     rows = read_log(out / "train_log.csv")
-    assert len(rows) == 2 and rows[0] == first[0] and rows[1]["epoch"] == "2"
+    assert len(rows) == 3 and rows[0] == first[0] and rows[1]["epoch"] == "2"
     assert float(rows[1]["elapsed_s"]) > float(rows[0]["elapsed_s"])
+    # the first run annealed to lr_min; the extended run follows the cosine of its new length (2 of 3 epochs
+    # done: a quarter of the way back up), not the old curve's floor
+    cfg = TrainConfig()
+    assert float(rows[0]["lr"]) == pytest.approx(cfg.lr_min)
+    assert float(rows[1]["lr"]) == pytest.approx(cosine_lr(6, 9, cfg.lr, cfg.lr_min), rel=1e-6)
+    assert float(rows[1]["lr"]) > 10 * cfg.lr_min
     card = json.loads((out / "card.json").read_text())
-    assert card["training"]["epochs"] == 2 and card["training"]["pairs_seen"] == 48
+    assert card["training"]["epochs"] == 3 and card["training"]["pairs_seen"] == 72
+
+
+def test_cosine_schedule_ends():
+    assert cosine_lr(0, 100, 1e-3, 1e-5) == pytest.approx(1e-3)
+    assert cosine_lr(50, 100, 1e-3, 1e-5) == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert cosine_lr(100, 100, 1e-3, 1e-5) == pytest.approx(1e-5) == cosine_lr(250, 100, 1e-3, 1e-5)
 
 
 @pytest.mark.slow

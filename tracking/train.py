@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -231,6 +232,12 @@ def same_run(a: dict, b: dict) -> bool:
     return strip(a) == strip(b)
 
 
+def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:
+    """The learning rate after ``step`` of ``total`` optimizer steps: cosine from ``lr`` down to ``lr_min``."""
+    frac = min(max(step, 0), total) / max(total, 1)
+    return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
 def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
           mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
     """Train (or resume) a tracker for ``model`` into ``out``; returns the model card."""
@@ -244,7 +251,7 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     net = TrackNet(net_cfg)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = cfg.epochs * cfg.steps_per_epoch
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total, eta_min=cfg.lr_min)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: cosine_lr(step, total, cfg.lr, cfg.lr_min) / cfg.lr)
     epoch, next_chunk, elapsed, log_rows = 0, 0, 0.0, []
     if resume:
         if not ckpt_path.is_file():
@@ -256,8 +263,11 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
                              "or a new --out")
         net.load_state_dict(ckpt["net"])
         opt.load_state_dict(ckpt["opt"])
-        sched.load_state_dict(ckpt["sched"])
-        sched.T_max = total  # a run extended by --epochs anneals to the new end (unchanged otherwise)
+        # the schedule is a function of the step count and the run's length: a run extended by --epochs
+        # follows the cosine of its new length from the step it stopped at (the rate rises back onto it)
+        sched.last_epoch = ckpt["sched"]["last_epoch"]
+        for group in opt.param_groups:
+            group["lr"] = cosine_lr(sched.last_epoch, total, cfg.lr, cfg.lr_min)
         epoch, next_chunk, elapsed, log_rows = ckpt["epoch"], ckpt["next_chunk"], ckpt["elapsed"], ckpt["log"]
     elif ckpt_path.exists():
         raise InputError(f"{out}: holds a checkpoint of an earlier run; add --resume to continue it, "
