@@ -1,6 +1,7 @@
 """tracking.registration: the 24 cube rotations, finding the cube with no pose, telling its faces apart by colour."""
 
 import numpy as np
+import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -10,7 +11,15 @@ from synth_data.renderer import Light, crop_window, render
 from synth_data.sensor import noisy_depth, noisy_rgb
 from tracking.frame import Frame, crop_frame
 from tracking.icp import depth_agreement, facing_points
-from tracking.registration import Workspace, colour_error, disambiguate, octahedral_rotations, register
+from tracking.registration import (
+    Workspace,
+    colour_error,
+    disambiguate,
+    octahedral_rotations,
+    planar_extent,
+    register,
+    seen_through,
+)
 
 CAM = D415_640x480
 WHOLE_VIEW = Workspace(centre=(0.0, 0.0, 0.75), half_extents=(0.75, 0.75, 0.75))  # what Tracker.init searches
@@ -99,11 +108,10 @@ def test_register_finds_the_cube_with_no_pose(cube, samples, scene, seed):
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-@pytest.mark.xfail(strict=False, reason="under D415 noise register() is not always within 5 mm: with up to 5 RANSAC "
-                   "runs (stopping at 0.95 agreement) 11 of 12 trials were, and open3d's RANSAC is not repeatable "
-                   "under a seed (see test_register_is_repeatable), so a trial may still land 3-6 mm off")
 @pytest.mark.parametrize("noise_seed", [0, 1, 2, 3])
 def test_register_and_colours_with_d415_noise(cube, samples, plane, scene, noise_seed):
+    """Through the D415 noise model the cube is found within 5 mm and 5 degrees (24 of 24 trials, noise seeds
+    0-11 with registration seeds 0 and 1, when the seeded RANSAC came in)."""
     T_true, _ = scene
     ren = render([cube, plane], [T_true, plane_pose(0.6)], CAM)
     rng = np.random.default_rng(noise_seed)
@@ -116,9 +124,6 @@ def test_register_and_colours_with_d415_noise(cube, samples, plane, scene, noise
 
 
 @pytest.mark.timeout(120)
-@pytest.mark.xfail(strict=False, reason="open3d's RANSAC does not repeat itself under o3d.utility.random.seed: the "
-                   "same depth and seed gave agreements 0.93, 0.99, 0.99, 0.62 in four calls (DESIGN.md: same seed, "
-                   "same numbers); reported to the lead")
 def test_register_is_repeatable(cube, samples):
     wall = clutter.textured_plane(clutter.random_texture(np.random.default_rng(3)), side_m=1.2)
     T = np.eye(4)
@@ -126,9 +131,18 @@ def test_register_is_repeatable(cube, samples):
     T[:3, 3] = [0.05, -0.005, 0.45]
     depth = render([cube, wall], [T, plane_pose(0.6)], CAM).depth
     ws = Workspace(centre=(0.01, -0.005, 0.45), half_extents=(0.15, 0.15, 0.15))
-    poses = [register(depth, CAM, *samples, ws, rng=np.random.default_rng(0)).T_cam_obj for _ in range(4)]
-    for T in poses[1:]:
-        np.testing.assert_allclose(T, poses[0], atol=1e-9)
+    threads = o3d.utility.get_max_threads()
+    runs = [register(depth, CAM, *samples, ws, rng=np.random.default_rng(0)) for _ in range(4)]
+    assert o3d.utility.get_max_threads() == threads  # register's single-thread block restores open3d's setting
+    for r in runs[1:]:
+        np.testing.assert_array_equal(r.T_cam_obj, runs[0].T_cam_obj)
+        assert (r.agreement, r.fitness, r.success) == (runs[0].agreement, runs[0].fitness, runs[0].success)
+    centre = cube.bounding_sphere[0]
+    for seed in (0, 1, 2, 3):  # other seeds draw other samples and find the cube as well
+        found = runs[0] if seed == 0 else register(depth, CAM, *samples, ws, rng=np.random.default_rng(seed))
+        assert found.success and found.agreement > 0.9, (seed, found.agreement)
+        c_found = found.T_cam_obj[:3, :3] @ centre + found.T_cam_obj[:3, 3]
+        assert np.linalg.norm(c_found - (T[:3, :3] @ centre + T[:3, 3])) < 0.005, seed
 
 
 @pytest.mark.timeout(60)
@@ -139,6 +153,27 @@ def test_register_fails_where_there_is_no_object(samples, plane):
     # the cube is there but outside the workspace searched
     far = Workspace(centre=(0.3, 0.3, 1.2), half_extents=(0.1, 0.1, 0.1))
     assert not register(wall_only.depth, CAM, *samples, far).success
+
+
+def test_planar_extent_by_hand():
+    # a 0.2 m x 0.05 m grid of points on a tilted plane: the long side's 5-95 percentile range, 0.9 x 0.2 m
+    u, v = np.meshgrid(np.linspace(0, 0.2, 201), np.linspace(0, 0.05, 51))
+    R = Rotation.from_euler("xyz", [30, -20, 10], degrees=True).as_matrix()
+    pts = np.stack([u.ravel(), v.ravel(), np.zeros(u.size)], axis=1) @ R.T + [0.1, 0.0, 0.5]
+    assert planar_extent(pts) == pytest.approx(0.18, abs=0.001)
+    assert planar_extent(pts[u.ravel() <= 0.03]) == pytest.approx(0.045, abs=0.001)  # 0.03 x 0.05: the short side
+
+
+def test_seen_through_counts_only_what_lies_in_front_of_the_observed_depth(samples):
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.3]  # the cube's front face at 0.275 m
+    n_facing = len(facing_points(*samples, T)[0])
+    wall = np.full((480, 640), 0.5, np.float32)
+    assert seen_through(T, *samples, wall, CAM) == n_facing  # a wall behind the cube, nothing where the cube is
+    assert seen_through(T, *samples, np.full((480, 640), 0.2, np.float32), CAM) == 0  # an occluder in front
+    assert seen_through(T, *samples, np.zeros((480, 640), np.float32), CAM) == 0  # no returns
+    both = seen_through(np.stack([T, T]), *samples, wall, CAM)
+    assert both.tolist() == [n_facing, n_facing]
 
 
 def test_workspace_contains():
