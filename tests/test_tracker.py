@@ -332,7 +332,8 @@ def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames):
         if est.state == "recovered":
             break
     assert states[:3] == ["tracking", "tracking", "lost"] and states[-1] == "recovered", states
-    # the registration's pose is coarse (it stops at depth agreement 0.6: here about 9 mm off) ...
+    # the registration's pose (here 0.04 mm / 0.06 deg off; it may stop at depth agreement 0.95 short of
+    # exact) ...
     assert errors(est.T_cam_obj, moved)[0] < 15.0 and errors(est.T_cam_obj, moved)[1] < 5.0
     # ... and tracking refines it within a few frames (the re-seeded filter blends in the ICP measurements)
     for j in range(k + 1, k + 5):
