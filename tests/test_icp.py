@@ -136,3 +136,18 @@ def test_depth_agreement_tolerance_and_empty(scene, samples):
     assert depth_agreement(pts, nearer, D415_640x480, tolerance_m=0.01) > 0.97
     assert depth_agreement(pts, nearer, D415_640x480, tolerance_m=0.003) < 0.02
     assert depth_agreement(np.zeros((0, 3)), ren.depth, D415_640x480) == 0.0
+
+
+def test_single_thread_refine_repeats_to_the_bit_and_restores_the_threads(scene, samples):
+    import open3d as o3d
+
+    T_true, ren = scene
+    obs = backproject(ren.depth, D415_640x480)
+    T_start = perturb_pose(T_true, np.array([0.002, -0.001, 0.001]), np.radians([1.0, 2.0, -1.0]))
+    model_pts, model_nrm = facing_points(*samples, T_start)
+    before = o3d.utility.get_max_threads()
+    cfg = ICPConfig(single_thread=True)
+    runs = [refine(obs, model_pts, model_nrm, T_start, cfg, np.random.default_rng(0)).T_cam_obj for _ in range(4)]
+    assert all(np.array_equal(runs[0], r) for r in runs[1:])
+    assert o3d.utility.get_max_threads() == before
+    assert pose_error(runs[0], T_true)[0] < 1.0

@@ -7,6 +7,8 @@ correspondence distance and a robust kernel; the result is applied to the pose e
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +26,7 @@ class ICPConfig:
     max_correspondence_m: float = 0.006
     iterations: int = 30
     relative_rmse: float = 1e-5  # stop once an iteration changes the inlier RMSE (and fitness) by less than this
+    single_thread: bool = False  # repeatable to the bit (open3d on one thread), at ~1 ms more per frame
     kernel_scale_m: float = 0.003  # Tukey kernel on point-to-plane residuals
     depth_gate_m: float = 0.015  # observed points farther than this from the rendered surface are ignored
     max_points: int = 1200
@@ -41,6 +44,19 @@ class ICPResult:
     rmse: float
     n_points: int
     converged: bool
+
+
+@contextmanager
+def open3d_single_thread() -> Iterator[None]:
+    """Open3D on one thread inside the block: its ICP sums over points in parallel (TBB), in an order that
+    differs run to run, and the last bits of difference can grow into another pose (and, through the
+    tracker's thresholded choices, another track)."""
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(before)
 
 
 def backproject(depth: np.ndarray, intrinsics: Intrinsics, mask: np.ndarray | None = None) -> np.ndarray:
@@ -79,10 +95,10 @@ def refine(obs_points: np.ndarray, model_points: np.ndarray, model_normals: np.n
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model_points))
     target.normals = o3d.utility.Vector3dVector(model_normals)
     estimation = _REG.TransformationEstimationPointToPlane(_REG.TukeyLoss(k=cfg.kernel_scale_m))
-    result = _REG.registration_icp(source, target, cfg.max_correspondence_m, np.eye(4), estimation,
-                                   _REG.ICPConvergenceCriteria(relative_fitness=cfg.relative_rmse,
-                                                                               relative_rmse=cfg.relative_rmse,
-                                                                               max_iteration=cfg.iterations))
+    with open3d_single_thread() if cfg.single_thread else nullcontext():  # same points, same pose
+        criteria = _REG.ICPConvergenceCriteria(relative_fitness=cfg.relative_rmse, relative_rmse=cfg.relative_rmse,
+                                               max_iteration=cfg.iterations)
+        result = _REG.registration_icp(source, target, cfg.max_correspondence_m, np.eye(4), estimation, criteria)
     T_corr = np.asarray(result.transformation)  # maps observed points onto the model at T_cam_obj
     T_new = np.linalg.inv(T_corr) @ T_cam_obj
     return ICPResult(T_new, float(result.fitness), float(result.inlier_rmse), len(obs_points),

@@ -12,15 +12,14 @@ lost. Metres.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
 from synth_data.intrinsics import Intrinsics
-from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
+from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, open3d_single_thread, refine
 from tracking.ransac import NearGrid, apply, facing, feature_ransac, plane_ransac
 
 _REG = o3d.pipelines.registration
@@ -70,18 +69,6 @@ def _features(pcd: o3d.geometry.PointCloud, voxel: float) -> _REG.Feature:
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
     pcd.orient_normals_towards_camera_location(np.zeros(3))
     return _REG.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
-
-
-@contextmanager
-def _open3d_single_thread() -> Iterator[None]:
-    """Open3D on one thread inside the block: its ICP sums over points in parallel (TBB), in an order that
-    differs run to run, and the last bits of difference can grow into another pose."""
-    before = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    try:
-        yield
-    finally:
-        o3d.utility.set_max_threads(before)
 
 
 def seen_through(T_cam_obj: np.ndarray, points_obj: np.ndarray, normals_obj: np.ndarray, depth: np.ndarray,
@@ -136,7 +123,7 @@ def register(depth: np.ndarray, intrinsics: Intrinsics, points_obj: np.ndarray, 
     inputs and rng state give the same result."""
     rng = rng or np.random.default_rng(0)
     fail = RegistrationResult(np.eye(4), 0.0, 0.0, False)
-    with _open3d_single_thread():
+    with open3d_single_thread():
         size = float(np.linalg.norm(np.ptp(points_obj, axis=0)))
         scene_points = _scene_points(depth, intrinsics, workspace, cfg, rng, size)
         if len(scene_points) < 30:
