@@ -1,4 +1,4 @@
-"""tracking.benchmark: stage timings collected from the tracker's estimates, the bare network timing, the stage table."""
+"""tracking.benchmark: stage times collected from the estimates, the bare network timing, the stage table."""
 
 from __future__ import annotations
 
