@@ -351,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     rn.add_argument("--objects", nargs="+", help=f"subset of {', '.join(BENCHMARK_OBJECTS)}")
     rn.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (tracker.json)")
     rn.add_argument("--ablation", action="store_true",
-                    help="also score network only and network + ICP (without the Kalman filter)")
+                    help="also score each stage left out: network only, + ICP, + photometric (no Kalman filter)")
     args = ap.parse_args(argv)
     if args.cmd == "make":
         make(args.cache, args.frames, args.workers, args.objects, progress=not args.quiet)

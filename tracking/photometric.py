@@ -12,7 +12,8 @@ field with an ambient term and a light vector per colour channel (absorbing expo
 balance), fitted by linear least squares each iteration; ``du`` is the pixel motion a rotation
 ``omega`` gives the surface point seen at ``u``. Pixels are used only inside the rendered
 silhouette (eroded) where the observed depth agrees with the rendered one, so fingers and holes are
-left out. Each iteration re-renders at the new estimate with less smoothing (coarse to fine).
+left out. The albedo is rendered once; each iteration warps its surface points by the current rotation
+and samples the observed crop there, with the smoothing of ``blur_sigmas_px`` (coarse to fine).
 """
 
 from __future__ import annotations
@@ -121,12 +122,12 @@ def _fit_shading(obs: np.ndarray, albedo: np.ndarray, basis: tuple[np.ndarray, n
     return b @ coef.T
 
 
-def _fit(obs: np.ndarray, albedo: np.ndarray, basis: tuple[np.ndarray, np.ndarray], huber: float,
-         passes: int = 2) -> tuple[np.ndarray, ...]:
-    """Shading fit with ``passes`` rounds of Huber reweighting: shading S, residuals r = obs - S * albedo,
-    weights, and the robust RMS residual (residuals clipped at 3 robust sigma)."""
+def _fit(obs: np.ndarray, albedo: np.ndarray, basis: tuple[np.ndarray, np.ndarray],
+         huber: float) -> tuple[np.ndarray, ...]:
+    """Shading fit with Huber reweighting: shading S, residuals r = obs - S * albedo, weights, and the
+    robust RMS residual (residuals clipped at 3 robust sigma)."""
     w = np.ones_like(obs)
-    for _ in range(passes):  # shading, robust weights from its residuals, (shading again, ...)
+    for _ in range(2):  # shading, robust weights from its residuals, shading again
         S = _fit_shading(obs, albedo, basis, w)
         r = obs - S * albedo
         w, scale = _huber_weights(r, huber)

@@ -158,8 +158,8 @@ class Tracker:
         if self.cfg.use_kalman:
             if not self.kf.update(T_meas):
                 flags += ("gated",)
-            if self.model.symmetric:  # only the network sees this rotation, relative to the prior: a velocity
-                self.kf.set_rotation(T_meas[:3, :3])  # model on it would integrate the network's bias and run off
+            if self.model.symmetric:  # only the network and colour see this rotation, not depth: a velocity
+                self.kf.set_rotation(T_meas[:3, :3])  # model on it would integrate their bias and run off
             T_out = self.kf.T
         else:
             T_out = T_meas
