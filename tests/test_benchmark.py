@@ -45,3 +45,18 @@ def test_stage_table_names_every_stage_and_object():
     assert "photometric" in text.splitlines()[0] and "total" not in text.splitlines()[0]
     assert "cube: 3.00  2.00  -  | 5.5  | 1.30 / 1.60" in text
     assert "sphere: -  2.10  4.00  | 9.0" in text
+
+
+def test_ablation_reuses_the_shipped_score_only_for_the_same_stages():
+    """The sphere's shipped tracker leaves the network out (its card), so its full-network row is run anew
+    and its no-network row is the shipped one; the cube's shipped tracker is the full-network row."""
+    from pathlib import Path
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    sphere = benchmark.evaluate.make_tracker(models / "sphere")
+    cube = benchmark.evaluate.make_tracker(models / "cube")
+    full, no_net = "network+ICP+photometric+Kalman", "ICP+photometric+Kalman, network on drops"
+    assert benchmark.same_stages(benchmark.make_variant(models / "sphere", no_net), sphere)
+    assert not benchmark.same_stages(benchmark.make_variant(models / "sphere", full), sphere)
+    assert benchmark.same_stages(benchmark.make_variant(models / "cube", full), cube)
+    assert not benchmark.same_stages(benchmark.make_variant(models / "cube", "network+ICP"), cube)

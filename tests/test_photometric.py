@@ -16,7 +16,7 @@ from synth_data.renderer import Light, render
 from synth_data.sensor import noisy_depth, noisy_rgb
 from tracking.frame import Frame
 from tracking.model_card import WEIGHTS_NAME
-from tracking.photometric import has_texture, refine_rotation, rotate_about, rotation_jacobian
+from tracking.photometric import albedo_template, has_texture, refine_rotation, rotate_about, rotation_jacobian
 from tracking.tracker import Tracker, TrackerConfig
 
 CAM = D415_640x480
@@ -95,6 +95,24 @@ def test_recovers_the_rotation_of_the_sphere_from_colour(sphere, seed):
     np.testing.assert_allclose(res.T_cam_obj[:3, 3], start[:3, 3], atol=1e-12)
 
 
+def test_a_template_rendered_at_a_nearby_pose_serves_as_well(sphere):
+    """The albedo rendered at a pose 2 mm and 4 deg off the start (as the tracker renders it at its prior,
+    before ICP) aligns the rotation as well as one rendered at the start itself: from 5.4 deg off, both end
+    within 1.5 deg, within 0.3 deg of each other."""
+    T_true = sphere_pose(5)
+    frame = observed(sphere, T_true, np.random.default_rng(5))
+    T_start = rotate_about(T_true, np.radians([3.0, -4.0, 2.0]), np.zeros(3))
+    T_tpl = rotate_about(T_start, np.radians([2.0, 3.0, -2.0]), np.zeros(3))
+    T_tpl[:3, 3] += [0.002, -0.001, 0.001]
+    tpl = albedo_template(sphere, T_tpl, frame, CAM, np.zeros(3))
+    own = refine_rotation(sphere, T_start, frame, CAM, np.zeros(3))
+    other = refine_rotation(sphere, T_start, frame, CAM, np.zeros(3), template=tpl)
+    err_own, err_other = angle_deg(own.T_cam_obj, T_true), angle_deg(other.T_cam_obj, T_true)
+    assert angle_deg(T_start, T_true) > 5.0
+    assert other.accepted and err_other < 1.5 and err_own < 1.5 and err_other < err_own + 0.3, (err_own, err_other)
+    np.testing.assert_allclose(other.T_cam_obj[:3, 3], T_start[:3, 3], atol=1e-12)  # the centre stays
+
+
 def test_a_finger_in_front_is_left_out(sphere):
     rng = np.random.default_rng(7)
     T_true = sphere_pose(7)
@@ -146,3 +164,35 @@ def test_tracker_follows_a_turning_sphere_only_with_photometric(sphere):
         errs = [angle_deg(tracker.update(f).T_cam_obj, pose(f.index)) for f in frames[1:]]
         mean_err[use] = float(np.mean(errs))
     assert mean_err[True] < 1.5 and mean_err[False] > 2 * mean_err[True], mean_err
+
+
+@pytest.mark.skipif(not (SPHERE_MODEL / WEIGHTS_NAME).is_file(), reason="models/sphere/weights.pt absent")
+def test_the_sphere_is_tracked_without_its_network_unless_asked():
+    """Its network learnt no rotation (its card), so by default the tracker leaves it out; asked, it runs it."""
+    assert not Tracker(SPHERE_MODEL, CAM).use_network
+    assert Tracker(SPHERE_MODEL, CAM, TrackerConfig(use_network=True)).use_network
+    assert Tracker(SPHERE_MODEL, CAM, TrackerConfig(use_photometric=False)).use_network
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not (SPHERE_MODEL / WEIGHTS_NAME).is_file(), reason="models/sphere/weights.pt absent")
+def test_a_push_too_fast_for_icp_is_caught_by_the_network_translation(sphere):
+    """The sphere held still, then pushed 12 mm sideways in one frame (ICP's correspondences reach 6 mm):
+    without the network, the fall in depth agreement calls its translation step, and three frames on (the
+    Kalman filter gates the first two as a jump) the track is back within 2 mm; with that step switched off
+    (rescue_below 0) it is still more than 4 mm off."""
+    T0 = sphere_pose(3, z=0.45)
+    T1 = T0.copy()
+    T1[:3, 3] += [0.012, 0.0, 0.0]
+    rng = np.random.default_rng(3)
+    frames = [observed(sphere, T0 if k < 8 else T1, rng, index=k) for k in range(12)]
+    err_mm = {}
+    for rescue in (0.8, 0.0):
+        tracker = Tracker(SPHERE_MODEL, CAM, TrackerConfig(rescue_below=rescue))
+        assert not tracker.use_network
+        tracker.init(frames[0], T0)
+        for f in frames[1:]:
+            est = tracker.update(f)
+        err_mm[rescue] = float(np.linalg.norm(est.T_cam_obj[:3, 3] - T1[:3, 3]) * 1000)
+    assert err_mm[0.8] < 2.0 and err_mm[0.0] > 4.0, err_mm

@@ -268,12 +268,17 @@ def table(rows: dict[str, dict], skipped: dict[str, str]) -> str:
     return text
 
 
-ABLATION = {"network": {"use_icp": False, "use_photometric": False, "use_kalman": False},
-            "network+ICP": {"use_icp": True, "use_photometric": False, "use_kalman": False},
-            "network+ICP+photometric": {"use_icp": True, "use_photometric": True, "use_kalman": False},
-            "network+ICP+photometric+Kalman": {"use_icp": True, "use_photometric": True, "use_kalman": True}}
-"""The ablation's tracker variants (TrackerConfig fields); the last is the shipped configuration. The
-photometric step acts only on textured symmetric objects (the sphere): elsewhere its row repeats ICP's."""
+ABLATION = {"network": {"use_network": True, "use_icp": False, "use_photometric": False, "use_kalman": False},
+            "network+ICP": {"use_network": True, "use_icp": True, "use_photometric": False, "use_kalman": False},
+            "network+ICP+photometric": {"use_network": True, "use_icp": True, "use_photometric": True,
+                                        "use_kalman": False},
+            "network+ICP+photometric+Kalman": {"use_network": True, "use_icp": True, "use_photometric": True,
+                                               "use_kalman": True},
+            "ICP+photometric+Kalman, network on drops": {"use_network": False}}
+"""The ablation's tracker variants (TrackerConfig fields). The photometric step acts only on textured
+symmetric objects (the sphere): elsewhere its row repeats ICP's. The last leaves the network out but for its
+translation on frames whose depth agreement drops (TrackerConfig.rescue_below): the sphere's shipped
+configuration, whose network learnt no rotation; for the others the one before it is."""
 
 
 def make_variant(model_dir: Path, variant: str) -> PoseTracker:
@@ -281,6 +286,14 @@ def make_variant(model_dir: Path, variant: str) -> PoseTracker:
     from tracking.tracker import Tracker, TrackerConfig
 
     return Tracker(model_dir, cfg=dataclasses.replace(TrackerConfig(), **ABLATION[variant]))
+
+
+def same_stages(a: PoseTracker, b: PoseTracker) -> bool:
+    """Whether two trackers run the same stages with the same settings (then one score serves both)."""
+    def resolved(t: PoseTracker):
+        return dataclasses.replace(t.cfg, use_network=t.use_network)
+
+    return resolved(a) == resolved(b)
 
 
 def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = None,
@@ -308,10 +321,10 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
             rows[name] = score_scene(scene, tracker, out / name)
             rows[name]["network_inference_ms"] = network_inference_ms(model_dir)
             if ablation:
-                for variant in list(ABLATION)[:-1]:
-                    ablation_rows[f"{name} {variant}"] = score_scene(scene, make_variant(model_dir, variant),
-                                                                     out / name / variant.replace("+", "_"))
-                ablation_rows[f"{name} {list(ABLATION)[-1]}"] = rows[name]
+                for variant in ABLATION:
+                    variant_tracker = make_variant(model_dir, variant)
+                    ablation_rows[f"{name} {variant}"] = rows[name] if same_stages(variant_tracker, tracker) else \
+                        score_scene(scene, variant_tracker, out / name / variant.replace("+", "_").replace(", ", "_"))
         except bop.BopFormatError as e:
             raise InputError(str(e)) from None
         print(f"{name}: scored", file=sys.stderr)
@@ -351,7 +364,8 @@ def main(argv: list[str] | None = None) -> int:
     rn.add_argument("--objects", nargs="+", help=f"subset of {', '.join(BENCHMARK_OBJECTS)}")
     rn.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (tracker.json)")
     rn.add_argument("--ablation", action="store_true",
-                    help="also score each stage left out: network only, + ICP, + photometric (no Kalman filter)")
+                    help="also score the stages one by one: network only, + ICP, + photometric, + Kalman "
+                         "filter, and without the network step (ABLATION)")
     args = ap.parse_args(argv)
     if args.cmd == "make":
         make(args.cache, args.frames, args.workers, args.objects, progress=not args.quiet)

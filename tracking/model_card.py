@@ -8,6 +8,7 @@ that the mesh the user gives is the one the model was trained on.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,9 @@ from tracking.network import NetConfig, TrackNet
 CARD_NAME = "card.json"
 WEIGHTS_NAME = "weights.pt"
 CARD_FORMAT = "qgait-tracker/1"
+ROTATION_GAIN_LEARNT = 0.2
+"""A network has learnt rotation when its validation rotation error is at least this fraction below the
+error of predicting no rotation at all."""
 
 
 @dataclass
@@ -92,3 +96,22 @@ def load_tracker_model(folder: str | Path, mesh: str | None = None) -> TrackerMo
         raise InputError(f"{weights}: cannot load the weights ({type(exc).__name__}: {exc})") from None
     net.eval()
     return TrackerModel(net=net, cfg=cfg, model=load_object_for_card(card, folder, mesh), card=card, folder=folder)
+
+
+def uncorrected_rotation_deg(max_rotation_deg: float) -> float:
+    """Mean rotation (degrees) between the two poses of a training pair, which is the error of a network
+    that predicts no rotation: the magnitude is |N(0, max)| truncated at max, whose mean is
+    max * (phi(0) - phi(1)) / (Phi(1) - 1/2) = 0.4598 max."""
+    phi = (1.0 - math.exp(-0.5)) / math.sqrt(2.0 * math.pi)  # phi(0) - phi(1)
+    return max_rotation_deg * phi / (0.5 * math.erf(1.0 / math.sqrt(2.0)))
+
+
+def rotation_learnt(card: dict) -> bool:
+    """Whether the card's network predicts rotation: its held-out validation rotation error is at least
+    ROTATION_GAIN_LEARNT below ``uncorrected_rotation_deg`` of its training range (True when the card
+    does not say)."""
+    val = card.get("training", {}).get("val_rot_deg")
+    max_deg = card.get("pairs", {}).get("max_rotation_deg")
+    if val is None or max_deg is None:
+        return True
+    return float(val) < (1.0 - ROTATION_GAIN_LEARNT) * uncorrected_rotation_deg(float(max_deg))

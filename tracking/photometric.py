@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from synth_data.intrinsics import Intrinsics
 from synth_data.mesh import ObjectModel
-from synth_data.renderer import Light, crop_window, render
+from synth_data.renderer import Light, RenderResult, crop_window, render
 from tracking.frame import Frame, crop_frame
 
 ALBEDO_LIGHT = Light(direction=(0.0, 0.0, 1.0), diffuse=0.0, ambient=1.0)
@@ -142,6 +142,30 @@ def _window(model: ObjectModel, T: np.ndarray, intrinsics: Intrinsics, centre_ob
     return window, int(np.clip(np.ceil(window[2]), 16, cfg.max_px))
 
 
+@dataclass
+class Template:
+    """What an alignment needs from one crop: the albedo rendering (ALBEDO_LIGHT) of the model at
+    ``T_cam_obj`` (4x4, metres) through the crop intrinsics ``cam``, and the frame's colour (uint8) and
+    depth (metres) resampled to the same crop. Its depth and mask also serve ICP (tracking.tracker)."""
+
+    render: RenderResult
+    cam: Intrinsics
+    T_cam_obj: np.ndarray
+    obs_rgb: np.ndarray
+    obs_depth: np.ndarray
+
+
+def albedo_template(model: ObjectModel, T_cam_obj: np.ndarray, frame: Frame, intrinsics: Intrinsics,
+                    centre_obj: np.ndarray, cfg: PhotometricConfig = PhotometricConfig()) -> Template:
+    """The Template of the crop around the object's centre at T_cam_obj: ``crop_window``'s square at native
+    resolution, or resampled to ``cfg.max_px`` pixels when larger."""
+    T = np.asarray(T_cam_obj, float)
+    window, px = _window(model, T, intrinsics, centre_obj, cfg)
+    cam = intrinsics.crop(*window, px)
+    obs_rgb, obs_depth = crop_frame(frame, window, px)
+    return Template(render(model, T, cam, light=ALBEDO_LIGHT, nthreads=1), cam, T, obs_rgb, obs_depth)
+
+
 def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear samples of an image (H, W, C) float32 at pixel positions uv (N, 2): (N, C); 0 outside."""
     m = uv.astype(np.float32).reshape(-1, 1, 2)
@@ -150,21 +174,23 @@ def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def refine_rotation(model: ObjectModel, T_cam_obj: np.ndarray, frame: Frame, intrinsics: Intrinsics,
-                    centre_obj: np.ndarray, cfg: PhotometricConfig = PhotometricConfig()) -> PhotometricResult:
+                    centre_obj: np.ndarray, cfg: PhotometricConfig = PhotometricConfig(),
+                    template: Template | None = None) -> PhotometricResult:
     """Refine the rotation of T_cam_obj about ``centre_obj`` (model frame, metres) so that the model's
     texture lines up with the frame's colours; the centre's position is kept.
 
-    The albedo is rendered once at the starting pose; each Gauss-Newton step then samples the observed
-    crop where the rendered surface points land under the current rotation (a warp through the rendered
-    depth), with the template's gradients as the Jacobian (inverse compositional). Each rotation is scored
-    by its robust colour residual at the finest smoothing; the best is returned, and accepted only where
-    it beats the starting pose."""
+    The albedo is rendered once (``template``; at T_cam_obj when not given; one rendered at a nearby pose
+    of the same frame, such as the tracker's prior, serves as well: its surface points are first moved to
+    T_cam_obj); each Gauss-Newton step then samples the observed crop where the template's surface points
+    land under the current rotation (a warp through the rendered depth), with the template's gradients as
+    the Jacobian (inverse compositional). Each rotation is scored by its robust colour residual at the
+    finest smoothing; the best is returned, and accepted only where it beats T_cam_obj's own."""
     T0 = np.asarray(T_cam_obj, float)
-    window, px = _window(model, T0, intrinsics, centre_obj, cfg)
-    cam = intrinsics.crop(*window, px)
-    obs_rgb, obs_depth = crop_frame(frame, window, px)
-    obs_rgb = obs_rgb.astype(np.float32)
-    ren = render(model, T0, cam, light=ALBEDO_LIGHT, nthreads=1)
+    own = template is None
+    if own:
+        template = albedo_template(model, T0, frame, intrinsics, centre_obj, cfg)
+    ren, cam, T_ref = template.render, template.cam, template.T_cam_obj
+    obs_rgb, obs_depth = template.obs_rgb.astype(np.float32), template.obs_depth
     kernel = np.ones((2 * cfg.erode_px + 1,) * 2, np.uint8)
     inner = cv2.erode((ren.mask > 0).astype(np.uint8), kernel).astype(bool)
     vv, uu = np.nonzero(inner)
@@ -172,6 +198,11 @@ def refine_rotation(model: ObjectModel, T_cam_obj: np.ndarray, frame: Frame, int
     pts = np.stack([(uu - cam.cx) / cam.fx * z, (vv - cam.cy) / cam.fy * z, z], axis=1)
     n0 = ren.normals[inner].astype(float)
     c = T0[:3, :3] @ centre_obj + T0[:3, 3]
+    if not own:  # the template's surface points, moved to T_cam_obj (about and with the centre)
+        c_ref = T_ref[:3, :3] @ centre_obj + T_ref[:3, 3]
+        R_start = T0[:3, :3] @ T_ref[:3, :3].T
+        pts = c + (pts - c_ref) @ R_start.T
+        n0 = n0 @ R_start.T
     albedo_img = ren.rgb.astype(np.float32)
     fine = min(cfg.blur_sigmas_px)
     obs_fine = cv2.GaussianBlur(obs_rgb, (0, 0), fine)

@@ -28,9 +28,9 @@ from synth_data.renderer import Light, crop_window, render
 from tracking.frame import Frame, crop_frame
 from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 from tracking.kalman import KalmanConfig, PoseKalman
-from tracking.model_card import load_tracker_model
+from tracking.model_card import load_tracker_model, rotation_learnt
 from tracking.network import decode_output, encode_rgbd
-from tracking.photometric import PhotometricConfig, has_texture, refine_rotation
+from tracking.photometric import PhotometricConfig, albedo_template, has_texture, refine_rotation
 from tracking.registration import RegistrationConfig, Workspace, colour_error, disambiguate, register
 
 STATES = ("tracking", "lost", "recovered")
@@ -40,11 +40,14 @@ STATES = ("tracking", "lost", "recovered")
 class TrackerConfig:
     """Which stages run and their thresholds (metres, seconds)."""
 
+    use_network: bool | None = None  # None: unless the network learnt no rotation and colour alignment does it
     use_icp: bool = True
     use_kalman: bool = True
     use_photometric: bool = True  # colour alignment of the rotation, for textured symmetric objects only
     extra_iterations: int = 1  # further network (+ICP) steps on a frame whose result the depth does not confirm
     retry_below_score: float = 0.2  # ... that is, whose depth agreement is below this
+    rescue_below: float = 0.8  # without the network: its step is taken only where the depth agreement falls
+    # below this fraction of its running mean (a push too fast for ICP); its rotation is left out
     samples: int = 2500  # model surface samples for ICP and scoring
     score_tolerance_m: float = 0.01
     icp_score_margin: float = 0.02  # ICP's pose is kept unless the depth agrees with it this much less
@@ -87,14 +90,20 @@ class Tracker:
         self.workspace = workspace
         self.points, self.normals = self.model.surface_samples(cfg.samples, seed=0)
         self.centre = self.model.bounding_sphere[0]
+        _ = self.model.diameter  # computed (and cached) now rather than in the first frame (~1 s for the sphere)
         self.light = Light()
         self.rng = np.random.default_rng(0)
         # depth cannot see a symmetric object's rotation; its texture can
         self.photometric = cfg.use_photometric and self.model.symmetric and has_texture(self.model)
+        # a network that learnt no rotation of a symmetric textured object only adds noise to what ICP (its
+        # position) and the colour alignment (its rotation) measure better
+        self.use_network = cfg.use_network if cfg.use_network is not None else \
+            not (self.photometric and not rotation_learnt(self.tm.card))
         self.kf: PoseKalman | None = None
         self.last: PoseEstimate | None = None
         self.last_good_T: np.ndarray | None = None
         self.bad_frames = 0
+        self.typical_score: float | None = None  # running mean of the depth agreement of good frames
         torch.set_num_threads(cfg.threads)
 
     @classmethod
@@ -125,6 +134,7 @@ class Tracker:
         self.kf = PoseKalman(T_cam_obj, self.cfg.kalman)
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
+        self.typical_score = None
         self.last = PoseEstimate(frame.t, T_cam_obj, self.kf.pose_covariance(), state, score, frame.index)
         return self.last
 
@@ -195,8 +205,10 @@ class Tracker:
         """The previous estimate again, flagged (a repeated frame carries no new information)."""
         return PoseEstimate(est.t, est.T_cam_obj, est.covariance, est.state, est.score, est.frame_index, flags, {})
 
-    def _net_step(self, frame: Frame, T: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, dict]:
-        """One network correction of pose T on a frame; returns the new pose and the crop data."""
+    def _net_step(self, frame: Frame, T: np.ndarray, timings: dict[str, float],
+                  rotation: bool = True) -> tuple[np.ndarray, dict]:
+        """One network correction of pose T on a frame (its translation alone unless ``rotation``); returns
+        the new pose and the crop data."""
         cfg = self.tm.cfg
         window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
         crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
@@ -215,7 +227,7 @@ class Tracker:
         timings["network"] = timings.get("network", 0.0) + (t2 - t1)
         crop = {"cam": crop_cam, "depth": obs_depth, "ren_depth": ren.depth, "ren_mask": ren.mask > 0,
                 "z_centre": z_centre}
-        return perturb_pose(T, d_t, d_rot), crop
+        return perturb_pose(T, d_t, d_rot if rotation else np.zeros(3)), crop
 
     def _icp(self, T: np.ndarray, crop: dict, timings: dict[str, float]) -> np.ndarray:
         """ICP of the crop's depth points (near the rendered surface) onto the model at T."""
@@ -255,6 +267,8 @@ class Tracker:
 
     def _measure(self, frame: Frame, T_prior: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, float]:
         """Network (+ICP) steps from the prior; more steps while the depth does not confirm the result."""
+        if not self.use_network:
+            return self._measure_without_network(frame, T_prior, timings)
         T = T_prior
         score = -1.0
         for _ in range(1 + self.cfg.extra_iterations):
@@ -277,6 +291,40 @@ class Tracker:
             timings["photometric"] = time.perf_counter() - t0
         return T, score
 
+    def _measure_without_network(self, frame: Frame, T_prior: np.ndarray,
+                                 timings: dict[str, float]) -> tuple[np.ndarray, float]:
+        """ICP (+ colour alignment) from the prior, with one rendering: the albedo at the prior, whose depth
+        gates ICP's points and whose colours are the alignment's template."""
+        t0 = time.perf_counter()
+        tpl = albedo_template(self.model, T_prior, frame, self.intrinsics, self.centre, self.cfg.photometric)
+        t1 = time.perf_counter()
+        score = self._score(frame, T_prior)
+        timings["render"] = t1 - t0
+        timings["score"] = time.perf_counter() - t1
+        T = T_prior
+        if self.cfg.use_icp:
+            crop = {"cam": tpl.cam, "depth": tpl.obs_depth, "ren_depth": tpl.render.depth,
+                    "ren_mask": tpl.render.mask > 0}
+            T_icp = self._icp(T_prior, crop, timings)
+            icp_score = self._score(frame, T_icp)
+            if icp_score >= score - self.cfg.icp_score_margin:
+                T, score = T_icp, icp_score
+        if self.typical_score is not None and score < self.cfg.rescue_below * self.typical_score:
+            T_net, crop = self._net_step(frame, T, timings, rotation=False)
+            if self.cfg.use_icp:
+                T_net = self._icp(T_net, crop, timings)
+            net_score = self._score(frame, T_net)
+            if net_score > score:
+                T, score = T_net, net_score
+        if score >= self.cfg.min_score:
+            self.typical_score = score if self.typical_score is None else 0.9 * self.typical_score + 0.1 * score
+        if self.photometric and score >= self.cfg.min_score:
+            t0 = time.perf_counter()
+            T = refine_rotation(self.model, T, frame, self.intrinsics, self.centre, self.cfg.photometric,
+                                tpl).T_cam_obj
+            timings["photometric"] = time.perf_counter() - t0
+        return T, score
+
     def _lost_or_recover(self, frame: Frame, T_prior: np.ndarray, flags: tuple[str, ...],
                          timings: dict[str, float], t_start: float) -> PoseEstimate:
         """While lost (or with no depth), search the workspace; report recovered when found."""
@@ -294,6 +342,7 @@ class Tracker:
                 state, T_out, score = "recovered", self._by_appearance(frame, found.T_cam_obj), found.agreement
                 self.kf.reset(T_out)
                 self.bad_frames = 0
+                self.typical_score = None
                 self.last_good_T = T_out
         timings["total"] = time.perf_counter() - t_start
         cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
