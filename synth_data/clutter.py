@@ -14,6 +14,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from synth_data.mesh import ObjectModel
+from synth_data.vec3 import cross3
 
 FINGER_WIDTH_M = 0.018
 """Width of a Model Q distal link (estimate from the open-hardware CAD, 3D-printed link with a pad)."""
@@ -62,9 +63,9 @@ def place_finger(centre_cam: np.ndarray, radius: float, rng: np.random.Generator
     a /= np.linalg.norm(a)
     x = d - a * (d @ a)  # pad normal (-x) faces the object
     x /= np.linalg.norm(x)
-    y = np.cross(a, x)
+    y = cross3(a, x)
     T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, a], axis=1)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, y, a
     contact = centre_cam + d * radius * rng.uniform(0.75, 1.0)
     T[:3, 3] = contact + x * FINGER_THICKNESS_M / 2
     return T
@@ -115,13 +116,17 @@ def textured_plane(texture: np.ndarray, side_m: float = 2.0, repeats: float = 4.
                        source=f"builtin:{name}", sha256=digest)
 
 
+_FLIP_X = Rotation.from_euler("x", 180, degrees=True)
+"""Half a turn about x: a plane's +z normal turned toward the camera."""
+
+
 def background_pose(object_depth: float, rng: np.random.Generator, gap: tuple[float, float] = (0.04, 0.6),
                     max_tilt_deg: float = 35.0) -> np.ndarray:
     """A pose T_cam_plane for a background plane facing the camera behind an object at ``object_depth``."""
     T = np.eye(4)
-    tilt = Rotation.from_rotvec(np.r_[rng.standard_normal(2), 0.0] / np.sqrt(2) * np.radians(max_tilt_deg)
+    tilt = Rotation.from_rotvec(np.array([*rng.standard_normal(2), 0.0]) / np.sqrt(2) * np.radians(max_tilt_deg)
                                 * rng.random())
-    T[:3, :3] = (tilt * Rotation.from_euler("x", 180, degrees=True)).as_matrix()  # normal toward camera
+    T[:3, :3] = (tilt * _FLIP_X).as_matrix()  # normal toward camera
     T[:3, 3] = [0.0, 0.0, object_depth + rng.uniform(*gap)]
     return T
 

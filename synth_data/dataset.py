@@ -21,8 +21,9 @@ from synth_data.shards import json_round_trip, read_npz, write_json, write_npz
 
 FORMAT = "qgait-pairs/1"
 
-PAIR_SHARD_STORED = frozenset({"obs_rgb"})
-"""Pair arrays written uncompressed: the noisy observed colour crop deflates by only ~25 % for ~0.9 ms a pair."""
+PAIR_SHARD_STORED = frozenset({"obs_rgb", "obs_depth"})
+"""Pair arrays written uncompressed: the noisy observed crops deflate little for much CPU time (colour by ~25 %
+for ~0.9 ms a pair; the noisy depth by ~2.5x for ~0.3 ms a pair, ~20 KB a pair more stored: shards ~1.3x larger)."""
 PAIR_SHARD_LEVEL = 1
 """zlib level of the other pair arrays: ~2.5x cheaper than the default 6 for a file ~2 % larger."""
 
@@ -59,8 +60,13 @@ def metadata(model: ObjectModel, spec: DatasetSpec) -> dict:
 _WORKER: dict = {}
 
 
-def _init_worker(model: ObjectModel, cfg: PairConfig, seed: int) -> None:
-    """Per-process state: the pair maker (its render caches live in the process)."""
+def _init_worker(model: ObjectModel, cfg: PairConfig, seed: int, pool: bool = False) -> None:
+    """Per-process state: the pair maker (its render caches live in the process). In a pool's worker process
+    (``pool``) OpenCV runs on one thread: the workers already keep every core busy."""
+    if pool:
+        import cv2
+
+        cv2.setNumThreads(1)
     _WORKER["maker"] = PairMaker(model, cfg, seed)
 
 
@@ -105,7 +111,7 @@ def generate(model: ObjectModel, out: str | Path, spec: DatasetSpec, workers: in
             bar.update(_make_shard(job))
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(model, spec.cfg, spec.seed)) as pool:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(model, spec.cfg, spec.seed, True)) as pool:
             for n in pool.imap_unordered(_make_shard, jobs):
                 bar.update(n)
     bar.close()

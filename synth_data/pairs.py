@@ -10,12 +10,12 @@ window computed from pose A. The labels are B relative to A in the camera frame:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter
+from synth_data import clutter, noise_kernels
 from synth_data.intrinsics import D415_640x480, Intrinsics
 from synth_data.mesh import ObjectModel
 from synth_data.renderer import Light, cast_target, crop_window, render
@@ -117,6 +117,7 @@ class PairMaker:
         self.render_light = Light()
         for m in [model, self.finger, *self.backgrounds, *self.distractors]:
             cast_target(m)  # built now, not during the first pairs
+        warm_up(self)
 
     def make(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """One pair: obs_rgb, obs_depth (metres), ren_rgb, ren_depth (metres), d_t, d_rot, T_A, T_B, window
@@ -158,12 +159,35 @@ class PairMaker:
         }
 
 
+def warm_up(maker: PairMaker) -> None:
+    """Compile (or load from numba's on-disk cache) every kernel a pair needs, by making throw-away pairs from
+    a generator of its own (the maker's pools and caches are left as they were), so that the first real pair
+    does not pay for it."""
+    rng = np.random.default_rng(0)
+    cfg = maker.cfg
+    small = replace(cfg, crop_px=16, fingers=(1, 1), distractors=(1, 1), background_prob=1.0)
+    warm = PairMaker.__new__(PairMaker)
+    warm.__dict__.update(maker.__dict__, cfg=small)
+    for _ in range(2):
+        stack_pairs([warm.make(rng)])
+    for blur in (0.0, 0.5):  # the colour noise with and without blur
+        noisy_rgb(np.zeros((8, 8, 3), np.uint8), rng, replace(cfg.sensor, blur_sigma_px=(blur, blur)))
+
+
 def stack_pairs(pairs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     """Pairs stacked into arrays; depth stored as uint16 tenths of a millimetre (0 = no return)."""
-    out = {k: np.stack([p[k] for p in pairs]) for k in pairs[0]}
-    for k in ("obs_depth", "ren_depth"):
-        out[k] = np.clip(np.round(out[k] * 10_000.0), 0, 65_535).astype(np.uint16)
-    return out
+    depth_keys = ("obs_depth", "ren_depth")
+    out = {k: np.stack([p[k] for p in pairs]) for k in pairs[0] if k not in depth_keys}
+    for k in depth_keys:
+        if k not in pairs[0]:
+            continue
+        if all(p[k].dtype == np.float32 for p in pairs):  # one compiled pass per pair, no float copy
+            out[k] = np.empty((len(pairs), *pairs[0][k].shape), np.uint16)
+            for i, p in enumerate(pairs):
+                noise_kernels.to_tenths_mm(np.ascontiguousarray(p[k]), out[k][i])
+        else:
+            out[k] = np.clip(np.round(np.stack([p[k] for p in pairs]) * 10_000.0), 0, 65_535).astype(np.uint16)
+    return {k: out[k] for k in pairs[0]}
 
 
 def unstack_depth(depth_u16: np.ndarray) -> np.ndarray:

@@ -4,7 +4,8 @@ A rectangle (two triangles over four corners, ``clutter.textured_plane``) needs 
 the depth along each pixel's ray is the ray-plane intersection, and the texture coordinates are an
 affine function of the hit point. Computing them for a whole pixel grid by broadcasting a row and a
 column costs a few array operations, far less than casting one Embree ray per pixel, and gives the same
-hits (depth within float32 rounding, metres).
+hits (depth within float32 rounding, metres). The renderer does this per pixel in a compiled kernel
+(render_kernels.plane_composite) from ``plane_params``; ``cast_rectangle`` is the numpy form of the same sums.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from synth_data.mesh import ObjectModel
+from synth_data.vec3 import cross3
 
 
 @dataclass(frozen=True)
@@ -70,32 +72,48 @@ class PlaneHits:
     v: np.ndarray | None
 
 
-def cast_rectangle(rect: Rectangle, T_cam_obj: np.ndarray, xs: np.ndarray, ys: np.ndarray,
-                   textured: bool) -> PlaneHits:
-    """Intersect the rays (x, y, 1) of the pixel grid xs (W,) x ys (H,) (normalized image coordinates) with
-    the rectangle at pose ``T_cam_obj`` (4x4, metres). Depth is computed in float64, then rounded."""
+def plane_params(rect: Rectangle, T_cam_obj: np.ndarray, xs: np.ndarray,
+                 ys: np.ndarray) -> tuple[np.ndarray, bool, np.ndarray]:
+    """What ``render_kernels.plane_composite`` needs to intersect the rays (x, y, 1) of the pixel grid xs (W,) x
+    ys (H,) with the rectangle at pose ``T_cam_obj`` (4x4, metres): ``geo`` (12,) float64 (num, n, g1, p0 . g1,
+    g2, p0 . g2), whether the edges must be tested (False when every ray of the grid hits), and ``uv`` (2, 4)
+    float32 with texture coordinate k = z (x, y, 1) . uv[k, :3] + uv[k, 3] at the hit of depth z."""
     T = np.asarray(T_cam_obj, float)
     R, t = T[:3, :3], T[:3, 3]
     p0, n = R @ rect.origin + t, R @ rect.normal
     E1, E2 = R @ rect.e1, R @ rect.e2
-    area = float(np.cross(E1, E2) @ n)
-    g1, g2 = np.cross(E2, n) / area, np.cross(n, E1) / area  # s = (q - p0) . g1, t = (q - p0) . g2
+    area = float(cross3(E1, E2) @ n)
+    g1, g2 = cross3(E2, n) / area, cross3(n, E1) / area  # s = (q - p0) . g1, t = (q - p0) . g2
     num = float(n @ p0)
     x, y = xs.astype(np.float64), ys.astype(np.float64)
+    geo = np.array([num, *n, *g1, p0 @ g1, *g2, p0 @ g2], np.float64)
+    uv = np.zeros((2, 4), np.float32)
+    for k in range(2):  # uv = uv0 + s duv1 + t duv2, with s and t affine in the hit point depth * (x, y, 1)
+        c = g1 * rect.duv1[k] + g2 * rect.duv2[k]
+        uv[k, :3], uv[k, 3] = c, rect.uv0[k] - p0 @ c
+    return geo, not _covers_grid(num, n, p0, g1, g2, x, y), uv
+
+
+def cast_rectangle(rect: Rectangle, T_cam_obj: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+                   textured: bool) -> PlaneHits:
+    """Intersect the rays (x, y, 1) of the pixel grid xs (W,) x ys (H,) (normalized image coordinates) with
+    the rectangle at pose ``T_cam_obj`` (4x4, metres), in numpy (the reference of the renderer's kernel).
+    Depth is computed in float64, then rounded."""
+    geo, check, uvc = plane_params(rect, T_cam_obj, xs, ys)
+    x, y = xs.astype(np.float64), ys.astype(np.float64)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        depth64 = num / (x[None, :] * n[0] + (y[:, None] * n[1] + n[2]))  # the ray (x, y, 1) meets it at z = depth
+        depth64 = geo[0] / (x[None, :] * geo[1] + (y[:, None] * geo[2] + geo[3]))  # the ray (x, y, 1) at z = depth
         hit = None
-        if not _covers_grid(num, n, p0, g1, g2, x, y):
-            s = depth64 * (x[None, :] * g1[0] + (y[:, None] * g1[1] + g1[2])) - p0 @ g1
-            tt = depth64 * (x[None, :] * g2[0] + (y[:, None] * g2[1] + g2[2])) - p0 @ g2
+        if check:
+            s = depth64 * (x[None, :] * geo[4] + (y[:, None] * geo[5] + geo[6])) - geo[7]
+            tt = depth64 * (x[None, :] * geo[8] + (y[:, None] * geo[9] + geo[10])) - geo[11]
             hit = (depth64 > 0) & (s >= 0) & (s <= 1) & (tt >= 0) & (tt <= 1)
     depth = depth64.astype(np.float32)
     if hit is not None:
         depth[~hit] = np.inf
     u = v = None
-    if textured:  # uv = uv0 + s duv1 + t duv2, with s and t affine in the hit point depth * (x, y, 1)
-        u, v = (_affine_in_hit(depth, x, y, rect.uv0[k] - p0 @ (g1 * rect.duv1[k] + g2 * rect.duv2[k]),
-                               g1 * rect.duv1[k] + g2 * rect.duv2[k]) for k in range(2))
+    if textured:
+        u, v = (_affine_in_hit(depth, x, y, uvc[k, 3], uvc[k, :3]) for k in range(2))
     return PlaneHits(depth=depth, hit=hit, u=u, v=v)
 
 

@@ -10,6 +10,10 @@ out analytically for the whole pixel grid (synth_data.plane_cast). Models are co
 Depth is z in the camera frame (OpenCV: x right, y down, z forward), metres, 0 where no surface is
 hit. Shading is Lambertian plus ambient under one directional light, on the texture, vertex colour or
 plain colour of the hit triangle (sampled through the hit's barycentric coordinates).
+
+The per-ray and per-pixel work (ray building, depth test, shading, compositing, the plane intersection) runs
+in compiled kernels (synth_data.render_kernels) that repeat the numpy arithmetic of synth_data.shading and
+synth_data.plane_cast bit for bit; texture samples come from cv2.remap, as before.
 """
 
 from __future__ import annotations
@@ -22,10 +26,11 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from synth_data import render_kernels
 from synth_data.intrinsics import Intrinsics
 from synth_data.mesh import ObjectModel
-from synth_data.plane_cast import cast_rectangle, rectangle_of
-from synth_data.shading import colour_lut, face_shading, sample_texture, shade_hits, texture_maps
+from synth_data.plane_cast import plane_params, rectangle_of
+from synth_data.shading import colour_lut, face_shading, sample_texture, shade_hits, to_light
 
 __all__ = ["Light", "RenderResult", "cast_target", "crop_window", "render", "render_crop", "sample_texture"]
 
@@ -69,6 +74,7 @@ class _CastTarget:
         self.textures = [np.ascontiguousarray(t, dtype=np.uint8) for t in model.textures]
         self.centre, self.radius = model.bounding_sphere
         self.hull = _hull_vertices(model.vertices)
+        self.poly = np.empty((len(self.hull) + 1, 2))  # scratch: the hull's projection (render_kernels.hull_polygon)
         # precomputed for shading: per-corner normals, or per-face normals where the mesh is flat shaded
         # (every corner normal equals its face's normal: boxes with split vertices, planes, the cube)
         tri = model.vertices[model.faces]
@@ -89,6 +95,30 @@ class _CastTarget:
         # a flat rectangle with at most one texture is intersected analytically instead of by Embree
         self.rectangle = rectangle_of(model) if self.flat and (self.face_texture is None
                                                                or self.single_texture) else None
+        self._kernel_arrays(model)
+
+    def _kernel_arrays(self, model: ObjectModel) -> None:
+        """The arrays the shading kernel reads, each of a fixed dtype (tiny placeholders where unused)."""
+        f32 = np.float32
+        self.colour_mode = 0 if self.plain_white else (1 if self.vertex_colours is not None else 2)
+        self.k_face_colour = np.ascontiguousarray(self.face_colour, f32)
+        self.k_vertex_colours = np.ascontiguousarray(self.vertex_colours if self.vertex_colours is not None
+                                                     else np.zeros((1, 3)), f32)
+        self.k_faces = np.ascontiguousarray(self.faces, np.int64)
+        self.k_corner_normals = self.corner_normals if self.corner_normals is not None else np.zeros((1, 3, 3), f32)
+        self.tex_mode = 0 if self.face_texture is None else (1 if self.single_texture else 2)
+        if self.face_texture is not None:  # texture ids beyond the list mean no texture, as in shade_hits
+            ft = np.asarray(self.face_texture, np.int64)
+            self.k_face_texture = np.where(ft < len(self.textures), ft, -1)
+            self.k_uv_basis = self.uv_basis
+        else:
+            self.k_face_texture = np.zeros(1, np.int64)
+            self.k_uv_basis = np.zeros((1, 6), f32)
+        sizes = [t.size for t in self.textures]
+        self.tex_meta = np.array([[int(np.sum(sizes[:k])), t.shape[0], t.shape[1]] for k, t in enumerate(self.textures)]
+                                 or [[0, 1, 1]], np.int64)
+        self.tex_data = (np.concatenate([t.reshape(-1) for t in self.textures]) if self.textures
+                         else np.zeros(3, np.uint8))
 
 
 def _hull_vertices(vertices: np.ndarray) -> np.ndarray:
@@ -153,10 +183,9 @@ def _sphere_window(centre_cam: np.ndarray, radius: float, cam: Intrinsics) -> tu
     return x0, x1, y0, y1
 
 
-def _put_rows(dst: np.ndarray, idx: np.ndarray, src: np.ndarray) -> None:
-    """dst[idx] = src for C-contiguous (N, k) arrays, one row as one item (much faster than row indexing)."""
-    item = np.dtype((np.void, dst.dtype.itemsize * dst.shape[1]))
-    dst.view(item).reshape(-1)[idx] = np.ascontiguousarray(src, dtype=dst.dtype).view(item).reshape(-1)
+def _camera_terms(intrinsics: Intrinsics) -> np.ndarray:
+    """(fx, fy, cx, cy) float64 of the intrinsics, pixels."""
+    return np.array([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy])
 
 
 @functools.lru_cache(maxsize=64)
@@ -185,25 +214,6 @@ def _cone_mask(centre_cam: np.ndarray, radius: float, window: tuple[int, int, in
     return (dc > 0) & (dc * dc >= (gx * gx + (gy * gy + 1.0)) * k)
 
 
-def _hull_mask(hull_cam: np.ndarray, window: tuple[int, int, int, int], intrinsics: Intrinsics) -> np.ndarray | None:
-    """Which pixels of ``window`` (bool, window-sized) the projection of a convex hull (K, 3 vertices, camera
-    frame, metres) covers, grown by a pixel so that none is left out; None when the hull reaches behind or
-    too near the camera (then only the bounding sphere can tell)."""
-    z = hull_cam[:, 2]
-    if z.min() < 1e-3:
-        return None
-    x0, x1, y0, y1 = window
-    px = np.stack([intrinsics.fx * hull_cam[:, 0] / z + (intrinsics.cx - x0),
-                   intrinsics.fy * hull_cam[:, 1] / z + (intrinsics.cy - y0)], axis=1)
-    if np.abs(px).max() > 1e5:
-        return None
-    shift = 4  # sub-pixel bits of the polygon's corners
-    poly = cv2.convexHull(np.round(px * (1 << shift)).astype(np.int32))
-    inside = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    cv2.fillConvexPoly(inside, poly, 1, lineType=cv2.LINE_8, shift=shift)
-    return cv2.dilate(inside, np.ones((3, 3), np.uint8)).view(bool)
-
-
 @dataclass
 class _Frame:
     """The image being composited: flat (H*W, ...) depth (inf = nothing yet), rgb, instance mask, normals."""
@@ -223,40 +233,77 @@ def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, int
     if window is None:
         return
     xs, ys = _pixel_rays(intrinsics)
-    # only rays through the projection of the convex hull (or, failing that, the bounding sphere's cone)
-    cand = _hull_mask(target.hull @ R.T + t, window, intrinsics)
-    if cand is None:
-        cand = _cone_mask(centre_cam, target.radius, window, xs, ys)
+    x0, x1, y0, y1 = window
     # rays whose pixel already holds a surface nearer than this model's bounding sphere cannot hit it
     # nearer: leave them out (exact, whatever the order of the models)
-    x0, x1, y0, y1 = window
     near = np.float32(centre_cam[2] - target.radius - 1e-6)
-    cand &= frame.depth.reshape(intrinsics.height, intrinsics.width)[y0:y1, x0:x1] > near
-    rows, cols = np.nonzero(cand)
-    if len(rows) == 0:
-        return
-    rows += y0
-    cols += x0
-    pix, x, y = rows * intrinsics.width + cols, xs[cols], ys[rows]
-    rays = np.empty((len(pix), 6), np.float32)
     origin_obj = -R.T @ t
-    rays[:, :3] = origin_obj.astype(np.float32)
-    R32 = R.astype(np.float32)
-    for k in range(3):  # R^T (x, y, 1) for each ray
-        rays[:, 3 + k] = x * R32[0, k] + y * R32[1, k] + R32[2, k]
-    hit = target.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=nthreads)
-    t_hit = hit["t_hit"].numpy()
-    closer = np.flatnonzero(t_hit < frame.depth[pix])
-    if len(closer) == 0:
+    R32, origin32 = np.ascontiguousarray(R, np.float32), origin_obj.astype(np.float32)
+    size = (x1 - x0) * (y1 - y0)
+    rays, pix = np.empty((size, 6), np.float32), np.empty(size, np.int64)
+    # only rays within a pixel of the projection of the convex hull (or, failing that, the bounding sphere's cone)
+    n_poly = render_kernels.hull_polygon(target.hull, np.ascontiguousarray(R), np.ascontiguousarray(t),
+                                         _camera_terms(intrinsics), target.poly)
+    if n_poly > 0:
+        n = render_kernels.polygon_rays(target.poly, n_poly, x0, x1, y0, y1, intrinsics.width, frame.depth, near,
+                                        xs, ys, R32, origin32, rays, pix)
+    else:
+        cand = _cone_mask(centre_cam, target.radius, window, xs, ys).view(np.uint8)
+        n = render_kernels.gather_rays(cand, x0, y0, intrinsics.width, frame.depth, near, xs, ys, R32, origin32,
+                                       rays, pix)
+    if n == 0:
         return
-    prim = hit["primitive_ids"].numpy()[closer].astype(np.int64)
-    bary = np.take(hit["primitive_uvs"].numpy(), closer, axis=0)
-    colour, n_cam = shade_hits(target, prim, bary, R, x[closer], y[closer], light, origin_obj)
-    idx = pix[closer]
-    frame.depth[idx] = t_hit[closer]
-    _put_rows(frame.rgb, idx, np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8))
-    frame.mask[idx] = inst
-    _put_rows(frame.normals, idx, n_cam)
+    hit = target.scene.cast_rays(o3d.core.Tensor.from_numpy(rays[:n]), nthreads=nthreads)
+    if target.flat:  # one normal and light factor per face, worked out once (numpy: the same bits as before)
+        fn_cam, face_shade = face_shading(target, R, origin_obj, light)
+    else:
+        fn_cam, face_shade = _NO_FACES
+    t_hit, prim, bary = hit["t_hit"].numpy(), hit["primitive_ids"].numpy(), hit["primitive_uvs"].numpy()
+    pix = pix[:n]
+    maps, deferred, factors = _sample_buffers(n) if target.tex_mode == 1 else _NO_DEFERRED
+    kept, n_tex = render_kernels.shade_mesh(
+        t_hit, prim, bary, pix, intrinsics.width, xs, ys, frame.depth, frame.rgb, frame.mask, frame.normals,
+        np.uint16(inst), target.flat, fn_cam, face_shade, target.k_corner_normals,
+        np.ascontiguousarray(R.T, np.float32), to_light(light), np.float32(light.ambient),
+        np.float32(light.diffuse), target.colour_mode, target.k_face_colour, target.k_vertex_colours,
+        target.k_faces, target.tex_mode, target.k_face_texture, target.k_uv_basis, target.tex_data, target.tex_meta,
+        maps, deferred, factors)
+    if n_tex:
+        render_kernels.compose_deferred(_remap(target.textures[0], maps, n_tex), deferred, factors, n_tex, frame.rgb)
+    if kept == -1:  # one hit of a smooth model: shaded by numpy (see shade_mesh)
+        i = np.flatnonzero(t_hit < frame.depth[pix])
+        p = pix[i]
+        colour, n_cam = shade_hits(target, prim[i].astype(np.int64), bary[i], R, xs[p % intrinsics.width],
+                                   ys[p // intrinsics.width], light, origin_obj)
+        frame.depth[p] = t_hit[i]
+        frame.rgb[p] = np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        frame.mask[p] = inst
+        frame.normals[p] = n_cam
+
+
+_NO_FACES = (np.zeros((1, 3), np.float32), np.zeros(1, np.float32))
+"""Placeholders for the per-face normals and light factors of a smooth-shaded model."""
+_NO_DEFERRED = (np.zeros((2, 1), np.float32), np.zeros(1, np.int64), np.zeros((1, 4), np.float32))
+"""Placeholders for the deferred texture samples of a model without a single texture."""
+_REMAP_ROW = 4096
+"""Samples per row of the maps given to cv2.remap (which wants maps under 32767 in each dimension)."""
+
+
+def _sample_buffers(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Buffers for up to ``n`` deferred texture samples: maps (2, m) float32 with m >= n a whole number of
+    cv2.remap rows, frame pixels (n,) int64, base colour and light factors (n, 4) float32."""
+    m = -(-n // _REMAP_ROW) * _REMAP_ROW
+    return np.empty((2, m), np.float32), np.empty(n, np.int64), np.empty((n, 4), np.float32)
+
+
+def _remap(texture: np.ndarray, maps: np.ndarray, n: int) -> np.ndarray:
+    """cv2.remap (bilinear, wrapping) samples (>= n, 3) uint8 of ``texture`` at the first n map coordinates
+    (pixels) in ``maps`` (2, m) float32, laid out in rows of _REMAP_ROW."""
+    width = min(n, _REMAP_ROW)
+    total = -(-n // width) * width
+    maps[:, n:total] = 0.0
+    mx, my = maps[0, :total].reshape(-1, width), maps[1, :total].reshape(-1, width)
+    return cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)
 
 
 def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, intrinsics: Intrinsics,
@@ -264,32 +311,27 @@ def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int
     """Intersect a flat rectangle with every pixel's ray analytically and keep the hits nearer than the frame's."""
     xs, ys = _pixel_rays(intrinsics)
     textured = target.face_texture is not None
-    hits = cast_rectangle(target.rectangle, T, xs, ys, textured)
-    depth = hits.depth.reshape(-1)  # inf where missed
-    closer = depth < frame.depth
-    everywhere = bool(closer.all())
-    if not everywhere and not closer.any():
-        return
+    geo, check, uv = plane_params(target.rectangle, T, xs, ys)
     R, t = T[:3, :3], T[:3, 3]
     fn_cam, shade = face_shading(target, R, -R.T @ t, light)  # the same for both triangles
     if textured:
         texture = target.textures[0]
-        map_x, map_y = texture_maps(hits.u, hits.v, texture.shape)
-        sample = cv2.remap(texture, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-        colour = cv2.LUT(sample, colour_lut(target, shade[0])).reshape(-1, 3)
+        colour = _NO_COLOUR
+        maps, deferred, _ = _sample_buffers(len(frame.depth))
     else:
         base = np.ones(3, np.float32) if target.plain_white else target.face_colour[0]
-        colour = np.clip(base * shade[0] * 255.0 + 0.5, 0, 255).astype(np.uint8)[None, :]
-    if everywhere:  # the usual background: whole arrays, no masked copies
-        frame.depth = depth
-        frame.rgb = colour if len(colour) == len(depth) else np.repeat(colour, len(depth), axis=0)
-        frame.mask.fill(inst)
-        frame.normals = np.tile(fn_cam[0], (len(depth), 1))  # (much faster than a broadcast assignment)
-        return
-    np.copyto(frame.depth, depth, where=closer)
-    np.copyto(frame.rgb, colour, where=closer[:, None])
-    np.copyto(frame.mask, np.uint16(inst), where=closer)
-    np.copyto(frame.normals, fn_cam[0][None, :], where=closer[:, None])
+        colour = np.clip(base * shade[0] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        texture, (maps, deferred, _) = _NO_TEXTURE, _NO_DEFERRED
+    kept = render_kernels.plane_composite(xs, ys, geo, check, uv, textured, texture.shape[0], texture.shape[1], colour,
+                                          np.ascontiguousarray(fn_cam[0]), frame.depth, frame.rgb, frame.mask,
+                                          frame.normals, np.uint16(inst), maps, deferred)
+    if textured and kept:
+        render_kernels.compose_lut(_remap(texture, maps, kept), deferred, colour_lut(target, shade[0])[0], kept,
+                                   frame.rgb)
+
+
+_NO_COLOUR = np.zeros(3, np.uint8)
+_NO_TEXTURE = np.zeros((1, 1, 3), np.uint8)
 
 
 def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray | Sequence[np.ndarray],

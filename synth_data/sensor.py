@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from synth_data import noise_kernels
 from synth_data.intrinsics import Intrinsics
 
 
@@ -116,38 +117,36 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
     ``normals`` are the rendered camera-frame surface normals; ``intrinsics`` those of ``depth``
     (a crop's own intrinsics for a crop: pixel sizes are scaled by its focal length). ``fast_noise``
     draws the white noise through ``standard_normal(fast=True)`` (same distribution, other numbers).
+    The per-pixel work is one compiled pass (noise_kernels.depth_noise); the random draws are numpy's.
     """
     scale = intrinsics.fx / model.focal_px  # image pixels per sensor pixel
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
     h, w = depth.shape
-    valid = depth > 0
-    sigma = model.axial_sigma(depth).astype(np.float32)
     white = standard_normal(rng, (h, w), fast_noise)
     smooth = _smooth_noise((h, w), model.correlation_px * scale, rng)
-    cf = model.correlated_fraction
-    out = depth + sigma * (np.sqrt(1 - cf) * white + np.sqrt(cf) * smooth)
-
-    drop = ~valid | (depth < model.min_depth_m) | (depth > model.max_depth_m)
-    edges = depth_edges(depth, model.edge_jump_m)
+    edges = np.empty((h, w), np.uint8)
+    noise_kernels.depth_edge_mask(depth, np.float32(model.edge_jump_m), edges)
     width = max(1, int(round(model.edge_width_px * scale)))
-    if width > 1:
-        edges = cv2.dilate(edges.astype(np.uint8), np.ones((2 * width - 1,) * 2, np.uint8)).astype(bool) & valid
-    drop |= edges & (rng.random((h, w)) < model.edge_dropout)
-    cosang = incidence_cosine(normals, intrinsics)
-    c0, c1 = np.cos(np.radians(model.grazing_start_deg)), np.cos(np.radians(model.grazing_full_deg))
-    p_graze = np.clip((c0 - cosang) / max(c0 - c1, 1e-6), 0.0, 1.0)
-    drop |= valid & (rng.random((h, w)) < p_graze)
+    if width > 1:  # (the kernel only drops valid pixels, as depth_edges(...) & valid would)
+        edges = cv2.dilate(edges, np.ones((2 * width - 1,) * 2, np.uint8))
+    r_edge = rng.random((h, w))
+    r_graze = rng.random((h, w))
+    holes = np.zeros((h, w), np.uint8)
     n_holes = rng.poisson(model.holes_mean * (h * w) / (640 * 480) / max(scale, 1e-3) ** 2)
-    if n_holes:
-        holes = np.zeros((h, w), np.uint8)
-        for _ in range(min(int(n_holes), 64)):
-            centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
-            axes = tuple(max(1, int(rng.uniform(*model.hole_radius_px) * scale)) for _ in range(2))
-            cv2.ellipse(holes, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-        drop |= holes.astype(bool)
-    out[drop] = 0.0
-    out = np.round(out / model.depth_unit_m) * model.depth_unit_m
-    out[out < 0] = 0.0
-    return out.astype(np.float32)
+    for _ in range(min(int(n_holes), 64)):
+        centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        axes = tuple(max(1, int(rng.uniform(*model.hole_radius_px) * scale)) for _ in range(2))
+        cv2.ellipse(holes, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    cf = model.correlated_fraction
+    c0, c1 = np.cos(np.radians(model.grazing_start_deg)), np.cos(np.radians(model.grazing_full_deg))
+    params = np.array([model.subpixel_rms, model.focal_px * model.baseline_m, np.sqrt(1 - cf), np.sqrt(cf),
+                       model.min_depth_m, model.max_depth_m, model.edge_dropout, c0, max(c0 - c1, 1e-6),
+                       model.depth_unit_m], np.float64)
+    cam = np.array([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy], np.float32)
+    out = np.empty((h, w), np.float32)
+    noise_kernels.depth_noise(depth, np.ascontiguousarray(normals, dtype=np.float32), cam, white, smooth, edges,
+                              r_edge, r_graze, holes, params, out)
+    return out
 
 
 def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: D415Model = D415Model(),
@@ -160,17 +159,16 @@ def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: D415Model = D415
     level = np.arange(256, dtype=np.uint8).astype(np.float32) / 255.0
     lut = np.power(np.clip(level[:, None] * gain.astype(np.float32), 0, 1), gamma)  # (256, 3) float32
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
-    if rgb.ndim == 3 and rgb.shape[2] == 3:
-        img = cv2.LUT(rgb, np.ascontiguousarray(lut[None]))
-    else:
-        img = lut[rgb, np.arange(3)]
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        rgb = np.ascontiguousarray(np.broadcast_to(rgb.reshape(*rgb.shape[:2], -1), (*rgb.shape[:2], 3)))
     sigma = rng.uniform(*model.blur_sigma_px) * pixel_scale
+    blurred = None
     if sigma > 0.25:
-        img = cv2.GaussianBlur(img, (0, 0), sigma)
-    noise = standard_normal(rng, img.shape, fast_noise)
-    noise *= model.rgb_noise_sigma
-    img = img * 255.0
-    img += noise
-    img += 0.5
-    np.clip(img, 0, 255, out=img)
-    return img.astype(np.uint8)
+        blurred = cv2.GaussianBlur(cv2.LUT(rgb, np.ascontiguousarray(lut[None])), (0, 0), sigma)
+    noise = standard_normal(rng, rgb.shape, fast_noise)
+    out = np.empty(rgb.shape, np.uint8)
+    if blurred is None:
+        noise_kernels.rgb_noise(rgb, lut, noise, np.float32(model.rgb_noise_sigma), out)
+    else:
+        noise_kernels.rgb_noise_float(np.ascontiguousarray(blurred), noise, np.float32(model.rgb_noise_sigma), out)
+    return out

@@ -7,6 +7,7 @@ in normalized image coordinates.
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import cv2
@@ -47,9 +48,16 @@ def sample_texture(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def to_light(light: Light) -> np.ndarray:
-    """Unit vector (3,) float32 from a surface toward the light, camera frame."""
-    d = -np.asarray(light.direction, np.float32)
+    """Unit vector (3,) float32 from a surface toward the light, camera frame (read-only)."""
+    return _to_light(tuple(light.direction))
+
+
+@functools.lru_cache(maxsize=1024)
+def _to_light(direction: tuple[float, float, float]) -> np.ndarray:
+    """to_light of a light travelling along ``direction`` (cached: one per light)."""
+    d = -np.asarray(direction, np.float32)
     d /= np.linalg.norm(d)
+    d.setflags(write=False)
     return d
 
 

@@ -27,14 +27,26 @@ def write_npz(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = 
     tmp = path.with_name(path.name + ".partial")
     with zipfile.ZipFile(tmp, "w") as zf:
         for name in sorted(arrays):
+            array = np.ascontiguousarray(arrays[name])
             buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            np.lib.format.write_array_header_1_0(buf, np.lib.format.header_data_from_array_1_0(array))
+            header = buf.getvalue()
             info = zipfile.ZipInfo(f"{name}.npy", date_time=_FIXED_DATE)
+            info.file_size = len(header) + array.nbytes
             if compress and name not in stored:
-                zf.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_DEFLATED, compresslevel=level)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                _set_level(info, level)
             else:
-                zf.writestr(info, buf.getvalue(), compress_type=zipfile.ZIP_STORED)
+                info.compress_type = zipfile.ZIP_STORED
+            with zf.open(info, "w") as entry:  # the array's bytes go straight in: no copy of the data
+                entry.write(header)
+                entry.write(memoryview(array.reshape(-1).view(np.uint8)))
     os.replace(tmp, path)
+
+
+def _set_level(info: zipfile.ZipInfo, level: int) -> None:
+    """Set a zip entry's deflate level (``compress_level`` from Python 3.13, ``_compresslevel`` before)."""
+    setattr(info, "compress_level" if "compress_level" in dir(zipfile.ZipInfo) else "_compresslevel", level)
 
 
 def read_npz(path: str | Path) -> dict[str, np.ndarray]:
