@@ -64,8 +64,9 @@ class TrackerConfig:
 
 @dataclass
 class PoseEstimate:
-    """One tracker output: time (s), pose (4x4 metres), 6x6 covariance of (position, rotation), state,
-    score (depth agreement in [0, 1]), the frame index, flags about the input, and stage timings (s)."""
+    """One tracker output: time (s), pose (4x4 metres), 6x6 covariance (m^2, rad^2) of (the position of the
+    object's centre, rotation), state, score (depth agreement in [0, 1]), the frame index, flags about the
+    input, and stage timings (s)."""
 
     t: float
     T_cam_obj: np.ndarray
@@ -131,7 +132,7 @@ class Tracker:
         if R is None or not np.all(np.isfinite(T_cam_obj)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
                 or np.linalg.det(R) <= 0:
             raise ValueError("Tracker.init: the first pose must be a finite 4x4 rigid transform (T_cam_obj, metres)")
-        self.kf = PoseKalman(T_cam_obj, self.cfg.kalman)
+        self.kf = PoseKalman(self._to_centre(T_cam_obj), self.cfg.kalman)
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
         self.typical_score = None
@@ -154,7 +155,7 @@ class Tracker:
             dt = self.cfg.nominal_dt_s
             frame = Frame(frame.index, self.last.t + dt, frame.rgb, frame.depth, frame.intrinsics)
         timings: dict[str, float] = {}
-        T_prior = self.kf.predict(dt) if self.cfg.use_kalman else self.last.T_cam_obj
+        T_prior = self._from_centre(self.kf.predict(dt)) if self.cfg.use_kalman else self.last.T_cam_obj
         if "no_depth" in flags and self.last.state != "lost":  # nothing to measure: coast on the prediction
             self.bad_frames += 1
             state = "lost" if self.bad_frames >= self.cfg.lost_after else self.last.state
@@ -166,14 +167,14 @@ class Tracker:
         T_meas, score = self._measure(frame, T_prior, timings)
         t0 = time.perf_counter()
         if self.cfg.use_kalman:
-            if not self.kf.update(T_meas):
+            if not self.kf.update(self._to_centre(T_meas)):
                 flags += ("gated",)
             if self.model.symmetric:  # only the network and colour see this rotation, not depth: a velocity
                 self.kf.set_rotation(T_meas[:3, :3])  # model on it would integrate their bias and run off
-            T_out = self.kf.T
+            T_out = self._from_centre(self.kf.T)
         else:
             T_out = T_meas
-            self.kf.reset(T_meas)
+            self.kf.reset(self._to_centre(T_meas))
         timings["filter"] = time.perf_counter() - t0
         if score < self.cfg.min_score:
             self.bad_frames += 1
@@ -187,6 +188,19 @@ class Tracker:
         return self.last
 
     # ------------------------------------------------------------------------------------- internals
+    def _to_centre(self, T_cam_obj: np.ndarray) -> np.ndarray:
+        """The pose moved to the object's centre (the Kalman filter's state: a rotation about the centre,
+        as in-hand motion mostly is, then leaves its position alone, wherever the model's origin lies)."""
+        T = np.array(T_cam_obj, float)
+        T[:3, 3] = T[:3, :3] @ self.centre + T[:3, 3]
+        return T
+
+    def _from_centre(self, T_cam_centre: np.ndarray) -> np.ndarray:
+        """Inverse of ``_to_centre``: the model origin's pose."""
+        T = np.array(T_cam_centre, float)
+        T[:3, 3] = T[:3, 3] - T[:3, :3] @ self.centre
+        return T
+
     def _clean(self, frame: Frame) -> tuple[Frame, tuple[str, ...]]:
         """The frame with NaN/negative depth zeroed, and flags saying what was wrong."""
         flags: tuple[str, ...] = ()
@@ -340,7 +354,7 @@ class Tracker:
             timings["registration"] = time.perf_counter() - t0
             if found.success:
                 state, T_out, score = "recovered", self._by_appearance(frame, found.T_cam_obj), found.agreement
-                self.kf.reset(T_out)
+                self.kf.reset(self._to_centre(T_out))
                 self.bad_frames = 0
                 self.typical_score = None
                 self.last_good_T = T_out
