@@ -25,6 +25,8 @@ class ICPConfig:
 
     max_correspondence_m: float = 0.006
     iterations: int = 30
+    symmetric_iterations: int = 10  # for symmetric objects, whose ICP rotation is not used: the position converges
+    # in a few iterations, while the rotation depth cannot fix wanders on and kept a sphere's ICP at 30 (8-11 ms)
     relative_rmse: float = 1e-5  # stop once an iteration changes the inlier RMSE (and fitness) by less than this
     single_thread: bool = False  # repeatable to the bit (open3d on one thread), at ~1 ms more per frame
     kernel_scale_m: float = 0.003  # Tukey kernel on point-to-plane residuals

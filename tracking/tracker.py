@@ -15,7 +15,7 @@ until it finds the object again (``recovered``), then goes on ``tracking``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -105,7 +105,10 @@ class Tracker:
         self.last_good_T: np.ndarray | None = None
         self.bad_frames = 0
         self.typical_score: float | None = None  # running mean of the depth agreement of good frames
+        self.icp_cfg = replace(cfg.icp, iterations=min(cfg.icp.iterations, cfg.icp.symmetric_iterations)) \
+            if self.model.symmetric else cfg.icp
         torch.set_num_threads(cfg.threads)
+        self._warm_up()
 
     @classmethod
     def from_model_dir(cls, model_dir: str | Path, **kwargs) -> Tracker:
@@ -188,6 +191,17 @@ class Tracker:
         return self.last
 
     # ------------------------------------------------------------------------------------- internals
+    def _warm_up(self) -> None:
+        """Render the object and run the network once, so that loading the renderer's compiled kernels,
+        building its ray-casting structure (~0.3 s) and the network's first pass happen here and not in the
+        first tracked frame."""
+        T = np.eye(4)
+        T[:3, 3] = [0.0, 0.0, 0.5] - self.centre
+        render(self.model, T, Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32), light=self.light, nthreads=1)
+        x = torch.zeros((1, 4, self.tm.cfg.crop_px, self.tm.cfg.crop_px))
+        with torch.inference_mode():
+            self.tm.net(x, x)
+
     def _to_centre(self, T_cam_obj: np.ndarray) -> np.ndarray:
         """The pose moved to the object's centre (the Kalman filter's state: a rotation about the centre,
         as in-hand motion mostly is, then leaves its position alone, wherever the model's origin lies)."""
@@ -251,7 +265,7 @@ class Tracker:
         near_render = inner & (np.abs(obs - ren_depth) < self.cfg.icp.depth_gate_m)  # not fingers, not palm
         points = backproject(obs, crop["cam"], near_render)
         model_pts, model_nrm = facing_points(self.points, self.normals, T)
-        result = refine(points, model_pts, model_nrm, T, self.cfg.icp, self.rng)
+        result = refine(points, model_pts, model_nrm, T, self.icp_cfg, self.rng)
         T_new = result.T_cam_obj if result.converged else T
         if result.converged and self.model.symmetric:  # geometry cannot fix a symmetric object's rotation
             c = T_new[:3, :3] @ self.centre + T_new[:3, 3]
