@@ -8,7 +8,8 @@ importing open3d, building the object's ray-casting structure and the background
 before each worker's first shard is written, so the steady rate counts the pairs of the remaining
 shards over the time from the moment every worker has written one shard to the last shard (the
 shard files' modification times). The raw rate (all pairs over generate()'s wall time, start-up
-included) is reported too. Full frame: the object at 0.5 m in front of a
+included) is reported too. Cost per pair in one process: making, stacking and writing 200 pairs with
+no workers (independent of how the cores scale). Full frame: the object at 0.5 m in front of a
 textured background plane, 640 x 480, all threads, median of ``--frames`` renders after a warm-up.
 Each figure is the median of ``--repeats`` runs. The results and the configuration go to ``--out``
 (JSON, written atomically).
@@ -28,13 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from synth_data import clutter
-from synth_data.dataset import DatasetSpec, generate
+from synth_data.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED, DatasetSpec, generate
 from synth_data.errors import run_cli
 from synth_data.intrinsics import D415_640x480
 from synth_data.mesh import load_model
-from synth_data.pairs import PairConfig
+from synth_data.pairs import PairConfig, PairMaker, stack_pairs
 from synth_data.renderer import render
-from synth_data.shards import write_json
+from synth_data.shards import write_json, write_npz
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 BUNNY = SHARED_MESHES / "stanford_bunny" / "stanford-bunny.obj"
@@ -78,6 +79,30 @@ def pair_rate(model, cfg: BenchConfig) -> dict:
     runs = [_generate_once(model, cfg, cfg.seed + r) for r in range(cfg.repeats)]
     return {"pairs_per_s": float(np.median([r["pairs_per_s"] for r in runs])),
             "raw_pairs_per_s": float(np.median([r["raw_pairs_per_s"] for r in runs])), "runs": runs}
+
+
+def pair_cost(model, cfg: BenchConfig, n_pairs: int = 200) -> dict:
+    """Milliseconds per pair in this one process (no workers), split into making the pair, stacking and
+    writing a shard as ``generate`` does; median of ``cfg.repeats`` runs after 20 warm-up pairs. The
+    multi-worker rate above also depends on how well the cores scale; this does not."""
+    maker = PairMaker(model, PairConfig(crop_px=cfg.crop_px), cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    for _ in range(20):
+        maker.make(rng)
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="qgait-bench-") as tmp:
+        for r in range(cfg.repeats):
+            t0 = time.perf_counter()
+            pairs = [maker.make(rng) for _ in range(n_pairs)]
+            t1 = time.perf_counter()
+            stacked = stack_pairs(pairs)
+            t2 = time.perf_counter()
+            write_npz(Path(tmp) / f"shard_{r}.npz", stacked, level=PAIR_SHARD_LEVEL, stored=PAIR_SHARD_STORED)
+            t3 = time.perf_counter()
+            runs.append({"make_ms": (t1 - t0) / n_pairs * 1e3, "stack_ms": (t2 - t1) / n_pairs * 1e3,
+                         "write_ms": (t3 - t2) / n_pairs * 1e3, "total_ms": (t3 - t0) / n_pairs * 1e3})
+    best = sorted(runs, key=lambda x: x["total_ms"])[len(runs) // 2]
+    return {**best, "pairs": n_pairs, "runs": runs}
 
 
 def frame_time(model, cfg: BenchConfig) -> dict:
@@ -138,15 +163,19 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for name, model in objects.items():
         pairs = pair_rate(model, cfg)
+        cost = pair_cost(model, cfg)
         frame = frame_time(model, cfg)
-        results[name] = {"faces": len(model.faces), "pairs": pairs, "full_frame": frame}
-        rows.append((name, len(model.faces), pairs["pairs_per_s"], pairs["raw_pairs_per_s"], frame["ms"]))
-    print(f"{'object':8} {'faces':>7} {'pairs/s':>9}{'':14} {'raw pairs/s':>12} {'640x480 ms':>11}")
-    for name, faces, rate, raw, ms in rows:
+        results[name] = {"faces": len(model.faces), "pairs": pairs, "pair_cost_one_process": cost,
+                         "full_frame": frame}
+        rows.append((name, len(model.faces), pairs["pairs_per_s"], pairs["raw_pairs_per_s"], cost["total_ms"],
+                     frame["ms"]))
+    print(f"{'object':8} {'faces':>7} {'pairs/s':>9}{'':14} {'raw pairs/s':>12} {'ms/pair 1 proc':>15} "
+          f"{'640x480 ms':>11}")
+    for name, faces, rate, raw, cost_ms, ms in rows:
         target = TARGETS.get(f"{name}_pairs_per_s")
         mark = "" if target is None else (" ok" if rate >= target else f" (target {target:.0f})")
         frame_mark = " ok" if ms <= TARGETS["full_frame_ms"] else f" (target {TARGETS['full_frame_ms']:.0f})"
-        print(f"{name:8} {faces:7d} {rate:9.1f}{mark:14} {raw:12.1f} {ms:11.1f}{frame_mark}")
+        print(f"{name:8} {faces:7d} {rate:9.1f}{mark:14} {raw:12.1f} {cost_ms:15.2f} {ms:11.1f}{frame_mark}")
     print(f"pairs/s: {cfg.workers} workers, {cfg.crop_px}x{cfg.crop_px} crops, "
           f"{cfg.shards_per_worker} shards of {cfg.shard_size} per worker, timed from each worker's first "
           "shard to the last (start-up excluded); raw includes start-up.\n"
@@ -158,8 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         "method": "pairs/s: synth_data.dataset.generate with N shards per worker; steady rate = pairs of "
                   "all but the first shard per worker / (last shard written - the workers-th shard written), "
                   "from the shard files' mtimes, which leaves out process start-up; raw = all pairs / "
-                  "wall time of generate(). Full frame: median render() time, object at 0.5 m + textured "
-                  "plane, 640x480",
+                  "wall time of generate(). pair_cost_one_process: ms per pair made, stacked and written in "
+                  "this process alone (median of repeats of 200 pairs). Full frame: median render() time, "
+                  "object at 0.5 m + textured plane, 640x480",
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, record)
