@@ -4,15 +4,18 @@
 
 Pairs per second: ``synth_data.dataset.generate`` makes a data set of ``--shards-per-worker`` shards
 of ``--shard-size`` pairs per worker into a temporary folder. Process start-up (spawning workers,
-importing open3d, building the object's ray-casting structure and the background pool) happens
-before each worker's first shard is written, so the steady rate counts the pairs of the remaining
-shards over the time from the moment every worker has written one shard to the last shard (the
-shard files' modification times). The raw rate (all pairs over generate()'s wall time, start-up
-included) is reported too. Cost per pair in one process: making, stacking and writing 200 pairs with
-no workers (independent of how the cores scale). Full frame: the object at 0.5 m in front of a
-textured background plane, 640 x 480, all threads, median of ``--frames`` renders after a warm-up.
-Each figure is the median of ``--repeats`` runs. The results and the configuration go to ``--out``
-(JSON, written atomically).
+importing open3d, loading the compiled kernels, building the ray-casting structures and the pools)
+happens before each worker's first shard is written, so the steady rate counts the pairs of the
+remaining shards over the time from the moment every worker has written one shard to the last shard
+(the shard files' modification times). The workers start up at different times, and while only one
+of them is producing, the window counts one core's rate: with 5 shards of 25 pairs a worker this put
+the cube at 275 pairs/s where 8 shards of 100 gave 432, so a worker's share must be long against that
+skew (hence the defaults). The raw rate (all pairs over generate()'s wall time, start-up included) is
+reported too. Cost per pair in one process: making, stacking and writing 200 pairs with no workers
+(independent of how the cores scale). Full frame: the object at 0.5 m in front of a textured
+background plane, 640 x 480, all threads, median of ``--frames`` renders after a warm-up. Each figure
+is the median of ``--repeats`` runs. The results and the configuration go to ``--out`` (JSON, written
+atomically).
 """
 
 from __future__ import annotations
@@ -49,8 +52,8 @@ class BenchConfig:
 
     crop_px: int = 128
     workers: int = 2
-    shard_size: int = 25
-    shards_per_worker: int = 5
+    shard_size: int = 100
+    shards_per_worker: int = 8  # 800 pairs a worker: see the module docstring on start-up skew
     repeats: int = 3
     frames: int = 20
     seed: int = 0
