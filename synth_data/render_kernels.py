@@ -83,6 +83,16 @@ def _to_u8(c):
 
 
 @kernel
+def _put_ray(rays, n, origin, x, y, R32):
+    """Ray n: from ``origin`` (3,) along R32^T (x, y, 1), float32 (R32 the rotation camera <- model)."""
+    rays[n, 0] = origin[0]
+    rays[n, 1] = origin[1]
+    rays[n, 2] = origin[2]
+    for k in range(3):
+        rays[n, 3 + k] = x * R32[0, k] + y * R32[1, k] + R32[2, k]
+
+
+@kernel
 def gather_rays(cand, x0, y0, width, depth, near, xs, ys, R32, origin, rays, pix):
     """Rays (model frame) for the candidate pixels of a window whose frame depth is farther than ``near``.
 
@@ -98,11 +108,7 @@ def gather_rays(cand, x0, y0, width, depth, near, xs, ys, R32, origin, rays, pix
         for c in range(w):
             if cand[r, c] != 0 and depth[row + c] > near:
                 x = xs[x0 + c]
-                rays[n, 0] = origin[0]
-                rays[n, 1] = origin[1]
-                rays[n, 2] = origin[2]
-                for k in range(3):
-                    rays[n, 3 + k] = x * R32[0, k] + y * R32[1, k] + R32[2, k]
+                _put_ray(rays, n, origin, x, y, R32)
                 pix[n] = row + c
                 n += 1
     return n
@@ -189,11 +195,7 @@ def polygon_rays(poly, n_poly, x0, x1, y0, y1, width, depth, near, xs, ys, R32, 
         for c in range(c0, c1):
             if depth[row + c] > near:
                 x = xs[c]
-                rays[n, 0] = origin[0]
-                rays[n, 1] = origin[1]
-                rays[n, 2] = origin[2]
-                for k in range(3):
-                    rays[n, 3 + k] = x * R32[0, k] + y * R32[1, k] + R32[2, k]
+                _put_ray(rays, n, origin, x, y, R32)
                 pix[n] = row + c
                 n += 1
     return n
