@@ -350,3 +350,21 @@ def test_card_mesh_lookup_in_a_folder_under_the_root(tmp_path, monkeypatch):
     assert resolve_mesh_source("meshes/duck.ply", Path("/cube")) == "meshes/duck.ply"  # not found: as given
     assert resolve_mesh_source("builtin:cube", Path("/cube")) == "cube"
     assert resolve_mesh_source("tracking/icp.py", ROOT / "models" / "cube") == str(ROOT / "tracking" / "icp.py")
+
+
+@pytest.mark.skipif(not (ROOT / "models" / "bunny" / WEIGHTS_NAME).is_file(), reason="models/bunny absent")
+def test_the_filter_state_is_the_centre_so_a_turn_about_it_keeps_its_position():
+    """The bunny's origin is ~11 cm from its centre: turned 30 deg about the centre, the origin moves by
+    centimetres, the filter's state position (the centre) not at all; and the conversion goes back exactly."""
+    tracker = Tracker(ROOT / "models" / "bunny", CAM)
+    assert np.linalg.norm(tracker.centre) > 0.05
+    T = np.eye(4)
+    T[:3, 3] = [0.01, -0.02, 0.5]
+    turned = T.copy()
+    R = Rotation.from_rotvec([np.radians(30.0), 0.0, 0.0]).as_matrix()
+    c_cam = T[:3, :3] @ tracker.centre + T[:3, 3]
+    turned[:3, :3] = R @ T[:3, :3]
+    turned[:3, 3] = c_cam - turned[:3, :3] @ tracker.centre
+    assert np.linalg.norm(turned[:3, 3] - T[:3, 3]) > 0.03
+    np.testing.assert_allclose(tracker._to_centre(turned)[:3, 3], tracker._to_centre(T)[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(tracker._from_centre(tracker._to_centre(turned)), turned, atol=1e-12)
