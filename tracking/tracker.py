@@ -30,7 +30,7 @@ from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points,
 from tracking.kalman import KalmanConfig, PoseKalman
 from tracking.model_card import load_tracker_model, rotation_learnt
 from tracking.network import decode_output, encode_rgbd
-from tracking.photometric import PhotometricConfig, albedo_template, has_texture, refine_rotation
+from tracking.photometric import PhotometricConfig, Template, albedo_template, has_texture, refine_rotation
 from tracking.registration import RegistrationConfig, Workspace, colour_error, disambiguate, register
 
 STATES = ("tracking", "lost", "recovered")
@@ -304,20 +304,32 @@ class Tracker:
             t0 = time.perf_counter()
             step_score = self._score(frame, T_step)
             timings["score"] = timings.get("score", 0.0) + time.perf_counter() - t0
-            if self.cfg.use_icp:  # keep ICP's pose only where the depth confirms it at least as well
-                T_icp = self._icp(T_step, crop, timings)
-                icp_score = self._score(frame, T_icp)
-                if icp_score >= step_score - self.cfg.icp_score_margin:
-                    T_step, step_score = T_icp, icp_score
+            if self.cfg.use_icp:
+                T_step, step_score = self._icp_step(frame, T_step, step_score, crop, timings)
             if step_score > score:
                 T, score = T_step, step_score
             if score >= self.cfg.retry_below_score:
                 break
         if self.photometric and score >= self.cfg.min_score:
-            t0 = time.perf_counter()
-            T = refine_rotation(self.model, T, frame, self.intrinsics, self.centre, self.cfg.photometric).T_cam_obj
-            timings["photometric"] = time.perf_counter() - t0
+            T = self._photometric_step(frame, T, None, timings)
         return T, score
+
+    def _icp_step(self, frame: Frame, T: np.ndarray, score: float, crop: dict,
+                  timings: dict[str, float]) -> tuple[np.ndarray, float]:
+        """ICP from T (with its depth agreement ``score``); ICP's pose and score are kept unless the depth
+        agrees with it ``icp_score_margin`` less than with T."""
+        T_icp = self._icp(T, crop, timings)
+        icp_score = self._score(frame, T_icp)
+        return (T_icp, icp_score) if icp_score >= score - self.cfg.icp_score_margin else (T, score)
+
+    def _photometric_step(self, frame: Frame, T: np.ndarray, template: Template | None,
+                          timings: dict[str, float]) -> np.ndarray:
+        """T with its rotation aligned to the frame's colours (tracking.photometric), timed."""
+        t0 = time.perf_counter()
+        T = refine_rotation(self.model, T, frame, self.intrinsics, self.centre, self.cfg.photometric,
+                            template).T_cam_obj
+        timings["photometric"] = time.perf_counter() - t0
+        return T
 
     def _measure_without_network(self, frame: Frame, T_prior: np.ndarray,
                                  timings: dict[str, float]) -> tuple[np.ndarray, float]:
@@ -333,10 +345,7 @@ class Tracker:
         if self.cfg.use_icp:
             crop = {"cam": tpl.cam, "depth": tpl.obs_depth, "ren_depth": tpl.render.depth,
                     "ren_mask": tpl.render.mask > 0}
-            T_icp = self._icp(T_prior, crop, timings)
-            icp_score = self._score(frame, T_icp)
-            if icp_score >= score - self.cfg.icp_score_margin:
-                T, score = T_icp, icp_score
+            T, score = self._icp_step(frame, T_prior, score, crop, timings)
         if self.typical_score is not None and score < self.cfg.rescue_below * self.typical_score:
             T_net, crop = self._net_step(frame, T, timings, rotation=False)
             if self.cfg.use_icp:
@@ -347,10 +356,7 @@ class Tracker:
         if score >= self.cfg.min_score:
             self.typical_score = score if self.typical_score is None else 0.9 * self.typical_score + 0.1 * score
         if self.photometric and score >= self.cfg.min_score:
-            t0 = time.perf_counter()
-            T = refine_rotation(self.model, T, frame, self.intrinsics, self.centre, self.cfg.photometric,
-                                tpl).T_cam_obj
-            timings["photometric"] = time.perf_counter() - t0
+            T = self._photometric_step(frame, T, tpl, timings)
         return T, score
 
     def _lost_or_recover(self, frame: Frame, T_prior: np.ndarray, flags: tuple[str, ...],
