@@ -7,9 +7,13 @@
 Each update predicts the pose at the frame's time (constant velocity), crops the observed RGB-D
 around it, renders the object there (crop window only), lets the network estimate the remaining
 motion, refines with point-to-plane ICP against the crop's depth points, and fuses the result in a
-Kalman filter with a Mahalanobis gate. A pose the depth does not confirm for a few frames in a row
-makes the track ``lost``; the tracker then searches the workspace by global registration each frame
-until it finds the object again (``recovered``), then goes on ``tracking``.
+Kalman filter (on the pose of the object's centre) with a Mahalanobis gate. A textured symmetric
+object has its rotation aligned to the frame's colours (tracking.photometric); when its network learnt
+no rotation (its card), the network step is left out: one albedo rendering at the prediction serves
+ICP and the colour alignment, and the network's translation runs only on frames whose depth agreement
+drops. A pose the depth does not confirm for a few frames in a row makes the track ``lost``; the
+tracker then searches the workspace by global registration each frame until it finds the object
+again (``recovered``), then goes on ``tracking``.
 """
 
 from __future__ import annotations
