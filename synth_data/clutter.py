@@ -7,14 +7,14 @@ numpy Generator.
 from __future__ import annotations
 
 import hashlib
+import math
 
 import cv2
 import numpy as np
 import trimesh
-from scipy.spatial.transform import Rotation
 
 from synth_data.mesh import ObjectModel
-from synth_data.vec3 import cross3
+from synth_data.vec3 import norm3, random_rotation, rotvec_matrix
 
 FINGER_WIDTH_M = 0.018
 """Width of a Model Q distal link (estimate from the open-hardware CAD, 3D-printed link with a pad)."""
@@ -52,23 +52,32 @@ def place_finger(centre_cam: np.ndarray, radius: float, rng: np.random.Generator
     (where a hand's fingers are), unless given; the link leaves the object roughly tangentially.
     """
     if contact_dir is None:
-        d = rng.standard_normal(3)
-        d[2] *= 0.5
-        contact_dir = d
-    d = np.asarray(contact_dir, float)
-    d /= np.linalg.norm(d)
-    a = rng.standard_normal(3)
-    a -= d * (a @ d)
-    a = a / np.linalg.norm(a) + 0.4 * d  # mostly tangential, a little outward
-    a /= np.linalg.norm(a)
-    x = d - a * (d @ a)  # pad normal (-x) faces the object
-    x /= np.linalg.norm(x)
-    y = cross3(a, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2] = x, y, a
-    contact = centre_cam + d * radius * rng.uniform(0.75, 1.0)
-    T[:3, 3] = contact + x * FINGER_THICKNESS_M / 2
+        d0, d1, d2 = rng.standard_normal(3).tolist()
+        d2 *= 0.5
+    else:
+        d0, d1, d2 = (float(v) for v in contact_dir)
+    d0, d1, d2 = _unit(d0, d1, d2)
+    a0, a1, a2 = rng.standard_normal(3).tolist()
+    k = a0 * d0 + a1 * d1 + a2 * d2
+    a0, a1, a2 = _unit(a0 - k * d0, a1 - k * d1, a2 - k * d2)
+    a0, a1, a2 = _unit(a0 + 0.4 * d0, a1 + 0.4 * d1, a2 + 0.4 * d2)  # mostly tangential, a little outward
+    k = d0 * a0 + d1 * a1 + d2 * a2
+    x0, x1, x2 = _unit(d0 - k * a0, d1 - k * a1, d2 - k * a2)  # pad normal (-x) faces the object
+    y0, y1, y2 = a1 * x2 - a2 * x1, a2 * x0 - a0 * x2, a0 * x1 - a1 * x0  # y = a x x
+    reach = radius * rng.uniform(0.75, 1.0)
+    half = FINGER_THICKNESS_M / 2
+    c0, c1, c2 = (float(v) for v in centre_cam)
+    T = np.array([[x0, y0, a0, c0 + d0 * reach + x0 * half],
+                  [x1, y1, a1, c1 + d1 * reach + x1 * half],
+                  [x2, y2, a2, c2 + d2 * reach + x2 * half],
+                  [0.0, 0.0, 0.0, 1.0]])
     return T
+
+
+def _unit(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """The 3-vector (x, y, z) scaled to unit length."""
+    n = 1.0 / math.sqrt(x * x + y * y + z * z)
+    return x * n, y * n, z * n
 
 
 def random_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
@@ -116,19 +125,22 @@ def textured_plane(texture: np.ndarray, side_m: float = 2.0, repeats: float = 4.
                        source=f"builtin:{name}", sha256=digest)
 
 
-_FLIP_X = Rotation.from_euler("x", 180, degrees=True)
-"""Half a turn about x: a plane's +z normal turned toward the camera."""
-
-
 def background_pose(object_depth: float, rng: np.random.Generator, gap: tuple[float, float] = (0.04, 0.6),
                     max_tilt_deg: float = 35.0) -> np.ndarray:
-    """A pose T_cam_plane for a background plane facing the camera behind an object at ``object_depth``."""
+    """A pose T_cam_plane for a background plane facing the camera, ``gap`` metres behind an object at
+    ``object_depth``: half a turn about x (the plane's +z normal toward the camera), then a tilt about an axis
+    in the image plane of ``max_tilt_deg`` x u x |g| / sqrt(2) (u uniform in [0, 1), g two standard normals:
+    on average 0.44 x max_tilt_deg; over it in about one draw in eleven)."""
+    tilt = rotvec_matrix(np.array([*rng.standard_normal(2), 0.0]) * (np.radians(max_tilt_deg) / np.sqrt(2)
+                                                                      * rng.random()))
     T = np.eye(4)
-    tilt = Rotation.from_rotvec(np.array([*rng.standard_normal(2), 0.0]) / np.sqrt(2) * np.radians(max_tilt_deg)
-                                * rng.random())
-    T[:3, :3] = (tilt * _FLIP_X).as_matrix()  # normal toward camera
+    T[:3, :3] = tilt * _FLIP_X  # tilt @ diag(1, -1, -1)
     T[:3, 3] = [0.0, 0.0, object_depth + rng.uniform(*gap)]
     return T
+
+
+_FLIP_X = np.array([1.0, -1.0, -1.0])
+"""Half a turn about x, diag(1, -1, -1), as the column factors it applies to a matrix it follows."""
 
 
 def distractor_model(rng: np.random.Generator) -> ObjectModel:
@@ -162,9 +174,9 @@ def distractor_pool(rng: np.random.Generator, n: int) -> list[ObjectModel]:
 def distractor_pose(centre_cam: np.ndarray, radius: float, rng: np.random.Generator) -> np.ndarray:
     """A random pose near an object (centre, radius in metres), beside, behind, or now and then in front."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, :3] = random_rotation(rng)
     direction = rng.standard_normal(3)
     direction[2] = abs(direction[2]) * (1 if rng.random() < 0.8 else -0.5)
-    direction /= np.linalg.norm(direction)
+    direction /= norm3(direction)
     T[:3, 3] = centre_cam + direction * radius * rng.uniform(1.8, 4.0)
     return T

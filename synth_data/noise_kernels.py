@@ -39,7 +39,16 @@ def depth_edge_mask(depth, jump, out):
 
 
 @kernel
-def depth_noise(depth, normals, cam, white, smooth, edges, r_edge, r_graze, holes, params, out):
+def _uniform(r, scale):
+    """A uniform draw in (0, 1) (float64) of a float draw r (``scale`` 0: r itself) or of an integer draw r
+    (the centre of its level, (r + 1/2) * scale)."""
+    if scale == 0:
+        return np.float64(r)
+    return (np.float64(r) + 0.5) * scale
+
+
+@kernel
+def depth_noise(depth, normals, cam, white, smooth, edges, r_edge, r_graze, r_scale, holes, params, out):
     """The D415 depth image (``out`` (H, W) float32 metres, 0 = no return) of a clean one (sensor.noisy_depth).
 
     Per pixel: z + sigma(z) (sqrt(1 - cf) white + sqrt(cf) smooth) in float64, sigma(z) = z^2 subpixel /
@@ -49,7 +58,9 @@ def depth_noise(depth, normals, cam, white, smooth, edges, r_edge, r_graze, hole
     angle of each pixel's ray (x, y, 1), x = (column - cx) / fx, y = (row - cy) / fy. ``params`` (float64):
     subpixel_rms (as float32), f * baseline (as float32), sqrt(1 - cf), sqrt(cf), min depth (as float32),
     max depth (as float32), edge_dropout, cos(grazing start), cos(grazing start) - cos(grazing full) (at
-    least 1e-6), depth unit (metres).
+    least 1e-6), depth unit (metres). The dropout uniforms ``r_edge``, ``r_graze`` are float draws in [0, 1)
+    (``r_scale`` 0) or integer draws r standing for (r + 1/2) * r_scale (uint16 with r_scale 2^-16: 65,536
+    equally likely levels).
     """
     h, w = depth.shape
     subpx, fb = np.float32(params[0]), np.float32(params[1])
@@ -65,7 +76,7 @@ def depth_noise(depth, normals, cam, white, smooth, edges, r_edge, r_graze, hole
             z = depth[r, c]
             valid = z > 0
             drop = (not valid) or z < lo or z > hi or holes[r, c] != 0
-            if not drop and edges[r, c] != 0 and r_edge[r, c] < p_edge:
+            if not drop and edges[r, c] != 0 and _uniform(r_edge[r, c], r_scale) < p_edge:
                 drop = True
             if not drop:  # (valid here) grazing incidence: |cos| of the angle between ray and normal
                 x = (np.float32(c) - cx) / fx
@@ -73,7 +84,7 @@ def depth_noise(depth, normals, cam, white, smooth, edges, r_edge, r_graze, hole
                 cosang = abs(dot * (one / np.sqrt(x * x + yy1)))
                 p = (c0 - np.float64(cosang)) / span
                 p = 0.0 if p < 0.0 else (1.0 if p > 1.0 else p)
-                drop = r_graze[r, c] < p
+                drop = _uniform(r_graze[r, c], r_scale) < p
             if drop:
                 v = 0.0
             else:

@@ -20,6 +20,7 @@ from synth_data.intrinsics import D415_640x480, Intrinsics
 from synth_data.mesh import ObjectModel
 from synth_data.renderer import Light, cast_target, crop_window, render
 from synth_data.sensor import D415Model, noisy_depth, noisy_rgb
+from synth_data.vec3 import norm3, random_rotation, rotvec_matrix
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ def sample_perturbation(rng: np.random.Generator, max_translation: float,
 
     def one(limit: float) -> np.ndarray:
         d = rng.standard_normal(3)
-        d /= np.linalg.norm(d)
+        d /= norm3(d)
         while True:
             mag = abs(rng.normal(0.0, limit))
             if mag <= limit:
@@ -69,7 +70,7 @@ def perturb_pose(T: np.ndarray, d_t: np.ndarray, d_rot: np.ndarray) -> np.ndarra
     """The pose ``T`` moved by a camera-frame translation d_t (metres) and rotation vector d_rot (rad):
     R' = Rot(d_rot) R, t' = t + d_t."""
     out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(d_rot).as_matrix() @ T[:3, :3]
+    out[:3, :3] = rotvec_matrix(d_rot) @ T[:3, :3]
     out[:3, 3] = T[:3, 3] + d_t
     return out
 
@@ -89,7 +90,7 @@ def sample_object_pose(model: ObjectModel, cfg: PairConfig, rng: np.random.Gener
     u, v = rng.uniform(lo, hi) * cam.width, rng.uniform(lo, hi) * cam.height
     centre_cam = np.array([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z])
     T = np.eye(4)
-    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, :3] = random_rotation(rng)
     T[:3, 3] = centre_cam - T[:3, :3] @ model.bounding_sphere[0]
     return T
 
@@ -98,7 +99,7 @@ def random_light(cfg: PairConfig, rng: np.random.Generator) -> Light:
     """A directional light from the camera's side of the scene with random strength."""
     d = rng.standard_normal(3)
     d[2] = abs(d[2]) + 0.3
-    return Light(direction=tuple(d / np.linalg.norm(d)), diffuse=rng.uniform(*cfg.light_diffuse),
+    return Light(direction=tuple((d / norm3(d)).tolist()), diffuse=rng.uniform(*cfg.light_diffuse),
                  ambient=rng.uniform(*cfg.light_ambient))
 
 

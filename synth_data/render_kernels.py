@@ -20,8 +20,8 @@ import numpy as np
 
 from synth_data.jit import fma32, kernel
 
-__all__ = ["compose_deferred", "compose_lut", "gather_rays", "hull_polygon", "plane_composite", "polygon_rays",
-           "sample_rgb", "shade_mesh", "tex_coord"]
+__all__ = ["compose_deferred", "compose_lut", "face_shading", "gather_rays", "hull_polygon", "keep_held",
+           "plane_composite", "polygon_rays", "sample_rgb", "shade_mesh", "tex_coord"]
 
 
 @kernel
@@ -202,6 +202,33 @@ def polygon_rays(poly, n_poly, x0, x1, y0, y1, width, depth, near, xs, ys, R32, 
 
 
 @kernel
+def face_shading(face_normals, face_point, R32, origin, light_dir, ambient, diffuse, fn_cam, shade):
+    """Per face of a flat-shaded model: its camera-frame unit normal ``fn_cam`` (M, 3) float32, turned toward
+    the camera, and its light factor ``shade`` (M,) float32 = ambient + diffuse * max(n . light_dir, 0).
+
+    ``face_normals`` (M, 3) float32 and a point of each face ``face_point`` (M, 3) float64 are in the model
+    frame, ``R32`` = R_cam_obj^T (float32), ``origin`` (3,) float64 the camera centre in the model frame,
+    ``light_dir`` (3,) float32 toward the light, camera frame. The normal is R n in float32, summed in the
+    order numpy's matrix product sums; a face is turned where (origin - point) . n < 0 (float64)."""
+    for f in range(face_normals.shape[0]):
+        a0, a1, a2 = face_normals[f, 0], face_normals[f, 1], face_normals[f, 2]
+        n0 = fma32(a2, R32[2, 0], fma32(a1, R32[1, 0], a0 * R32[0, 0]))
+        n1 = fma32(a2, R32[2, 1], fma32(a1, R32[1, 1], a0 * R32[0, 1]))
+        n2 = fma32(a2, R32[2, 2], fma32(a1, R32[1, 2], a0 * R32[0, 2]))
+        side = ((origin[0] - face_point[f, 0]) * np.float64(a0) + (origin[1] - face_point[f, 1]) * np.float64(a1)
+                + (origin[2] - face_point[f, 2]) * np.float64(a2))
+        if side < 0:
+            n0, n1, n2 = -n0, -n1, -n2
+        fn_cam[f, 0] = n0
+        fn_cam[f, 1] = n1
+        fn_cam[f, 2] = n2
+        lit = fma32(n2, light_dir[2], fma32(n1, light_dir[1], n0 * light_dir[0]))
+        if lit < 0:
+            lit = np.float32(0.0)
+        shade[f] = ambient + diffuse * lit
+
+
+@kernel
 def shade_mesh(t_hit, prim, bary, pix, width, xs, ys, depth, rgb, mask, normals, inst, flat, fn_cam, face_shade,
                corner_normals, R32, light_dir, ambient, diffuse, colour_mode, face_colour, vertex_colours, faces,
                tex_mode, face_texture, uv_basis, tex_data, tex_meta, maps, deferred, factors):
@@ -328,6 +355,21 @@ def compose_lut(samples, deferred, lut, n, rgb):
         p = deferred[j]
         for k in range(3):
             rgb[p, k] = lut[samples[j, k], k]
+
+
+@kernel
+def keep_held(maps, deferred, n, mask, inst):
+    """Keep, in order, the first ``n`` deferred samples (map coordinates ``maps`` (2, >= n), frame pixels
+    ``deferred``) whose pixel's instance id in ``mask`` is still ``inst``; returns how many are kept."""
+    kept = 0
+    for j in range(n):
+        p = deferred[j]
+        if mask[p] == inst:
+            maps[0, kept] = maps[0, j]
+            maps[1, kept] = maps[1, j]
+            deferred[kept] = p
+            kept += 1
+    return kept
 
 
 @kernel

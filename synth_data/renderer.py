@@ -83,7 +83,7 @@ class _CastTarget:
         corner = self.vertex_normals[model.faces]  # (M, 3, 3)
         self.flat = bool(np.all(np.abs(corner - fn[:, None, :].astype(np.float32)) < 1e-5))
         self.face_normals = fn.astype(np.float32)
-        self.face_point = tri[:, 0]  # a point of each face's plane, model frame
+        self.face_point = np.ascontiguousarray(tri[:, 0])  # a point of each face's plane, model frame
         self.corner_normals = None if self.flat else np.ascontiguousarray(corner)
         self.plain_white = self.vertex_colours is None and bool(np.all(self.face_colour == 1.0))
         self.single_texture = (self.face_texture is not None and len(self.textures) == 1
@@ -307,8 +307,11 @@ def _remap(texture: np.ndarray, maps: np.ndarray, n: int) -> np.ndarray:
 
 
 def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, intrinsics: Intrinsics,
-                    light: Light) -> None:
-    """Intersect a flat rectangle with every pixel's ray analytically and keep the hits nearer than the frame's."""
+                    light: Light, deferred_textures: list | None = None) -> None:
+    """Intersect a flat rectangle with every pixel's ray analytically and keep the hits nearer than the frame's.
+
+    A textured rectangle's colours are sampled at once, or, given ``deferred_textures``, left there for
+    ``_finish_rectangle`` once every model is drawn: then only the pixels it still holds are sampled."""
     xs, ys = _pixel_rays(intrinsics)
     textured = target.face_texture is not None
     geo, check, uv = plane_params(target.rectangle, T, xs, ys)
@@ -326,8 +329,22 @@ def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int
                                           np.ascontiguousarray(fn_cam[0]), frame.depth, frame.rgb, frame.mask,
                                           frame.normals, np.uint16(inst), maps, deferred)
     if textured and kept:
-        render_kernels.compose_lut(_remap(texture, maps, kept), deferred, colour_lut(target, shade[0])[0], kept,
-                                   frame.rgb)
+        pending = (target, shade[0], maps, deferred, kept, inst)
+        if deferred_textures is None:
+            _finish_rectangle(frame, *pending, only_held=False)
+        else:
+            deferred_textures.append(pending)
+
+
+def _finish_rectangle(frame: _Frame, target: _CastTarget, shade: np.float32, maps: np.ndarray, deferred: np.ndarray,
+                      kept: int, inst: int, only_held: bool = True) -> None:
+    """Sample a textured rectangle's colour (cv2.remap through its 8-bit colour table) at its ``kept`` pixels
+    ``deferred`` (map coordinates in ``maps``), or, ``only_held``, at those whose instance id is still its own."""
+    if only_held:
+        kept = render_kernels.keep_held(maps, deferred, kept, frame.mask, np.uint16(inst))
+    if kept:
+        render_kernels.compose_lut(_remap(target.textures[0], maps, kept), deferred, colour_lut(target, shade)[0],
+                                   kept, frame.rgb)
 
 
 _NO_COLOUR = np.zeros(3, np.uint8)
@@ -358,12 +375,17 @@ def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray |
     targets = [cast_target(model) for model in models]
     # rectangles first: a background plane then fills whole arrays, and meshes behind it are culled; the
     # nearest surface wins whatever the order (only exactly equal depths could tell the order apart)
+    # a textured rectangle's colour is sampled last, only where it is still seen; that needs the instance ids
+    # to tell the models apart
+    deferred_textures = [] if len(set(ids)) == len(ids) else None
     for k in sorted(range(len(targets)), key=lambda k: targets[k].rectangle is None):
         T = np.asarray(T_cam_objs[k], dtype=float)
         if targets[k].rectangle is not None:
-            _draw_rectangle(frame, targets[k], T, ids[k], intrinsics, light)
+            _draw_rectangle(frame, targets[k], T, ids[k], intrinsics, light, deferred_textures)
         else:
             _draw_mesh(frame, targets[k], T, ids[k], intrinsics, light, nthreads)
+    for pending in deferred_textures or ():
+        _finish_rectangle(frame, *pending)
     depth = frame.depth
     depth[np.isinf(depth)] = 0.0
     return RenderResult(rgb=frame.rgb.reshape(h, w, 3), depth=depth.reshape(h, w), mask=frame.mask.reshape(h, w),

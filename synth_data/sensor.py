@@ -18,10 +18,12 @@ commonly measured on a D415 at that range (Intel quotes < 2% of distance up to 2
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
+from scipy import special
 
 from synth_data import noise_kernels
 from synth_data.intrinsics import Intrinsics
@@ -63,19 +65,27 @@ class D415Model:
 
 def standard_normal(rng: np.random.Generator, shape: tuple[int, ...], fast: bool = False) -> np.ndarray:
     """Standard normal draws (float32) of ``shape``: numpy's own (``fast`` False, the stream earlier data was
-    made with), or by the Box-Muller transform of float32 uniforms (``fast``: about 4x cheaper on this
-    machine; the tails end at 5.8 sigma, where a float32 uniform stops)."""
+    made with), or by inverse-transform sampling from a table (``fast``): 16 random bits a draw pick one of
+    the 65,536 equally likely quantiles of the normal distribution (``normal_quantiles``), about 5x cheaper
+    than the Box-Muller transform in numpy on this machine. The draws are then discrete, 65,536 levels, and
+    end at 4.32 sigma (one in 32,768 draws reaches the outermost level): for the sensor's read and depth
+    noise, which are rounded to 8-bit levels and to 1 mm, that is no loss."""
     if not fast:
         return rng.standard_normal(shape).astype(np.float32)
     n = int(np.prod(shape))
-    m = (n + 1) // 2
-    u = rng.random((2, m), dtype=np.float32)
-    r = np.sqrt(np.float32(-2.0) * np.log1p(-u[0]))  # 1 - u lies in (0, 1]
-    theta = np.float32(2.0 * np.pi) * u[1]
-    out = np.empty(2 * m, np.float32)
-    np.multiply(r, np.cos(theta), out=out[:m])
-    np.multiply(r, np.sin(theta), out=out[m:])
-    return out[:n].reshape(shape)
+    bits = rng.bit_generator.random_raw(-(-n // 4)).view(np.uint16)[:n]  # 64 raw bits give four draws
+    return np.take(normal_quantiles(), bits).reshape(shape)
+
+
+@functools.cache
+def normal_quantiles() -> np.ndarray:
+    """The 65,536 quantiles Phi^-1((k + 1/2) / 65536), k = 0..65535, of the standard normal distribution,
+    scaled to unit variance (float32, read-only): the table of ``standard_normal(fast=True)``."""
+    q = special.ndtri((np.arange(1 << 16) + 0.5) / (1 << 16))
+    q /= np.sqrt(np.mean(q * q))
+    table = q.astype(np.float32)
+    table.setflags(write=False)
+    return table
 
 
 def _smooth_noise(shape: tuple[int, int], length_px: float, rng: np.random.Generator) -> np.ndarray:
@@ -116,7 +126,8 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
 
     ``normals`` are the rendered camera-frame surface normals; ``intrinsics`` those of ``depth``
     (a crop's own intrinsics for a crop: pixel sizes are scaled by its focal length). ``fast_noise``
-    draws the white noise through ``standard_normal(fast=True)`` (same distribution, other numbers).
+    draws the white noise through ``standard_normal(fast=True)`` (the table of normal quantiles) and the
+    dropout uniforms as 16-bit levels: the same model, other numbers.
     The per-pixel work is one compiled pass (noise_kernels.depth_noise); the random draws are numpy's.
     """
     scale = intrinsics.fx / model.focal_px  # image pixels per sensor pixel
@@ -129,8 +140,11 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
     width = max(1, int(round(model.edge_width_px * scale)))
     if width > 1:  # (the kernel only drops valid pixels, as depth_edges(...) & valid would)
         edges = cv2.dilate(edges, np.ones((2 * width - 1,) * 2, np.uint8))
-    r_edge = rng.random((h, w))
-    r_graze = rng.random((h, w))
+    if fast_noise:  # 16 random bits a draw: 65,536 levels (plenty for a dropout probability), at an eighth of the cost
+        bits = rng.bit_generator.random_raw(-(-h * w // 2)).view(np.uint16)
+        r_edge, r_graze, r_scale = bits[:h * w].reshape(h, w), bits[h * w:2 * h * w].reshape(h, w), 2.0 ** -16
+    else:
+        r_edge, r_graze, r_scale = rng.random((h, w)), rng.random((h, w)), 0.0
     holes = np.zeros((h, w), np.uint8)
     n_holes = rng.poisson(model.holes_mean * (h * w) / (640 * 480) / max(scale, 1e-3) ** 2)
     for _ in range(min(int(n_holes), 64)):
@@ -145,7 +159,7 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
     cam = np.array([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy], np.float32)
     out = np.empty((h, w), np.float32)
     noise_kernels.depth_noise(depth, np.ascontiguousarray(normals, dtype=np.float32), cam, white, smooth, edges,
-                              r_edge, r_graze, holes, params, out)
+                              r_edge, r_graze, r_scale, holes, params, out)
     return out
 
 

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from synth_data import render_kernels
+
 if TYPE_CHECKING:  # pragma: no cover
     from synth_data.renderer import Light, _CastTarget
 
@@ -64,12 +66,13 @@ def _to_light(direction: tuple[float, float, float]) -> np.ndarray:
 def face_shading(target: _CastTarget, R_cam_obj: np.ndarray, origin_obj: np.ndarray,
                  light: Light) -> tuple[np.ndarray, np.ndarray]:
     """Per face of a flat-shaded model: camera-frame unit normals (M, 3) float32 turned toward the camera
-    (whose centre is ``origin_obj`` in the model frame, metres) and light factors (M,) float32."""
-    R32 = R_cam_obj.T.astype(np.float32)
-    fn_cam = target.face_normals @ R32
-    back = np.einsum("md,md->m", origin_obj[None, :] - target.face_point, target.face_normals) < 0
-    fn_cam[back] *= -1.0
-    shade = (light.ambient + light.diffuse * np.clip(fn_cam @ to_light(light), 0.0, None)).astype(np.float32)
+    (whose centre is ``origin_obj`` in the model frame, metres) and light factors (M,) float32
+    (ambient + diffuse * max(n . light, 0)), in one compiled pass (render_kernels.face_shading)."""
+    m = len(target.face_normals)
+    fn_cam, shade = np.empty((m, 3), np.float32), np.empty(m, np.float32)
+    render_kernels.face_shading(target.face_normals, target.face_point, np.ascontiguousarray(R_cam_obj.T, np.float32),
+                                np.ascontiguousarray(origin_obj, np.float64), to_light(light),
+                                np.float32(light.ambient), np.float32(light.diffuse), fn_cam, shade)
     return fn_cam, shade
 
 

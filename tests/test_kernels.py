@@ -161,11 +161,17 @@ def _numpy_noisy_depth(depth, normals, intrinsics, rng, model, fast_noise):
     width = max(1, int(round(model.edge_width_px * scale)))
     if width > 1:
         edges = cv2.dilate(edges.astype(np.uint8), np.ones((2 * width - 1,) * 2, np.uint8)).astype(bool) & valid
-    drop |= edges & (rng.random((h, w)) < model.edge_dropout)
+    if fast_noise:  # 16-bit levels, the centre of each
+        bits = rng.bit_generator.random_raw(-(-h * w // 2)).view(np.uint16)
+        r_edge = (bits[:h * w].reshape(h, w) + 0.5) / 65536
+        r_graze = (bits[h * w:2 * h * w].reshape(h, w) + 0.5) / 65536
+    else:
+        r_edge, r_graze = rng.random((h, w)), rng.random((h, w))
+    drop |= edges & (r_edge < model.edge_dropout)
     cosang = incidence_cosine(normals, intrinsics)
     c0, c1 = np.cos(np.radians(model.grazing_start_deg)), np.cos(np.radians(model.grazing_full_deg))
     p_graze = np.clip((c0 - cosang) / max(c0 - c1, 1e-6), 0.0, 1.0)
-    drop |= valid & (rng.random((h, w)) < p_graze)
+    drop |= valid & (r_graze < p_graze)
     n_holes = rng.poisson(model.holes_mean * (h * w) / (640 * 480) / max(scale, 1e-3) ** 2)
     if n_holes:
         holes = np.zeros((h, w), np.uint8)

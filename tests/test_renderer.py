@@ -267,3 +267,21 @@ def test_a_plane_edge_in_view_ends_the_mask_where_the_plane_ends():
     cols = np.nonzero((res.mask == 1).all(axis=0))[0]
     assert cols.min() == 443 and cols.max() == 639
     assert not (res.mask[:, :443] != 0).any() and np.all(res.depth[:, :443] == 0)
+
+
+def test_a_background_texture_sampled_last_gives_the_image_sampled_at_once():
+    # with distinct instance ids the background's texture is sampled only where it is still seen, after the
+    # meshes; with a repeated id it is sampled at once: the images must not tell the two apart
+    rng = np.random.default_rng(11)
+    cube, finger = procedural.make_cube(), clutter.finger_model()
+    bg = clutter.textured_plane(clutter.random_texture(rng))
+    cam = D415_640x480.crop(250, 170, 140, 128)
+    for _ in range(5):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        T[:3, 3] = [rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), 0.5]
+        poses = [T, clutter.place_finger(T[:3, 3], 0.04, rng), clutter.background_pose(0.55, rng)]
+        last = render([cube, finger, bg], poses, cam)
+        at_once = render([cube, finger, bg], poses, cam, instance_ids=[1, 2, 2])
+        assert 0 < np.count_nonzero(last.mask == 3) < 128 * 128 - np.count_nonzero(last.mask == 1)
+        assert np.array_equal(last.rgb, at_once.rgb) and np.array_equal(last.depth, at_once.depth)

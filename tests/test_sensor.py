@@ -123,6 +123,7 @@ def test_fast_standard_normal_is_a_standard_normal_and_repeats_for_a_seed():
     assert abs(z.mean()) < 0.01 and z.var() == pytest.approx(1.0, abs=0.015)
     assert np.mean(np.abs(z) > 2) == pytest.approx(0.0455, abs=0.003)
     assert np.mean(np.abs(z) > 3) == pytest.approx(0.0027, abs=0.0006)
+    assert len(np.unique(z)) <= 65_536 and np.abs(z).max() == pytest.approx(4.325, abs=0.001)  # the table's ends
 
 
 def test_noisy_rgb_applies_gain_and_gamma_level_by_level():
