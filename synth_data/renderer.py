@@ -5,7 +5,9 @@ transforms the camera rays into each object's frame instead of moving geometry, 
 nothing to set up. Rays are cast only inside the cone that each object's bounding sphere subtends,
 and a crop window is rendered directly at its own resolution (rays only for its pixels). Flat textured
 rectangles (background planes) are not ray cast at all: their depth and texture coordinates are worked
-out analytically for the whole pixel grid (synth_data.plane_cast). Models are composited by nearest depth.
+out analytically for the whole pixel grid (synth_data.plane_cast), and convex polyhedra of a few planes
+(boxes, the lettered cube, the fingertips) are intersected analytically ray by ray (synth_data.convex_cast),
+giving Embree's hits (depths within a few micrometres). Models are composited by nearest depth.
 
 Depth is z in the camera frame (OpenCV: x right, y down, z forward), metres, 0 where no surface is
 hit. Shading is Lambertian plus ambient under one directional light, on the texture, vertex colour or
@@ -26,7 +28,8 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from synth_data import render_kernels
+from synth_data import convex_cast, render_kernels
+from synth_data.convex_cast import convex_of
 from synth_data.intrinsics import Intrinsics
 from synth_data.mesh import ObjectModel
 from synth_data.plane_cast import plane_params, rectangle_of
@@ -95,6 +98,8 @@ class _CastTarget:
         # a flat rectangle with at most one texture is intersected analytically instead of by Embree
         self.rectangle = rectangle_of(model) if self.flat and (self.face_texture is None
                                                                or self.single_texture) else None
+        # a convex polyhedron of few planes is intersected analytically instead of by Embree
+        self.convex = convex_of(model) if self.rectangle is None else None
         self._kernel_arrays(model)
 
     def _kernel_arrays(self, model: ObjectModel) -> None:
@@ -253,12 +258,11 @@ def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, int
                                        rays, pix)
     if n == 0:
         return
-    hit = target.scene.cast_rays(o3d.core.Tensor.from_numpy(rays[:n]), nthreads=nthreads)
+    t_hit, prim, bary = _cast(target, rays, n, nthreads)
     if target.flat:  # one normal and light factor per face, worked out once (numpy: the same bits as before)
         fn_cam, face_shade = face_shading(target, R, origin_obj, light)
     else:
         fn_cam, face_shade = _NO_FACES
-    t_hit, prim, bary = hit["t_hit"].numpy(), hit["primitive_ids"].numpy(), hit["primitive_uvs"].numpy()
     pix = pix[:n]
     maps, deferred, factors = _sample_buffers(n) if target.tex_mode == 1 else _NO_DEFERRED
     kept, n_tex = render_kernels.shade_mesh(
@@ -279,6 +283,20 @@ def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, int
         frame.rgb[p] = np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8)
         frame.mask[p] = inst
         frame.normals[p] = n_cam
+
+
+def _cast(target: _CastTarget, rays: np.ndarray, n: int, nthreads: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first ``n`` rays (model frame) cast at a model: depth along the ray t_hit (n,) float32 (inf = miss),
+    triangle (n,) uint32 and barycentric (u, v) (n, 2) float32; analytically for a convex polyhedron (unless
+    the camera is inside it), else by Embree."""
+    convex = target.convex
+    if convex is not None:
+        t_hit, prim, bary = np.empty(n, np.float32), np.empty(n, np.uint32), np.empty((n, 2), np.float32)
+        if convex_cast.cast_convex(convex.planes, convex.plane_start, convex.tris, convex.bary_maps, rays, n, t_hit,
+                                   prim, bary) == n:
+            return t_hit, prim, bary
+    hit = target.scene.cast_rays(o3d.core.Tensor.from_numpy(rays[:n]), nthreads=nthreads)
+    return hit["t_hit"].numpy(), hit["primitive_ids"].numpy(), hit["primitive_uvs"].numpy()
 
 
 _NO_FACES = (np.zeros((1, 3), np.float32), np.zeros(1, np.float32))

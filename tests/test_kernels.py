@@ -2,7 +2,6 @@
 
 import cv2
 import numpy as np
-import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -10,7 +9,7 @@ from synth_data import clutter, noise_kernels, procedural, render_kernels
 from synth_data.intrinsics import D415_640x480, Intrinsics
 from synth_data.mesh import ObjectModel
 from synth_data.plane_cast import cast_rectangle
-from synth_data.renderer import Light, _pixel_rays, cast_target, render
+from synth_data.renderer import Light, _cast, _pixel_rays, cast_target, render
 from synth_data.sensor import (
     D415Model,
     _smooth_noise,
@@ -68,7 +67,9 @@ def _vertex_coloured_box() -> ObjectModel:
 
 
 def _numpy_render(model: ObjectModel, T: np.ndarray, cam: Intrinsics, light: Light):
-    """The renderer's numpy reference for one model: every pixel's ray cast by Embree, shaded by shade_hits."""
+    """The renderer's numpy reference for one model: every pixel's ray cast (by Embree, or analytically for a
+    convex polyhedron, as the renderer casts it: tests/test_convex_cast.py compares the two), shaded by
+    shade_hits."""
     target = cast_target(model)
     xs, ys = _pixel_rays(cam)
     R, t = T[:3, :3], T[:3, 3]
@@ -80,11 +81,9 @@ def _numpy_render(model: ObjectModel, T: np.ndarray, cam: Intrinsics, light: Lig
     R32 = R.astype(np.float32)
     for k in range(3):
         rays[:, 3 + k] = x * R32[0, k] + y * R32[1, k] + R32[2, k]
-    hit = target.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=1)
-    t_hit = hit["t_hit"].numpy()
+    t_hit, prim, bary = _cast(target, rays, len(rays), 1)
     ok = np.flatnonzero(np.isfinite(t_hit))
-    colour, n_cam = shade_hits(target, hit["primitive_ids"].numpy()[ok].astype(np.int64),
-                               hit["primitive_uvs"].numpy()[ok], R, x[ok], y[ok], light, origin)
+    colour, n_cam = shade_hits(target, prim[ok].astype(np.int64), bary[ok], R, x[ok], y[ok], light, origin)
     rgb = np.zeros((len(x), 3), np.uint8)
     rgb[ok] = np.clip(colour * 255.0 + 0.5, 0, 255).astype(np.uint8)
     normals = np.zeros((len(x), 3), np.float32)
