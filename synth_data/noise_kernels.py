@@ -2,7 +2,8 @@
 dozen numpy passes, with the same float32 / float64 arithmetic in the same order, so the same random draws
 give the same noisy images to the bit.
 
-The random draws themselves stay in numpy (and in the same order), so the generator's stream is unchanged.
+The random draws themselves stay in numpy (and in the same order), so the generator's stream is unchanged;
+normal draws come as indices into a table of values (sensor.normal_draws), which the kernels look up.
 """
 
 from __future__ import annotations
@@ -48,10 +49,11 @@ def _uniform(r, scale):
 
 
 @kernel
-def depth_noise(depth, normals, cam, white, smooth, edges, r_edge, r_graze, r_scale, holes, params, out):
+def depth_noise(depth, normals, cam, white, white_table, smooth, edges, r_edge, r_graze, r_scale, holes, params, out):
     """The D415 depth image (``out`` (H, W) float32 metres, 0 = no return) of a clean one (sensor.noisy_depth).
 
-    Per pixel: z + sigma(z) (sqrt(1 - cf) white + sqrt(cf) smooth) in float64, sigma(z) = z^2 subpixel /
+    Per pixel: z + sigma(z) (sqrt(1 - cf) white + sqrt(cf) smooth) in float64 (the white draw being
+    white_table[white[r, c]], see sensor.normal_draws), sigma(z) = z^2 subpixel /
     (f baseline) in float32; dropped (0) where there is no return, out of range, at an edge (``edges`` != 0)
     when r_edge < edge_dropout, at grazing incidence when r_graze < p_graze, in a hole (``holes`` != 0);
     rounded to the depth unit. ``cam`` (float32): fx, fy, cx, cy of the image (pixels), for the incidence
@@ -89,7 +91,8 @@ def depth_noise(depth, normals, cam, white, smooth, edges, r_edge, r_graze, r_sc
                 v = 0.0
             else:
                 sigma = ((z * z) * subpx) / fb
-                v = np.float64(z) + np.float64(sigma) * (kw * np.float64(white[r, c]) + ks * np.float64(smooth[r, c]))
+                noise = kw * np.float64(white_table[white[r, c]]) + ks * np.float64(smooth[r, c])
+                v = np.float64(z) + np.float64(sigma) * noise
                 v = np.rint(v / unit) * unit
                 if v < 0:
                     v = 0.0
@@ -106,20 +109,21 @@ def _level(v, noise, sigma):
 
 
 @kernel
-def rgb_noise(img, lut, noise, sigma, out):
+def rgb_noise(img, lut, noise, table, sigma, out):
     """The 8-bit colour image ``out`` (H, W, 3) of ``img`` (H, W, 3) uint8 through ``lut`` (256, 3) float32 plus
-    read noise ``noise`` * ``sigma`` (float32), as sensor.noisy_rgb without blur."""
+    read noise table[noise] * ``sigma`` (float32; ``noise`` (H, W, 3) indices, see sensor.normal_draws), as
+    sensor.noisy_rgb without blur."""
     src, nz, dst = img.reshape(-1), noise.reshape(-1), out.reshape(-1)
     for i in range(src.shape[0]):
-        dst[i] = _level(lut[src[i], i % 3], nz[i], sigma)
+        dst[i] = _level(lut[src[i], i % 3], table[nz[i]], sigma)
 
 
 @kernel
-def rgb_noise_float(img, noise, sigma, out):
+def rgb_noise_float(img, noise, table, sigma, out):
     """rgb_noise of an image already through the table (and blurred): ``img`` (H, W, 3) float32 in [0, 1]."""
     src, nz, dst = img.reshape(-1), noise.reshape(-1), out.reshape(-1)
     for i in range(src.shape[0]):
-        dst[i] = _level(src[i], nz[i], sigma)
+        dst[i] = _level(src[i], table[nz[i]], sigma)
 
 
 @kernel

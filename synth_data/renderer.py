@@ -21,6 +21,7 @@ synth_data.plane_cast bit for bit; texture samples come from cv2.remap, as befor
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -100,6 +101,8 @@ class _CastTarget:
                                                                or self.single_texture) else None
         # a convex polyhedron of few planes is intersected analytically instead of by Embree
         self.convex = convex_of(model) if self.rectangle is None else None
+        if self.rectangle is None:  # Embree builds its hierarchy at the first cast (0.2-0.3 ms): now, not in a render
+            self.scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)), nthreads=1)
         self._kernel_arrays(model)
 
     def _kernel_arrays(self, model: ObjectModel) -> None:
@@ -167,22 +170,19 @@ def cast_target(model: ObjectModel) -> _CastTarget:
 
 def _sphere_window(centre_cam: np.ndarray, radius: float, cam: Intrinsics) -> tuple[int, int, int, int] | None:
     """Pixel bounds (x0, x1, y0, y1), end-exclusive, covering a sphere's projection; None if not visible."""
-    z = centre_cam[2]
+    cx, cy, z = (float(v) for v in centre_cam)
     if z + radius <= 1e-6:
         return None
     if z - radius <= 1e-3:  # the camera is inside or very near the sphere: use the whole image
         return 0, cam.width, 0, cam.height
     # conservative: the projection of the sphere lies within the projection of its bounding box front face
     zn = z - radius
-    xs = [(centre_cam[0] - radius) / zn, (centre_cam[0] + radius) / zn, (centre_cam[0] - radius) / z,
-          (centre_cam[0] + radius) / z]
-    ys = [(centre_cam[1] - radius) / zn, (centre_cam[1] + radius) / zn, (centre_cam[1] - radius) / z,
-          (centre_cam[1] + radius) / z]
-    x0 = int(np.floor(cam.fx * min(xs) + cam.cx)) - 1
-    x1 = int(np.ceil(cam.fx * max(xs) + cam.cx)) + 2
-    y0 = int(np.floor(cam.fy * min(ys) + cam.cy)) - 1
-    y1 = int(np.ceil(cam.fy * max(ys) + cam.cy)) + 2
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, cam.width), min(y1, cam.height)
+    lo_x, hi_x = min((cx - radius) / zn, (cx - radius) / z), max((cx + radius) / zn, (cx + radius) / z)
+    lo_y, hi_y = min((cy - radius) / zn, (cy - radius) / z), max((cy + radius) / zn, (cy + radius) / z)
+    x0 = max(math.floor(cam.fx * lo_x + cam.cx) - 1, 0)
+    x1 = min(math.ceil(cam.fx * hi_x + cam.cx) + 2, cam.width)
+    y0 = max(math.floor(cam.fy * lo_y + cam.cy) - 1, 0)
+    y1 = min(math.ceil(cam.fy * hi_y + cam.cy) + 2, cam.height)
     if x0 >= x1 or y0 >= y1:
         return None
     return x0, x1, y0, y1

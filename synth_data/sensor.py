@@ -70,11 +70,19 @@ def standard_normal(rng: np.random.Generator, shape: tuple[int, ...], fast: bool
     than the Box-Muller transform in numpy on this machine. The draws are then discrete, 65,536 levels, and
     end at 4.32 sigma (one in 32,768 draws reaches the outermost level): for the sensor's read and depth
     noise, which are rounded to 8-bit levels and to 1 mm, that is no loss."""
-    if not fast:
-        return rng.standard_normal(shape).astype(np.float32)
+    index, table = normal_draws(rng, shape, fast)
+    return np.take(table, index)
+
+
+def normal_draws(rng: np.random.Generator, shape: tuple[int, ...], fast: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``standard_normal``'s draws as (index, table), the draws being table[index] (index of ``shape``): for the
+    kernels, which look the values up themselves rather than read a float array. ``fast``: 16-bit indices
+    (uint16) into ``normal_quantiles()``; else numpy's draws (float32, flat) indexed in order."""
     n = int(np.prod(shape))
+    if not fast:
+        return np.arange(n, dtype=np.int64).reshape(shape), rng.standard_normal(n).astype(np.float32)
     bits = rng.bit_generator.random_raw(-(-n // 4)).view(np.uint16)[:n]  # 64 raw bits give four draws
-    return np.take(normal_quantiles(), bits).reshape(shape)
+    return bits.reshape(shape), normal_quantiles()
 
 
 @functools.cache
@@ -133,7 +141,7 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
     scale = intrinsics.fx / model.focal_px  # image pixels per sensor pixel
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     h, w = depth.shape
-    white = standard_normal(rng, (h, w), fast_noise)
+    white, white_table = normal_draws(rng, (h, w), fast_noise)
     smooth = _smooth_noise((h, w), model.correlation_px * scale, rng)
     edges = np.empty((h, w), np.uint8)
     noise_kernels.depth_edge_mask(depth, np.float32(model.edge_jump_m), edges)
@@ -158,8 +166,8 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
                        model.depth_unit_m], np.float64)
     cam = np.array([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy], np.float32)
     out = np.empty((h, w), np.float32)
-    noise_kernels.depth_noise(depth, np.ascontiguousarray(normals, dtype=np.float32), cam, white, smooth, edges,
-                              r_edge, r_graze, r_scale, holes, params, out)
+    noise_kernels.depth_noise(depth, np.ascontiguousarray(normals, dtype=np.float32), cam, white, white_table, smooth,
+                              edges, r_edge, r_graze, r_scale, holes, params, out)
     return out
 
 
@@ -179,10 +187,11 @@ def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: D415Model = D415
     blurred = None
     if sigma > 0.25:
         blurred = cv2.GaussianBlur(cv2.LUT(rgb, np.ascontiguousarray(lut[None])), (0, 0), sigma)
-    noise = standard_normal(rng, rgb.shape, fast_noise)
+    noise, table = normal_draws(rng, rgb.shape, fast_noise)
     out = np.empty(rgb.shape, np.uint8)
     if blurred is None:
-        noise_kernels.rgb_noise(rgb, lut, noise, np.float32(model.rgb_noise_sigma), out)
+        noise_kernels.rgb_noise(rgb, lut, noise, table, np.float32(model.rgb_noise_sigma), out)
     else:
-        noise_kernels.rgb_noise_float(np.ascontiguousarray(blurred), noise, np.float32(model.rgb_noise_sigma), out)
+        noise_kernels.rgb_noise_float(np.ascontiguousarray(blurred), noise, table, np.float32(model.rgb_noise_sigma),
+                                      out)
     return out
