@@ -16,16 +16,16 @@ from tqdm import tqdm
 
 from synth_data.errors import InputError
 from synth_data.mesh import ObjectModel
-from synth_data.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
-from synth_data.shards import json_round_trip, read_npz, write_json, write_npz
+from synth_data.pairs import DRAWS, PairConfig, PairMaker, stack_pairs, unstack_depth
+from synth_data.shards import DEFLATE, json_round_trip, read_npz, write_json, write_npz
 
 FORMAT = "qgait-pairs/1"
 
-PAIR_SHARD_STORED = frozenset({"obs_rgb", "obs_depth"})
-"""Pair arrays written uncompressed: the noisy observed crops deflate little for much CPU time (colour by ~25 %
-for ~0.9 ms a pair; the noisy depth by ~2.5x for ~0.3 ms a pair, ~20 KB a pair more stored: shards ~1.3x larger)."""
+PAIR_SHARD_STORED = frozenset({"obs_rgb"})
+"""Pair arrays written uncompressed: the noisy observed colour crop deflates by only ~15 % (49 to 42 KB a pair, for
+0.13 ms a pair with ISA-L). The noisy depth deflates 2.4x (33 to 14 KB) for 0.09 ms and is compressed."""
 PAIR_SHARD_LEVEL = 1
-"""zlib level of the other pair arrays: ~2.5x cheaper than the default 6 for a file ~2 % larger."""
+"""Deflate level of the other pair arrays (shards.write_npz): the fastest."""
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,9 @@ def metadata(model: ObjectModel, spec: DatasetSpec) -> dict:
                    "scale": model.scale, "diameter_m": model.diameter, "symmetric": model.symmetric},
         "n_pairs": spec.n_pairs, "seed": spec.seed, "shard_size": spec.shard_size,
         "shards": [f"shard_{k:05d}.npz" for k in range(len(spec.shard_sizes()))],
-        "pair_config": spec.cfg.to_dict(),
+        "pair_config": spec.cfg.to_dict(), "draws": DRAWS,
+        "shard_storage": {"deflate": DEFLATE.split()[0], "level": PAIR_SHARD_LEVEL,
+                          "stored": sorted(PAIR_SHARD_STORED)},
         "depth_storage": "uint16, units of 0.1 mm, 0 = no return",
         "labels": "d_t = t_B - t_A (m), d_rot = rotvec(R_B R_A^T) (rad), camera frame",
     }
@@ -94,8 +96,8 @@ def generate(model: ObjectModel, out: str | Path, spec: DatasetSpec, workers: in
         except ValueError:
             raise InputError(f"{meta_path}: not valid JSON; remove the folder or pick another --out") from None
         if old != json_round_trip(meta):  # compare as JSON: tuples in the config read back as lists
-            raise InputError(f"{out}: holds pairs made with other settings (object, seed, size or config "
-                             "differ); use a new --out folder or delete this one")
+            raise InputError(f"{out}: holds pairs made with other settings (object, seed, size, config or the "
+                             "version of the pair draws differ); use a new --out folder or delete this one")
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("*.partial"):
         stale.unlink()
