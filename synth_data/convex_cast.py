@@ -119,37 +119,49 @@ def cast_convex(planes, plane_start, tris, bary_maps, rays, n, t_hit, prim, bary
     """Cast the first ``n`` rays (origin, direction; (>= n, 6) float32, model frame) at a convex polyhedron
     (ConvexPolyhedron's arrays): fills ``t_hit`` (float32, inf where missed), ``prim`` (uint32) and ``bary``
     ((>= n, 2) float32) as open3d's cast_rays does. Returns n, or -1 (and stops) at a ray that starts inside
-    the polyhedron, which Embree must cast (it reports the exit, where this would report no hit)."""
+    the polyhedron, which Embree must cast (it reports the exit, where this would report no hit).
+
+    A ray from outside enters through the planes it starts in front of (gap = h - n . o < 0) and must run
+    toward each of them (n . d < 0); it enters at the largest t = gap / (n . d) among them, and hits if that
+    point lies behind every other plane (gap - t n . d >= 0). Rays sharing an origin (as a render's do)
+    share the gaps, worked out once."""
     n_planes = planes.shape[0]
+    gaps = np.empty(n_planes)
+    ox = oy = oz = np.nan
     for i in range(n):
-        ox, oy, oz = np.float64(rays[i, 0]), np.float64(rays[i, 1]), np.float64(rays[i, 2])
+        if not (rays[i, 0] == ox and rays[i, 1] == oy and rays[i, 2] == oz):  # a new origin
+            ox, oy, oz = rays[i, 0], rays[i, 1], rays[i, 2]
+            inside = True
+            for k in range(n_planes):
+                gaps[k] = planes[k, 3] - (planes[k, 0] * np.float64(ox) + planes[k, 1] * np.float64(oy)
+                                          + planes[k, 2] * np.float64(oz))
+                if gaps[k] < 0:
+                    inside = False
+            if inside:
+                return -1
         dx, dy, dz = np.float64(rays[i, 3]), np.float64(rays[i, 4]), np.float64(rays[i, 5])
-        t_in, t_out, entry = -np.inf, np.inf, -1
-        inside, miss = True, False
+        t_in, entry = 0.0, -1
         for k in range(n_planes):
-            gap = planes[k, 3] - (planes[k, 0] * ox + planes[k, 1] * oy + planes[k, 2] * oz)  # >= 0 behind
-            if gap < 0:
-                inside = False
-            dn = planes[k, 0] * dx + planes[k, 1] * dy + planes[k, 2] * dz
-            if dn < 0:  # entering this half-space
-                t = gap / dn
+            if gaps[k] < 0:  # in front of this plane: the ray must enter its half-space
+                dn = planes[k, 0] * dx + planes[k, 1] * dy + planes[k, 2] * dz
+                if not dn < 0:  # parallel to it or running away: never inside
+                    entry = -2
+                    break
+                t = gaps[k] / dn
                 if t > t_in:
                     t_in, entry = t, k
-            elif dn > 0:  # leaving it
-                t = gap / dn
-                if t < t_out:
-                    t_out = t
-            elif gap < 0:  # parallel to the plane and outside it
-                miss = True
-        if inside:
-            return -1
-        if miss or entry < 0 or t_in > t_out or t_in <= 0:
+        if entry >= 0:
+            for k in range(n_planes):  # the entry point behind every plane the origin is behind
+                if gaps[k] >= 0 and gaps[k] - t_in * (planes[k, 0] * dx + planes[k, 1] * dy + planes[k, 2] * dz) < 0:
+                    entry = -2
+                    break
+        if entry < 0:
             t_hit[i] = np.inf
             prim[i] = 0
             bary[i, 0] = 0.0
             bary[i, 1] = 0.0
             continue
-        px, py, pz = ox + t_in * dx, oy + t_in * dy, oz + t_in * dz
+        px, py, pz = np.float64(ox) + t_in * dx, np.float64(oy) + t_in * dy, np.float64(oz) + t_in * dz
         best, best_j, bu, bv = -np.inf, plane_start[entry], 0.0, 0.0
         for j in range(plane_start[entry], plane_start[entry + 1]):
             u = bary_maps[j, 0] * px + bary_maps[j, 1] * py + bary_maps[j, 2] * pz + bary_maps[j, 3]

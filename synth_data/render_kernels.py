@@ -21,7 +21,7 @@ import numpy as np
 from synth_data.jit import fma32, kernel
 
 __all__ = ["compose_deferred", "compose_lut", "face_shading", "gather_rays", "hull_polygon", "keep_held",
-           "plane_composite", "polygon_rays", "sample_rgb", "shade_mesh", "tex_coord"]
+           "no_return_to_zero", "plane_composite", "polygon_rays", "sample_rgb", "shade_mesh", "tex_coord"]
 
 
 @kernel
@@ -370,6 +370,14 @@ def keep_held(maps, deferred, n, mask, inst):
             deferred[kept] = p
             kept += 1
     return kept
+
+
+@kernel
+def no_return_to_zero(depth):
+    """depth[p] = 0 where it is inf (no surface): the renderer's depth convention, in place."""
+    for p in range(depth.shape[0]):
+        if depth[p] == np.inf:
+            depth[p] = 0.0
 
 
 @kernel

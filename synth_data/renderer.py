@@ -229,26 +229,47 @@ class _Frame:
     normals: np.ndarray
 
 
-def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, intrinsics: Intrinsics,
-               light: Light, nthreads: int) -> None:
+@dataclass(frozen=True)
+class _View:
+    """What the draws of one render share, in the forms the kernels take: the camera's normalized pixel
+    coordinates xs (W,), ys (H,) float32 and (fx, fy, cx, cy) float64; the light's direction toward the light
+    (float32) and its ambient and diffuse intensities (float32)."""
+
+    intrinsics: Intrinsics
+    light: Light
+    xs: np.ndarray
+    ys: np.ndarray
+    cam: np.ndarray
+    light_dir: np.ndarray
+    ambient: np.float32
+    diffuse: np.float32
+
+    @staticmethod
+    def of(intrinsics: Intrinsics, light: Light) -> _View:
+        xs, ys = _pixel_rays(intrinsics)
+        return _View(intrinsics, light, xs, ys, _camera_terms(intrinsics), to_light(light), np.float32(light.ambient),
+                     np.float32(light.diffuse))
+
+
+def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, view: _View, nthreads: int) -> None:
     """Ray cast one model (Embree) where its bounding sphere can be and keep the hits nearer than the frame's."""
-    R, t = T[:3, :3], T[:3, 3]
+    intrinsics, light = view.intrinsics, view.light
+    R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
     centre_cam = R @ target.centre + t
     window = _sphere_window(centre_cam, target.radius, intrinsics)
     if window is None:
         return
-    xs, ys = _pixel_rays(intrinsics)
+    xs, ys = view.xs, view.ys
     x0, x1, y0, y1 = window
     # rays whose pixel already holds a surface nearer than this model's bounding sphere cannot hit it
     # nearer: leave them out (exact, whatever the order of the models)
     near = np.float32(centre_cam[2] - target.radius - 1e-6)
     origin_obj = -R.T @ t
-    R32, origin32 = np.ascontiguousarray(R, np.float32), origin_obj.astype(np.float32)
+    R32, origin32 = R.astype(np.float32), origin_obj.astype(np.float32)
     size = (x1 - x0) * (y1 - y0)
     rays, pix = np.empty((size, 6), np.float32), np.empty(size, np.int64)
     # only rays within a pixel of the projection of the convex hull (or, failing that, the bounding sphere's cone)
-    n_poly = render_kernels.hull_polygon(target.hull, np.ascontiguousarray(R), np.ascontiguousarray(t),
-                                         _camera_terms(intrinsics), target.poly)
+    n_poly = render_kernels.hull_polygon(target.hull, R, t, view.cam, target.poly)
     if n_poly > 0:
         n = render_kernels.polygon_rays(target.poly, n_poly, x0, x1, y0, y1, intrinsics.width, frame.depth, near,
                                         xs, ys, R32, origin32, rays, pix)
@@ -259,17 +280,20 @@ def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, int
     if n == 0:
         return
     t_hit, prim, bary = _cast(target, rays, n, nthreads)
-    if target.flat:  # one normal and light factor per face, worked out once (numpy: the same bits as before)
-        fn_cam, face_shade = face_shading(target, R, origin_obj, light)
+    R32T = np.ascontiguousarray(R32.T)
+    if target.flat:  # one normal and light factor per face, worked out once (shading.face_shading)
+        m = len(target.face_normals)
+        fn_cam, face_shade = np.empty((m, 3), np.float32), np.empty(m, np.float32)
+        render_kernels.face_shading(target.face_normals, target.face_point, R32T, origin_obj, view.light_dir,
+                                    view.ambient, view.diffuse, fn_cam, face_shade)
     else:
         fn_cam, face_shade = _NO_FACES
     pix = pix[:n]
     maps, deferred, factors = _sample_buffers(n) if target.tex_mode == 1 else _NO_DEFERRED
     kept, n_tex = render_kernels.shade_mesh(
         t_hit, prim, bary, pix, intrinsics.width, xs, ys, frame.depth, frame.rgb, frame.mask, frame.normals,
-        np.uint16(inst), target.flat, fn_cam, face_shade, target.k_corner_normals,
-        np.ascontiguousarray(R.T, np.float32), to_light(light), np.float32(light.ambient),
-        np.float32(light.diffuse), target.colour_mode, target.k_face_colour, target.k_vertex_colours,
+        np.uint16(inst), target.flat, fn_cam, face_shade, target.k_corner_normals, R32T, view.light_dir,
+        view.ambient, view.diffuse, target.colour_mode, target.k_face_colour, target.k_vertex_colours,
         target.k_faces, target.tex_mode, target.k_face_texture, target.k_uv_basis, target.tex_data, target.tex_meta,
         maps, deferred, factors)
     if n_tex:
@@ -324,17 +348,17 @@ def _remap(texture: np.ndarray, maps: np.ndarray, n: int) -> np.ndarray:
     return cv2.remap(texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).reshape(-1, 3)
 
 
-def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, intrinsics: Intrinsics,
-                    light: Light, deferred_textures: list | None = None) -> None:
+def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, view: _View,
+                    deferred_textures: list | None = None) -> None:
     """Intersect a flat rectangle with every pixel's ray analytically and keep the hits nearer than the frame's.
 
     A textured rectangle's colours are sampled at once, or, given ``deferred_textures``, left there for
     ``_finish_rectangle`` once every model is drawn: then only the pixels it still holds are sampled."""
-    xs, ys = _pixel_rays(intrinsics)
+    xs, ys = view.xs, view.ys
     textured = target.face_texture is not None
     geo, check, uv = plane_params(target.rectangle, T, xs, ys)
     R, t = T[:3, :3], T[:3, 3]
-    fn_cam, shade = face_shading(target, R, -R.T @ t, light)  # the same for both triangles
+    fn_cam, shade = face_shading(target, R, -R.T @ t, view.light)  # the same for both triangles
     if textured:
         texture = target.textures[0]
         colour = _NO_COLOUR
@@ -396,16 +420,17 @@ def render(models: ObjectModel | Sequence[ObjectModel], T_cam_objs: np.ndarray |
     # a textured rectangle's colour is sampled last, only where it is still seen; that needs the instance ids
     # to tell the models apart
     deferred_textures = [] if len(set(ids)) == len(ids) else None
+    view = _View.of(intrinsics, light)
     for k in sorted(range(len(targets)), key=lambda k: targets[k].rectangle is None):
         T = np.asarray(T_cam_objs[k], dtype=float)
         if targets[k].rectangle is not None:
-            _draw_rectangle(frame, targets[k], T, ids[k], intrinsics, light, deferred_textures)
+            _draw_rectangle(frame, targets[k], T, ids[k], view, deferred_textures)
         else:
-            _draw_mesh(frame, targets[k], T, ids[k], intrinsics, light, nthreads)
+            _draw_mesh(frame, targets[k], T, ids[k], view, nthreads)
     for pending in deferred_textures or ():
         _finish_rectangle(frame, *pending)
     depth = frame.depth
-    depth[np.isinf(depth)] = 0.0
+    render_kernels.no_return_to_zero(depth)
     return RenderResult(rgb=frame.rgb.reshape(h, w, 3), depth=depth.reshape(h, w), mask=frame.mask.reshape(h, w),
                         normals=frame.normals.reshape(h, w, 3), intrinsics=intrinsics)
 
