@@ -11,11 +11,11 @@ remaining shards over the time from the moment every worker has written one shar
 of them is producing, the window counts one core's rate: with 5 shards of 25 pairs a worker this put
 the cube at 275 pairs/s where 6 shards of 100 gave 432, so a worker's share must be long against that
 skew (hence the defaults). The raw rate (all pairs over generate()'s wall time, start-up included) is
-reported too. Cost per pair in one process: making, stacking and writing 200 pairs with no workers
-(independent of how the cores scale). Full frame: the object at 0.5 m in front of a textured
-background plane, 640 x 480, all threads, median of ``--frames`` renders after a warm-up. Each figure
-is the median of ``--repeats`` runs. The results and the configuration go to ``--out`` (JSON, written
-atomically).
+reported too. Cost per pair in one process: making, stacking and writing 200 pairs with no workers and
+OpenCV on one thread, as in the workers (independent of how the cores scale). Full frame: the object at
+0.5 m in front of a textured background plane, 640 x 480, all threads, median of ``--frames`` renders
+after a warm-up. Each figure is the median of ``--repeats`` runs. The results and the configuration go
+to ``--out`` (JSON, written atomically).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from synth_data.intrinsics import D415_640x480
 from synth_data.mesh import load_model
 from synth_data.pairs import PairConfig, PairMaker, stack_pairs
 from synth_data.renderer import render
-from synth_data.shards import write_json, write_npz
+from synth_data.shards import DEFLATE, write_json, write_npz
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 BUNNY = SHARED_MESHES / "stanford_bunny" / "stanford-bunny.obj"
@@ -86,8 +86,21 @@ def pair_rate(model, cfg: BenchConfig) -> dict:
 
 def pair_cost(model, cfg: BenchConfig, n_pairs: int = 200) -> dict:
     """Milliseconds per pair in this one process (no workers), split into making the pair, stacking and
-    writing a shard as ``generate`` does; median of ``cfg.repeats`` runs after 20 warm-up pairs. The
-    multi-worker rate above also depends on how well the cores scale; this does not."""
+    writing a shard as ``generate`` does; median of ``cfg.repeats`` runs after 20 warm-up pairs. OpenCV runs
+    on one thread, as in generate()'s workers. The multi-worker rate above also depends on how well the
+    cores scale; this does not."""
+    import cv2
+
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        return _pair_cost(model, cfg, n_pairs)
+    finally:
+        cv2.setNumThreads(threads)
+
+
+def _pair_cost(model, cfg: BenchConfig, n_pairs: int) -> dict:
+    """pair_cost with OpenCV's threads already set."""
     maker = PairMaker(model, PairConfig(crop_px=cfg.crop_px), cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     for _ in range(20):
@@ -184,15 +197,15 @@ def main(argv: list[str] | None = None) -> int:
           "shard to the last (start-up excluded); raw includes start-up.\n"
           f"Full-frame target: <= {TARGETS['full_frame_ms']:.0f} ms. Median of {cfg.repeats} runs.")
     record = {
-        "config": asdict(cfg), "targets": TARGETS, "results": results,
+        "config": asdict(cfg), "targets": TARGETS, "results": results, "shard_deflate": DEFLATE,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
                     "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
         "method": "pairs/s: synth_data.dataset.generate with N shards per worker; steady rate = pairs of "
                   "all but the first shard per worker / (last shard written - the workers-th shard written), "
                   "from the shard files' mtimes, which leaves out process start-up; raw = all pairs / "
                   "wall time of generate(). pair_cost_one_process: ms per pair made, stacked and written in "
-                  "this process alone (median of repeats of 200 pairs). Full frame: median render() time, "
-                  "object at 0.5 m + textured plane, 640x480",
+                  "this process alone, OpenCV on one thread (median of repeats of 200 pairs). Full frame: "
+                  "median render() time, object at 0.5 m + textured plane, 640x480",
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_json(args.out, record)
