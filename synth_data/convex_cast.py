@@ -53,10 +53,6 @@ def convex_of(model: ObjectModel, max_planes: int = MAX_PLANES) -> ConvexPolyhed
     if len(f) < 4 or len(f) > 8 * max_planes:
         return None
     scale = max(float(np.ptp(v, axis=0).max()), 1e-9)
-    # corners at one position are one vertex, whatever their index (textured meshes split them per face)
-    _, same = np.unique(np.round(v / (1e-9 * scale)).astype(np.int64), axis=0, return_inverse=True)
-    if not _closed(same.reshape(-1)[f]):
-        return None
     tri = v[f]
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     cross = np.cross(e1, e2)
@@ -76,6 +72,10 @@ def convex_of(model: ObjectModel, max_planes: int = MAX_PLANES) -> ConvexPolyhed
         return None
     plane_of, planes = _group_planes(sign * normal, sign * offset, tol)
     if len(planes) > max_planes:
+        return None
+    # corners at one position are one vertex, whatever their index (textured meshes split them per face)
+    _, same = np.unique(np.round(v / (1e-9 * scale)).astype(np.int64), axis=0, return_inverse=True)
+    if not _closed(same.reshape(-1)[f]):
         return None
     order = np.argsort(plane_of, kind="stable")
     plane_start = np.searchsorted(plane_of[order], np.arange(len(planes) + 1)).astype(np.int64)
@@ -100,18 +100,13 @@ def _closed(faces: np.ndarray) -> bool:
 
 def _group_planes(normal: np.ndarray, offset: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
     """Faces gathered by plane: the plane index of each face (M,) and the planes (P, 4) (unit normal, offset),
-    faces sharing a plane where their normals agree to 1e-9 and their offsets to ``tol``."""
-    planes: list[np.ndarray] = []
-    plane_of = np.empty(len(normal), np.int64)
-    for j in range(len(normal)):
-        for k, p in enumerate(planes):
-            if np.abs(p[:3] - normal[j]).max() < 1e-9 and abs(p[3] - offset[j]) < tol:
-                plane_of[j] = k
-                break
-        else:
-            plane_of[j] = len(planes)
-            planes.append(np.array([*normal[j], offset[j]]))
-    return plane_of, np.array(planes)
+    faces sharing a plane where their normals agree to 1e-9 and their offsets to ``tol`` (each face joins the
+    first face it agrees with)."""
+    same = (np.abs(normal[:, None, :] - normal[None, :, :]).max(axis=2) < 1e-9) & \
+        (np.abs(offset[:, None] - offset[None, :]) < tol)
+    first = same.argmax(axis=1)  # the first face on each face's plane
+    leaders, plane_of = np.unique(first, return_inverse=True)
+    return plane_of.astype(np.int64), np.concatenate([normal[leaders], offset[leaders, None]], axis=1)
 
 
 @kernel
