@@ -19,6 +19,7 @@ from synth_data.sensor import (
     noisy_rgb,
     standard_normal,
 )
+from synth_data.shading import face_shading as shade_face
 from synth_data.shading import shade_hits
 
 CAM = Intrinsics(fx=300.0, fy=300.0, cx=63.5, cy=47.5, width=128, height=96)
@@ -242,3 +243,23 @@ def test_a_smooth_model_seen_in_a_single_pixel_is_shaded_as_numpy_shades_it():
     rgb, depth, normals = _numpy_render(sphere, T, tiny, Light())
     assert np.count_nonzero(res.mask) == 1
     assert np.array_equal(res.rgb, rgb) and np.array_equal(res.depth, depth) and np.array_equal(res.normals, normals)
+
+
+def test_face_shading_turns_each_face_to_the_camera_and_lights_it_as_lambert_says():
+    # the kernel is the renderer's (and shade_hits') one source of per-face shading: check it against float64
+    cube = procedural.make_cube()
+    target = cast_target(cube)
+    rng = np.random.default_rng(12)
+    for _ in range(50):
+        R = Rotation.random(random_state=rng).as_matrix()
+        t = np.array([0.0, 0.0, 0.4]) + rng.normal(0, 0.02, 3)
+        light = Light(direction=tuple(rng.standard_normal(3)), diffuse=float(rng.uniform(0.3, 1)),
+                      ambient=float(rng.uniform(0.1, 0.5)))
+        fn, shade = shade_face(target, R, -R.T @ t, light)
+        ref = target.face_normals.astype(float) @ R.T  # each face's normal in the camera frame
+        centre_of_face = cube.vertices[cube.faces].mean(axis=1) @ R.T + t
+        facing = np.where(np.einsum("md,md->m", ref, centre_of_face) > 0, -1.0, 1.0)  # toward the camera
+        ref *= facing[:, None]
+        to_light = -np.asarray(light.direction) / np.linalg.norm(light.direction)
+        expected = light.ambient + light.diffuse * np.clip(ref @ to_light, 0, None)
+        assert np.abs(fn - ref).max() < 1e-6 and np.abs(shade - expected).max() < 1e-6
