@@ -51,7 +51,7 @@ def write_npz(path: str | Path, arrays: dict[str, np.ndarray], compress: bool = 
 
 
 class _NeedsZip64Error(Exception):
-    """An entry or the archive is too large for a plain zip."""
+    """An entry or the archive is too large for a plain zip (or a name needs zipfile's UTF-8 flag)."""
 
 
 def _contiguous(value: np.ndarray) -> np.ndarray:
@@ -91,7 +91,7 @@ def _write_zip(path: Path, arrays: dict[str, np.ndarray], compress: bool, level:
             else:
                 body = [header, data]
             packed = sum(len(b) for b in body)
-            if max(size, packed, offset) >= _ZIP32_LIMIT:
+            if max(size, packed, offset) >= _ZIP32_LIMIT or not name.isascii():  # (zipfile flags UTF-8 names)
                 raise _NeedsZip64Error
             entry = f"{name}.npy".encode()
             fields = (20, 0, method, _DOS_TIME, _DOS_DATE, crc, packed, size, len(entry))

@@ -54,6 +54,9 @@ def test_uncompressed_and_zip64_shards_read_back_the_same_arrays(tmp_path, monke
     shards.write_npz(tmp_path / "big.npz", arrays, level=1)
     with zipfile.ZipFile(tmp_path / "big.npz") as zf:
         assert zf.testzip() is None
+    monkeypatch.undo()
+    shards.write_npz(tmp_path / "named.npz", {"d\u00e9p\u00f4t": arrays["small"]})  # a non-ASCII name: zipfile
+    assert np.array_equal(shards.read_npz(tmp_path / "named.npz")["d\u00e9p\u00f4t"], arrays["small"])
     for name in ("plain.npz", "big.npz"):
         back = shards.read_npz(tmp_path / name)
         assert all(np.array_equal(back[k], v) for k, v in arrays.items())
