@@ -71,6 +71,9 @@ def depth_noise(depth, normals, cam, white, white_table, smooth, edges, r_edge, 
     p_edge, c0, span, unit = params[6], params[7], params[8], params[9]
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     one = np.float32(1.0)
+    xcol = np.empty(w, np.float32)  # each column's x, worked out once
+    for c in range(w):
+        xcol[c] = (np.float32(c) - cx) / fx
     for r in range(h):
         y = (np.float32(r) - cy) / fy
         yy1 = y * y + one
@@ -81,7 +84,7 @@ def depth_noise(depth, normals, cam, white, white_table, smooth, edges, r_edge, 
             if not drop and edges[r, c] != 0 and _uniform(r_edge[r, c], r_scale) < p_edge:
                 drop = True
             if not drop:  # (valid here) grazing incidence: |cos| of the angle between ray and normal
-                x = (np.float32(c) - cx) / fx
+                x = xcol[c]
                 dot = (normals[r, c, 0] * x + normals[r, c, 1] * y) + normals[r, c, 2]
                 cosang = abs(dot * (one / np.sqrt(x * x + yy1)))
                 p = (c0 - np.float64(cosang)) / span

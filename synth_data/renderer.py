@@ -101,6 +101,7 @@ class _CastTarget:
                                                                or self.single_texture) else None
         # a convex polyhedron of few planes is intersected analytically instead of by Embree
         self.convex = convex_of(model) if self.rectangle is None else None
+        self.lut_colour: np.ndarray | None = None  # shading.colour_lut's unlit texel colours, once needed
         if self.rectangle is None:  # Embree builds its hierarchy at the first cast (0.2-0.3 ms): now, not in a render
             self.scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)), nthreads=1)
         self._kernel_arrays(model)

@@ -171,6 +171,11 @@ def noisy_depth(depth: np.ndarray, normals: np.ndarray, intrinsics: Intrinsics, 
     return out
 
 
+_LEVELS = np.arange(256, dtype=np.uint8).astype(np.float32) / 255.0
+"""The 8-bit levels as float32 in [0, 1] (read-only)."""
+_LEVELS.setflags(write=False)
+
+
 def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: D415Model = D415Model(),
               pixel_scale: float = 1.0, fast_noise: bool = False) -> np.ndarray:
     """The colour image (uint8) after exposure, gamma, white balance, blur and read noise (``fast_noise``:
@@ -178,8 +183,7 @@ def noisy_rgb(rgb: np.ndarray, rng: np.random.Generator, model: D415Model = D415
     gain = rng.uniform(*model.exposure_gain) * (1.0 + rng.uniform(-1, 1, 3) * model.white_balance)
     gamma = rng.uniform(*model.gamma)
     # exposure, white balance and gamma act on each 8-bit level of each channel: a 256-entry table each
-    level = np.arange(256, dtype=np.uint8).astype(np.float32) / 255.0
-    lut = np.power(np.clip(level[:, None] * gain.astype(np.float32), 0, 1), gamma)  # (256, 3) float32
+    lut = np.power(np.clip(_LEVELS[:, None] * gain.astype(np.float32), 0, 1), gamma)  # (256, 3) float32
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         rgb = np.ascontiguousarray(np.broadcast_to(rgb.reshape(*rgb.shape[:2], -1), (*rgb.shape[:2], 3)))

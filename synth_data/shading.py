@@ -79,12 +79,15 @@ def face_shading(target: _CastTarget, R_cam_obj: np.ndarray, origin_obj: np.ndar
 def colour_lut(target: _CastTarget, shade: np.float32) -> np.ndarray:
     """8-bit output (1, 256, 3) uint8 of one face (face 0) of a single-texture model for each 8-bit texel
     value, for cv2.LUT: the same float32 arithmetic as ``shade_hits`` applies to a sample."""
-    level = np.arange(256, dtype=np.uint8).astype(np.float32) * (1.0 / 255.0)
-    colour = np.repeat(level[:, None], 3, axis=1)
-    if not target.plain_white:
-        colour = target.face_colour[:1] * colour
+    colour = target.lut_colour
+    if colour is None:  # the unlit colour of each texel value: the same for every pose and light
+        level = np.arange(256, dtype=np.uint8).astype(np.float32) * (1.0 / 255.0)
+        colour = np.repeat(level[:, None], 3, axis=1)
+        if not target.plain_white:
+            colour = target.face_colour[:1] * colour
+        target.lut_colour = colour
     out = np.clip(colour * shade * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(out[None])
+    return out[None]
 
 
 def shade_hits(target: _CastTarget, prim: np.ndarray, bary: np.ndarray, R_cam_obj: np.ndarray, xs: np.ndarray,
