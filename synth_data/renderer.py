@@ -34,7 +34,7 @@ from synth_data.convex_cast import convex_of
 from synth_data.intrinsics import Intrinsics
 from synth_data.mesh import ObjectModel
 from synth_data.plane_cast import plane_params, rectangle_of
-from synth_data.shading import colour_lut, face_shading, sample_texture, shade_hits, to_light
+from synth_data.shading import colour_lut, face_shading, face_shading_terms, sample_texture, shade_hits, to_light
 
 __all__ = ["Light", "RenderResult", "cast_target", "crop_window", "render", "render_crop", "sample_texture"]
 
@@ -282,11 +282,8 @@ def _draw_mesh(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int, vie
         return
     t_hit, prim, bary = _cast(target, rays, n, nthreads)
     R32T = np.ascontiguousarray(R32.T)
-    if target.flat:  # one normal and light factor per face, worked out once (shading.face_shading)
-        m = len(target.face_normals)
-        fn_cam, face_shade = np.empty((m, 3), np.float32), np.empty(m, np.float32)
-        render_kernels.face_shading(target.face_normals, target.face_point, R32T, origin_obj, view.light_dir,
-                                    view.ambient, view.diffuse, fn_cam, face_shade)
+    if target.flat:  # one normal and light factor per face, worked out once
+        fn_cam, face_shade = face_shading_terms(target, R32T, origin_obj, view.light_dir, view.ambient, view.diffuse)
     else:
         fn_cam, face_shade = _NO_FACES
     pix = pix[:n]

@@ -68,11 +68,19 @@ def face_shading(target: _CastTarget, R_cam_obj: np.ndarray, origin_obj: np.ndar
     """Per face of a flat-shaded model: camera-frame unit normals (M, 3) float32 turned toward the camera
     (whose centre is ``origin_obj`` in the model frame, metres) and light factors (M,) float32
     (ambient + diffuse * max(n . light, 0)), in one compiled pass (render_kernels.face_shading)."""
+    return face_shading_terms(target, np.ascontiguousarray(R_cam_obj.T, np.float32), origin_obj, to_light(light),
+                              np.float32(light.ambient), np.float32(light.diffuse))
+
+
+def face_shading_terms(target: _CastTarget, R32T: np.ndarray, origin_obj: np.ndarray, light_dir: np.ndarray,
+                       ambient: np.float32, diffuse: np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """face_shading from the terms as the kernels take them: R32T = R_cam_obj^T (float32, contiguous), the light's
+    direction toward the light (float32) and its intensities (float32)."""
     m = len(target.face_normals)
     fn_cam, shade = np.empty((m, 3), np.float32), np.empty(m, np.float32)
-    render_kernels.face_shading(target.face_normals, target.face_point, np.ascontiguousarray(R_cam_obj.T, np.float32),
-                                np.ascontiguousarray(origin_obj, np.float64), to_light(light),
-                                np.float32(light.ambient), np.float32(light.diffuse), fn_cam, shade)
+    origin = np.ascontiguousarray(origin_obj, np.float64)
+    render_kernels.face_shading(target.face_normals, target.face_point, R32T, origin, light_dir, ambient, diffuse,
+                                fn_cam, shade)
     return fn_cam, shade
 
 
