@@ -30,11 +30,10 @@ import numpy as np
 import open3d as o3d
 
 from synth_data import convex_cast, render_kernels
-from synth_data.convex_cast import convex_of
 from synth_data.intrinsics import Intrinsics
 from synth_data.mesh import ObjectModel
 from synth_data.plane_cast import plane_params, rectangle_of
-from synth_data.shading import colour_lut, face_shading, face_shading_terms, sample_texture, shade_hits, to_light
+from synth_data.shading import colour_lut, face_shading_terms, sample_texture, shade_hits, to_light
 
 __all__ = ["Light", "RenderResult", "cast_target", "crop_window", "render", "render_crop", "sample_texture"]
 
@@ -100,7 +99,7 @@ class _CastTarget:
         self.rectangle = rectangle_of(model) if self.flat and (self.face_texture is None
                                                                or self.single_texture) else None
         # a convex polyhedron of few planes is intersected analytically instead of by Embree
-        self.convex = convex_of(model) if self.rectangle is None else None
+        self.convex = convex_cast.convex_of(model) if self.rectangle is None else None
         self.lut_colour: np.ndarray | None = None  # shading.colour_lut's unlit texel colours, once needed
         if self.rectangle is None:  # Embree builds its hierarchy at the first cast (0.2-0.3 ms): now, not in a render
             self.scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)), nthreads=1)
@@ -356,7 +355,8 @@ def _draw_rectangle(frame: _Frame, target: _CastTarget, T: np.ndarray, inst: int
     textured = target.face_texture is not None
     geo, check, uv = plane_params(target.rectangle, T, xs, ys)
     R, t = T[:3, :3], T[:3, 3]
-    fn_cam, shade = face_shading(target, R, -R.T @ t, view.light)  # the same for both triangles
+    fn_cam, shade = face_shading_terms(target, np.ascontiguousarray(R.T, np.float32), -R.T @ t, view.light_dir,
+                                       view.ambient, view.diffuse)  # the same for both triangles
     if textured:
         texture = target.textures[0]
         colour = _NO_COLOUR
