@@ -20,12 +20,10 @@ configuration as JSON (atomically).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
 import sys
-import tempfile
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -33,8 +31,9 @@ from pathlib import Path
 import numpy as np
 import scipy
 
-from control.rotations import random_rotations
-from control.so3plan import DEFAULT_COSTS, PlannerCosts, RotationPlan, clear_tree_cache, plan_residual, so3_plan
+from control.core.rotations import random_rotations
+from control.core.so3plan import DEFAULT_COSTS, PlannerCosts, RotationPlan, clear_tree_cache, plan_residual, so3_plan
+from qgait.io import write_json
 
 RHO = 0.2
 MIN_ROTATION_COSTS = PlannerCosts(omega_x=1.0, omega_z=1.0, t_regrasp_z=0.0, t_push_reset_x=0.0)
@@ -125,20 +124,6 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def write_json_atomic(obj: dict, path: Path) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file and os.replace (never half-written)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m control.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--pairs", type=int, default=10_000, help="number of random (R_s, R_g) pairs")
@@ -163,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     result = bench(args.pairs, args.seed, min(args.plain_subset, args.pairs), args.repeat)
     result["total_runtime_s"] = time.perf_counter() - t0
     print(format_table(result))
-    write_json_atomic(result, args.out)
+    write_json(args.out, result)
     print(f"wrote {args.out} ({result['total_runtime_s']:.1f} s)")
     return 0
 

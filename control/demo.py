@@ -4,7 +4,8 @@
                            [--seed N] [--tracker model|gt] [--max-actions N] [--config demo.toml]
                            [--set section.key=value ...]
 
-A simulated Model Q (hand.sim) holds the object; a simulated D415 (hand.sim_camera) renders it at 60 Hz;
+A simulated Model Q (hand.worlds.kinematic) holds the object; a simulated D415 (tracking.cameras.sim) renders it
+at 60 Hz;
 the trained tracker (``--tracker model``, models/<object>) or the ground truth with 1.5 mm / 2 deg noise
 (``--tracker gt``, no rendering) gives poses; ObjectControl reorients the object to the goal orientation
 (hand frame, extrinsic roll-pitch-yaw in degrees from ``--goal-rpy-deg``; the default, 45 0 80, is 90 degrees
@@ -29,9 +30,7 @@ import dataclasses
 import io
 import json
 import math
-import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,20 +42,21 @@ else:  # pragma: no cover
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from control import demo_plots
-from control.config import ConfigError, build, parse_override
-from control.object_control import ObjectControlConfig
+from control.core.config import ConfigError, build, parse_override
+from control.core.object_control import ObjectControlConfig
+from control.core.so3plan import PlannerCosts
+from control.loop import plots as demo_plots
+from control.loop.runner import ClosedLoop, LoopResult, RunnerConfig, costs_from_hand, final_errors, tracker_accuracy
 from control.plots import plot_action_log
-from control.runner import ClosedLoop, LoopResult, RunnerConfig, costs_from_hand, final_errors, tracker_accuracy
-from control.so3plan import PlannerCosts
-from hand.sim import SimConfig, SimHand
-from synth_data.errors import InputError, run_cli
+from hand.worlds.kinematic import SimConfig, SimHand
+from qgait.errors import InputError, run_cli
+from qgait.io import atomic_write_text
 
 
 @dataclass(frozen=True)
 class DemoConfig:
     """The demo's own settings: the object (a builtin name or a mesh file, with ``units``/``scale`` as
-    synth_data.mesh.load_model takes them; the model tracker uses its model card's), the model folder
+    synth_data.objects.mesh.load_model takes them; the model tracker uses its model card's), the model folder
     (default models/<object>; for a mesh file models/<file name without extension>), start and goal
     orientation (deg, hand frame, extrinsic x-y-z), goal position offset from the start (mm, hand frame; x is
     not controllable and left at 0), the object's centre height above the palm (m, raised if the object is
@@ -105,7 +105,7 @@ SECTIONS = {"demo": DemoConfig, "sim": SimConfig, "runner": RunnerConfig, "objec
 
 
 def _build(cls: type, base, values: dict, where: str):
-    """``base`` (or the defaults) with ``values`` replaced (control.config.build), bad input as InputError."""
+    """``base`` (or the defaults) with ``values`` replaced (control.core.config.build), bad input as InputError."""
     try:
         return build(cls, values, where, base)
     except ConfigError as e:
@@ -144,7 +144,7 @@ def load_config(args: argparse.Namespace) -> dict:
     cfgs["runner"] = _build(RunnerConfig, cfgs["runner"], {"tracker": demo.tracker, "seed": demo.seed}, "flags")
     cfgs["object_control"] = _build(ObjectControlConfig, cfgs["object_control"],
                                     {"max_actions": demo.max_actions}, "flags")
-    if "planner_costs" not in raw:  # none given: the hand's own speeds and strokes (control.runner)
+    if "planner_costs" not in raw:  # none given: the hand's own speeds and strokes (control.loop.runner)
         cfgs["planner_costs"] = None
     cfgs["_T_center_given"] = "T_center" in raw.get("object_control", {})
     return cfgs
@@ -163,9 +163,9 @@ def build_loop(cfgs: dict):
 
     InputError (exit 2) for an unknown object or, with the model tracker, a missing or mismatched model.
     """
-    from hand.sim_camera import SimCamera
-    from synth_data.mesh import load_model
-    from synth_data.motion import SequenceConfig
+    from synth_data.objects.mesh import load_model
+    from synth_data.scene.motion import SequenceConfig
+    from tracking.cameras.sim import SimCamera
 
     demo, runner = cfgs["demo"], cfgs["runner"]
     tracker = None
@@ -176,7 +176,7 @@ def build_loop(cfgs: dict):
                              f"--out {demo.model_dir}` first, or use --tracker gt")
         import open3d as o3d
 
-        from tracking.tracker import Tracker
+        from tracking.runtime.tracker import Tracker
 
         # registration while the track is lost would flood the terminal with Open3D's correspondence warnings
         o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -197,19 +197,6 @@ def build_loop(cfgs: dict):
     if not cfgs.pop("_T_center_given", False):  # recovery returns the object to where it started
         cfgs["object_control"] = dataclasses.replace(cfgs["object_control"], T_center=tuple(T0[:3, 3].tolist()))
     return loop, T0, T_goal, model
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    """Write text through a temporary file in the same folder."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        demo_plots.publishable(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _csv(rows: list[dict]) -> str:
@@ -403,11 +390,11 @@ def main(argv: list[str] | None = None) -> int:
     run_config["camera"] = {"T_cam_hand": loop.T_cam_hand.tolist(), "seed": cfgs["demo"].seed,
                             "intrinsics": dataclasses.asdict(loop.camera.intrinsics)}
     run_config["argv"] = sys.argv[1:] if argv is None else list(argv)
-    _atomic_text(out / "run_config.json", json.dumps(run_config, indent=1, default=str) + "\n")
-    _atomic_text(out / "actions.csv", _csv(action_rows(res, loop.world)))
-    _atomic_text(out / "trajectory.csv", _csv(trajectory_rows(res)))
+    atomic_write_text(out / "run_config.json", json.dumps(run_config, indent=1, default=str) + "\n")
+    atomic_write_text(out / "actions.csv", _csv(action_rows(res, loop.world)))
+    atomic_write_text(out / "trajectory.csv", _csv(trajectory_rows(res)))
     write_plots(res, loop, model, cfgs, out, title)
-    _atomic_text(out / "summary.json", json.dumps(s, indent=1) + "\n")
+    atomic_write_text(out / "summary.json", json.dumps(s, indent=1) + "\n")
     e = s["final_error_ground_truth"]
     acc = s["tracker"]["accuracy_vs_ground_truth"]
     print(f"demo: {s['status']} ({'reached' if s['reached_by_ground_truth'] else 'NOT reached'} by ground truth) "

@@ -19,8 +19,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from control.demo_plots import atomic_save  # noqa: E402
-from control.object_control import ControlResult, ObjectControlConfig  # noqa: E402
+from control.core.object_control import ControlResult, ObjectControlConfig  # noqa: E402
+from qgait.io import save_figure  # noqa: E402
 
 _MODE_STYLE = {"rot_x": ("o", "tab:red"), "rot_z": ("s", "tab:blue"), "trans_y": ("^", "tab:green"),
                "trans_z": ("v", "tab:purple")}
@@ -54,14 +54,14 @@ def plot_action_log(result: ControlResult, config: ObjectControlConfig, path: st
     ax1.set_title(title or f"ObjectControl: {result.status} after {result.n_actions} actions, "
                            f"{result.elapsed_s:.1f} s")
     fig.tight_layout()
-    return atomic_save(fig, path)
+    return save_figure(fig, path)
 
 
 def _demo_run(seed: int, config: ObjectControlConfig) -> ControlResult:
     """One run of ObjectControl against the fake hand and tracker from a seeded random start and goal."""
-    from control.fakes import FakeClock, FakeHand, FakeTracker, FakeWorld
-    from control.object_control import ObjectControl
-    from control.rotations import random_rotations
+    from control.core.object_control import ObjectControl
+    from control.core.rotations import random_rotations
+    from control.loop.fakes import FakeClock, FakeHand, FakeTracker, FakeWorld
 
     rng = np.random.default_rng(seed)
     Rs, Rg = random_rotations(2, rng)

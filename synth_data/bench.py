@@ -2,7 +2,7 @@
 
     python -m synth_data.bench [--repeats 3] [--workers 2] [--out runs/bench/render.json]
 
-Pairs per second: ``synth_data.dataset.generate`` makes a data set of ``--shards-per-worker`` shards
+Pairs per second: ``synth_data.training.dataset.generate`` makes a data set of ``--shards-per-worker`` shards
 of ``--shard-size`` pairs per worker into a temporary folder. Process start-up (spawning workers,
 importing open3d, loading the compiled kernels, building the ray-casting structures and the pools)
 happens before each worker's first shard is written, so the steady rate counts the pairs of the
@@ -31,14 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
-from synth_data import clutter
-from synth_data.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED, DatasetSpec, generate
-from synth_data.errors import run_cli
-from synth_data.intrinsics import D415_640x480
-from synth_data.mesh import load_model
-from synth_data.pairs import PairConfig, PairMaker, stack_pairs
-from synth_data.renderer import render
-from synth_data.shards import DEFLATE, write_json, write_npz
+from qgait.errors import run_cli
+from qgait.io import write_json
+from synth_data.objects.mesh import load_model
+from synth_data.renderer.raycast import render
+from synth_data.scene import clutter
+from synth_data.sensor.intrinsics import D415_640x480
+from synth_data.training.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED, DatasetSpec, generate
+from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs
+from synth_data.training.shards import DEFLATE, write_npz
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 BUNNY = SHARED_MESHES / "stanford_bunny" / "stanford-bunny.obj"
@@ -161,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark, print a table, write the JSON; returns the exit code."""
-    from synth_data.errors import InputError
+    from qgait.errors import InputError
 
     args = build_parser().parse_args(argv)
     cfg = BenchConfig(crop_px=args.crop, workers=args.workers, shard_size=args.shard_size,
@@ -200,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": asdict(cfg), "targets": TARGETS, "results": results, "shard_deflate": DEFLATE,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
                     "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None},
-        "method": "pairs/s: synth_data.dataset.generate with N shards per worker; steady rate = pairs of "
+        "method": "pairs/s: synth_data.training.dataset.generate with N shards per worker; steady rate = pairs of "
                   "all but the first shard per worker / (last shard written - the workers-th shard written), "
                   "from the shard files' mtimes, which leaves out process start-up; raw = all pairs / "
                   "wall time of generate(). pair_cost_one_process: ms per pair made, stacked and written in "

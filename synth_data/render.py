@@ -6,7 +6,7 @@
 
 Pairs go to DIR/shard_NNNNN.npz with DIR/metadata.json (the configuration used); ``--preview N`` writes
 DIR/preview.png, a contact sheet of N pairs; ``--sequence`` writes a BOP-format scene (see
-synth_data.sequence). Exit code 2 on bad input, with one message saying what to fix.
+synth_data.bop.sequence). Exit code 2 on bad input, with one message saying what to fix.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ if __package__ in (None, ""):  # run as a script: make the project importable
 
 import numpy as np  # noqa: E402
 
-from synth_data.config import check_types, load_overrides  # noqa: E402
-from synth_data.errors import InputError, run_cli  # noqa: E402
-from synth_data.mesh import load_model  # noqa: E402
-from synth_data.pairs import PairConfig, PairMaker  # noqa: E402
+from qgait.config import check_types, load_overrides  # noqa: E402
+from qgait.errors import InputError, run_cli  # noqa: E402
+from synth_data.objects.mesh import load_model  # noqa: E402
+from synth_data.training.pairs import PairConfig, PairMaker  # noqa: E402
 
 
 def add_mesh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError(f"--out {args.out} exists and is not a folder")
     model = model_from_args(args)
     if args.sequence:
-        from synth_data.sequence import sequence_from_args
+        from synth_data.bop.sequence import sequence_from_args
 
         sequence_from_args(model, args)
         return 0
@@ -91,8 +91,8 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError("nothing to do: give --pairs N, --preview N or --sequence")
     cfg = pair_config(args)
     if args.preview:
-        from synth_data.preview import pair_sheet, write_png
-        from synth_data.shards import write_json
+        from qgait.io import write_json
+        from synth_data.training.preview import pair_sheet, write_png
 
         maker = PairMaker(model, cfg, args.seed)
         rng = np.random.default_rng([args.seed, 1_000_003])
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                     "seed": args.seed, "pairs": args.preview, "pair_config": cfg.to_dict()})
         print(f"wrote {args.out / 'preview.png'}")
     if args.pairs:
-        from synth_data.dataset import DatasetSpec, generate
+        from synth_data.training.dataset import DatasetSpec, generate
 
         if args.shard_size < 1:
             raise InputError("--shard-size must be at least 1")

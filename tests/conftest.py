@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from synth_data.mesh import load_model
-from synth_data.pairs import PairConfig
-from synth_data.shards import write_json
-from tracking.model_card import CARD_NAME, WEIGHTS_NAME
-from tracking.network import NetConfig, TrackNet, count_parameters
+from qgait.io import write_json
+from synth_data.objects.mesh import load_model
+from synth_data.training.pairs import PairConfig
+from tracking.runtime.model_card import CARD_NAME, WEIGHTS_NAME
+from tracking.runtime.network import NetConfig, TrackNet, count_parameters
 
 
 def write_zero_motion_model(folder: Path) -> Path:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import bop
-from synth_data.bop import BopFormatError, CameraInfo, GtInfo, GtPose, ModelInfo
+from synth_data.bop import scene as bop
+from synth_data.bop.scene import BopFormatError, CameraInfo, GtInfo, GtPose, ModelInfo
 
 LMO = Path(__file__).resolve().parents[1].parent / "shared" / "bop_samples" / "lmo_000002"
 K = np.array([[600.0, 0.0, 319.5], [0.0, 601.0, 239.5], [0.0, 0.0, 1.0]])

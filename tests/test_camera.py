@@ -11,22 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synth_data import bop
-from synth_data.errors import run_cli
-from synth_data.intrinsics import Intrinsics
-from tracking.camera import (
-    CameraError,
-    FrameSource,
-    FrameStats,
-    PlaybackCamera,
-    RealSenseCamera,
-    SceneCamera,
-    check_stream_modes,
-    select_device,
-    stream_modes,
-)
-from tracking.frame import Frame
+from qgait.errors import run_cli
+from synth_data.bop import scene as bop
+from synth_data.sensor.intrinsics import Intrinsics
+from tracking.cameras.base import CameraError, FrameSource, FrameStats
+from tracking.cameras.realsense import PlaybackCamera, RealSenseCamera, check_stream_modes, select_device, stream_modes
+from tracking.cameras.scene import SceneCamera
 from tracking.recording import depth_to_z16, main, record_frames
+from tracking.runtime.frame import Frame
 
 rs = pytest.importorskip("pyrealsense2")
 

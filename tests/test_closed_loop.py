@@ -1,4 +1,4 @@
-"""The closed loop on a simulated hand and camera: hand.sim physics, hand.sim_camera, control.runner, control.demo."""
+"""The closed loop on a simulated hand and camera: the kinematic world, the simulated camera, the runner, the demo."""
 
 from __future__ import annotations
 
@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from control.core.object_control import ObjectControlConfig
+from control.core.rotations import geodesic_angle
 from control.demo import main as demo_main
-from control.object_control import ObjectControlConfig
-from control.rotations import geodesic_angle
-from control.runner import ClosedLoop, RunnerConfig, TrackedPoseSource, final_errors, tracker_accuracy
+from control.loop.runner import ClosedLoop, RunnerConfig, TrackedPoseSource, final_errors, tracker_accuracy
 from hand.faults import UnsupportedModeError
-from hand.gaits import plan_action
-from hand.sim import SimConfig, SimHand
-from synth_data.errors import run_cli
+from hand.modelq.gaits import plan_action
+from hand.worlds.kinematic import SimConfig, SimHand
+from qgait.errors import run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 QUIET = SimConfig(slip_prob=0.0, switch_rot=0.0, switch_trans=0.0, drift_rot_abs=0.0, drift_rot_frac=0.0,
@@ -155,8 +155,8 @@ def test_slips_happen_with_low_gain():
 
 
 def test_camera_sees_the_object_where_the_world_puts_it():
-    from hand.sim_camera import SimCamera
-    from synth_data.mesh import load_model
+    from synth_data.objects.mesh import load_model
+    from tracking.cameras.sim import SimCamera
 
     world = SimHand(start_pose(), np.random.default_rng(0))
     world.mode_action(act("rot_z", 0.2))
@@ -341,7 +341,7 @@ class FakeCamera:
     """Stands in for SimCamera: no pixels, counts the frames asked for."""
 
     def __init__(self, world):
-        from synth_data.intrinsics import D415_640x480
+        from synth_data.sensor.intrinsics import D415_640x480
 
         self.world, self.intrinsics, self.rendered = world, D415_640x480, []
         self.T_cam_hand = np.eye(4)
@@ -402,18 +402,8 @@ def test_lost_tracker_ends_the_run_lost_tracking_and_records_no_pose():
     assert tracker_accuracy(res.frames)["states"]["lost"] == len(lost)
 
 
-def test_hand_sim_imports_neither_control_nor_tracking():
-    import ast
-
-    for name in ("sim.py", "sim_camera.py"):
-        tree = ast.parse((REPO / "hand" / name).read_text())
-        mods = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-        mods |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-        assert not {m for m in mods if m.split(".")[0] in ("control", "tracking")}, name
-
-
 def test_plot_helpers_branch_and_crop():
-    from control.demo_plots import continuous_rpy, crop_around, near_branch
+    from control.loop.plots import continuous_rpy, crop_around, near_branch
 
     assert near_branch(np.array([350.0, 10.0]), np.array([5.0, 170.0])) == pytest.approx([-10.0, 10.0])
     R = Rotation.from_euler("z", [[170.0], [179.0], [-179.0], [-170.0]], degrees=True).as_matrix()

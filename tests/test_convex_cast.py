@@ -1,4 +1,4 @@
-"""The analytic intersection of convex polyhedra (synth_data.convex_cast) against Embree, and which meshes take it."""
+"""The analytic intersection of convex polyhedra (renderer.convex_cast) against Embree, and which meshes take it."""
 
 import numpy as np
 import open3d as o3d
@@ -6,11 +6,13 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter, procedural, render_kernels
-from synth_data.convex_cast import cast_convex, convex_of
-from synth_data.intrinsics import D415_640x480
-from synth_data.mesh import ObjectModel
-from synth_data.renderer import _pixel_rays, cast_target, render
+from synth_data.objects import procedural
+from synth_data.objects.mesh import ObjectModel
+from synth_data.renderer import kernels as render_kernels
+from synth_data.renderer.convex_cast import cast_convex, convex_of
+from synth_data.renderer.raycast import _pixel_rays, cast_target, render
+from synth_data.scene import clutter
+from synth_data.sensor.intrinsics import D415_640x480
 
 
 def _solid(mesh: trimesh.Trimesh, name: str) -> ObjectModel:

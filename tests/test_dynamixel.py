@@ -14,11 +14,12 @@ from dataclasses import dataclass
 
 import pytest
 
-from hand import xm430
-from hand.dynamixel import STATE_LENGTH, DynamixelHand
-from hand.emulator import BusEmulator
+from hand.driver import xm430
+from hand.driver.dynamixel import STATE_LENGTH, DynamixelHand
+from hand.emulator.bus import BusEmulator
 from hand.faults import CommunicationFault, ConnectionFault, HandFault, HardwareErrorFault, OverheatFault
-from hand.modelq import ModelQ, load_description
+from hand.modelq.description import load_description
+from hand.modelq.executor import ModelQ
 
 IDS = (1, 2, 3, 4)
 

@@ -14,10 +14,10 @@ import pytest
 
 sdk = pytest.importorskip("dynamixel_sdk")
 
-from hand import emulated_servo as es  # noqa: E402
-from hand import protocol2 as p2  # noqa: E402
-from hand import xm430 as xm  # noqa: E402
-from hand.emulator import BusEmulator  # noqa: E402
+from hand.driver import protocol2 as p2  # noqa: E402
+from hand.driver import xm430 as xm  # noqa: E402
+from hand.emulator import servo as es  # noqa: E402
+from hand.emulator.bus import BusEmulator  # noqa: E402
 
 pytestmark = pytest.mark.timeout(30)
 REPO = Path(__file__).resolve().parents[1]

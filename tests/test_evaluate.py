@@ -11,10 +11,10 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from synth_data import bop
-from synth_data.bop import CameraInfo, GtInfo, GtPose, ModelInfo
+from synth_data.bop import scene as bop
+from synth_data.bop.scene import CameraInfo, GtInfo, GtPose, ModelInfo
 from tracking import evaluate
-from tracking.poselog import BopEstimate, PoseRecord, read_pose_log, write_bop_results, write_pose_log
+from tracking.offline.poselog import BopEstimate, PoseRecord, read_pose_log, write_bop_results, write_pose_log
 
 REPO = Path(__file__).resolve().parents[1]
 LMO = REPO.parent / "shared" / "bop_samples" / "lmo_000002"
@@ -178,9 +178,9 @@ def test_model_in_metres_is_rejected(tmp_path, capsys):
 def test_model_run_without_a_tracker_module_exits_2(tmp_path, capsys, monkeypatch):
     scene = make_scene(tmp_path / "scene", with_images=True)
     (tmp_path / "models" / "box").mkdir(parents=True)
-    monkeypatch.setitem(sys.modules, "tracking.tracker", None)  # import fails as if it did not exist
+    monkeypatch.setitem(sys.modules, "tracking.runtime.tracker", None)  # import fails as if it did not exist
     assert run_main(["--scene", scene, "--model", tmp_path / "models" / "box", "--out", tmp_path / "o"]) == 2
-    assert "tracking.tracker.Tracker is not available" in capsys.readouterr().err
+    assert "tracking.runtime.tracker.Tracker is not available" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 

@@ -13,7 +13,10 @@ import numpy as np
 import pytest
 
 from hand.faults import UnsupportedModeError
-from hand.gaits import (
+from hand.modelq.backend import ActuatorReading, HandState
+from hand.modelq.description import DEFAULT_PARAMS_PATH, ActuatorSpec, load_description
+from hand.modelq.executor import ModelQ
+from hand.modelq.gaits import (
     CLEAR,
     HOLD,
     TOUCH,
@@ -25,7 +28,6 @@ from hand.gaits import (
     posture,
     rotary_to_normalized,
 )
-from hand.modelq import DEFAULT_PARAMS_PATH, ActuatorReading, ActuatorSpec, HandState, ModelQ, load_description
 
 P = GaitParams(
     rotary_min_rad=math.radians(-55.0), rotary_max_rad=math.radians(55.0), pair_grasp=0.55, pair_clear=0.35,
@@ -260,8 +262,8 @@ def test_modelq_drives_a_backend_and_carries_state():
 
 
 def test_control_mode_actions_are_accepted():
-    modes = pytest.importorskip("control.modes")
-    from hand.gaits import MODES
+    modes = pytest.importorskip("hand.modelq.modes")
+    from hand.modelq.gaits import MODES
 
     assert set(modes.MODES) == set(MODES)  # the two vocabularies must not drift apart
     plan = plan_action(modes.ModeAction("rot_z", math.radians(80.0)), GaitState(), P)

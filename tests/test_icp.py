@@ -1,13 +1,13 @@
-"""tracking.icp: back-projection by hand, camera-facing samples, ICP on a rendered cube, depth agreement."""
+"""tracking.runtime.icp: back-projection by hand, camera-facing samples, ICP on a rendered cube, depth agreement."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data.intrinsics import D415_640x480, Intrinsics
-from synth_data.pairs import perturb_pose
-from synth_data.renderer import render
-from tracking.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
+from synth_data.renderer.raycast import render
+from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
+from synth_data.training.pairs import perturb_pose
+from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 
 
 @pytest.fixture(scope="module")

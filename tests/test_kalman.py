@@ -1,4 +1,4 @@
-"""tracking.kalman: convergence, constant-velocity prediction, gating and re-seeding, covariance by hand."""
+"""tracking.runtime.kalman: convergence, constant-velocity prediction, gating and re-seeding, covariance by hand."""
 
 import copy
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tracking.kalman import KalmanConfig, PoseKalman
+from tracking.runtime.kalman import KalmanConfig, PoseKalman
 
 DT = 1 / 60
 

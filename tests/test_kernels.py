@@ -5,12 +5,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter, noise_kernels, procedural, render_kernels
-from synth_data.intrinsics import D415_640x480, Intrinsics
-from synth_data.mesh import ObjectModel
-from synth_data.plane_cast import cast_rectangle
-from synth_data.renderer import Light, _cast, _pixel_rays, cast_target, render
-from synth_data.sensor import (
+from synth_data.objects import procedural
+from synth_data.objects.mesh import ObjectModel
+from synth_data.renderer import kernels as render_kernels
+from synth_data.renderer.plane_cast import cast_rectangle
+from synth_data.renderer.raycast import Light, _cast, _pixel_rays, cast_target, render
+from synth_data.renderer.shading import face_shading as shade_face
+from synth_data.renderer.shading import shade_hits
+from synth_data.scene import clutter
+from synth_data.sensor import kernels as noise_kernels
+from synth_data.sensor.d415 import (
     D415Model,
     _smooth_noise,
     depth_edges,
@@ -19,8 +23,7 @@ from synth_data.sensor import (
     noisy_rgb,
     standard_normal,
 )
-from synth_data.shading import face_shading as shade_face
-from synth_data.shading import shade_hits
+from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 
 CAM = Intrinsics(fx=300.0, fy=300.0, cx=63.5, cy=47.5, width=128, height=96)
 

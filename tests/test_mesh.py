@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from synth_data.errors import InputError
-from synth_data.intrinsics import D415_640x480
-from synth_data.mesh import DEFAULT_COLOUR, load_mesh, load_model, resolve_scale
-from synth_data.renderer import crop_window, render_crop
+from qgait.errors import InputError
+from synth_data.objects.mesh import DEFAULT_COLOUR, load_mesh, load_model, resolve_scale
+from synth_data.renderer.raycast import crop_window, render_crop
+from synth_data.sensor.intrinsics import D415_640x480
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 BUNNY = SHARED / "stanford_bunny" / "stanford-bunny.obj"

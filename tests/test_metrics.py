@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tracking import metrics
+from tracking.offline import metrics
 
 
 def pose(R=None, t=(0.0, 0.0, 0.0)) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""tracking.model_card: whether a card's network learnt rotation, judged against predicting none."""
+"""tracking.runtime.model_card: whether a card's network learnt rotation, judged against predicting none."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tracking.model_card import ROTATION_GAIN_LEARNT, rotation_learnt, uncorrected_rotation_deg
+from tracking.runtime.model_card import ROTATION_GAIN_LEARNT, rotation_learnt, uncorrected_rotation_deg
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 

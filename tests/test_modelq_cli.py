@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from hand import xm430
-from hand.emulator import BusEmulator
-from hand.modelq import load_description, main
+from hand.driver import xm430
+from hand.emulator.bus import BusEmulator
+from hand.modelq.__main__ import main
+from hand.modelq.description import load_description
 
 REPO = Path(__file__).resolve().parents[1]
 

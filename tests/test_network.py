@@ -1,10 +1,10 @@
-"""tracking.network: output shapes, input encoding on a hand-made image, output scaling, size, determinism."""
+"""tracking.runtime.network: output shapes, input encoding on a hand-made image, output scaling, size, determinism."""
 
 import numpy as np
 import pytest
 import torch
 
-from tracking.network import DEPTH_CLIP, NetConfig, TrackNet, count_parameters, decode_output, encode_rgbd
+from tracking.runtime.network import DEPTH_CLIP, NetConfig, TrackNet, count_parameters, decode_output, encode_rgbd
 
 
 @pytest.fixture(scope="module")

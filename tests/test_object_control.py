@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from control.fakes import FakeClock, FakeHand, FakeHandConfig, FakeTracker, FakeWorld
-from control.modes import MODES
-from control.object_control import ObjectControl, ObjectControlConfig
-from control.rotations import R_x, geodesic_angle, random_rotations
-from control.translation import translation_error
+from control.core.object_control import ObjectControl, ObjectControlConfig
+from control.core.rotations import R_x, geodesic_angle, random_rotations
+from control.core.translation import translation_error
+from control.loop.fakes import FakeClock, FakeHand, FakeHandConfig, FakeTracker, FakeWorld
+from hand.modelq.modes import MODES
 
 CFG = ObjectControlConfig()
 
@@ -180,7 +180,7 @@ def test_config_validation():
 
 
 def test_config_from_toml_and_overrides(tmp_path):
-    from control.config import ConfigError, load_configs
+    from control.core.config import ConfigError, load_configs
 
     p = tmp_path / "control.toml"
     p.write_text("[object_control]\ntau_R = 0.12\nT_center = [0.0, 0.01, 0.09]\n\n"
@@ -212,7 +212,7 @@ def test_plot_of_action_log_is_written(tmp_path):
 def test_small_tilt_is_finished_by_a_z_turn_alone():
     # tilt 0.03 rad < rho_hold: only rot_z actions; with a perfect hand and tracker the first one is the full
     # sigma_R = 10 deg toward the goal, and the run ends within the tolerance after ceil(0.5 / 10 deg) = 3 turns
-    from control.rotations import R_z
+    from control.core.rotations import R_z
 
     quiet = FakeHandConfig(gain_range=(1.0, 1.0), drift_rot_frac=0.0, drift_rot_abs=0.0, drift_trans=0.0,
                            slip_prob=0.0)

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data.dataset import DatasetSpec, generate, iter_pairs
-from synth_data.errors import InputError
-from synth_data.mesh import load_model
-from synth_data.pairs import (
+from qgait.errors import InputError
+from synth_data.objects.mesh import load_model
+from synth_data.renderer.raycast import render
+from synth_data.training.dataset import DatasetSpec, generate, iter_pairs
+from synth_data.training.pairs import (
     PairConfig,
     PairMaker,
     perturb_pose,
@@ -19,7 +20,6 @@ from synth_data.pairs import (
     stack_pairs,
     unstack_depth,
 )
-from synth_data.renderer import render
 
 CFG = PairConfig()
 
@@ -197,8 +197,8 @@ def test_distractors_come_from_a_seeded_pool_built_once(cube):
 
 
 def test_pair_shards_read_back_as_written_and_repeat_byte_for_byte(tmp_path):
-    from synth_data.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED
-    from synth_data.shards import read_npz, write_npz
+    from synth_data.training.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED
+    from synth_data.training.shards import read_npz, write_npz
 
     def write_pair_shard(path, arrays):
         write_npz(path, arrays, level=PAIR_SHARD_LEVEL, stored=PAIR_SHARD_STORED)

@@ -1,4 +1,4 @@
-"""tracking.photometric: the rotation Jacobian, recovering a textured sphere's rotation from colour alone
+"""tracking.runtime.photometric: the rotation Jacobian, recovering a textured sphere's rotation from colour alone
 under another light and the D415 noise, refusing what colour cannot show, and the tracker using it."""
 
 from __future__ import annotations
@@ -9,15 +9,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter
-from synth_data.intrinsics import D415_640x480
-from synth_data.mesh import load_model
-from synth_data.renderer import Light, render
-from synth_data.sensor import noisy_depth, noisy_rgb
-from tracking.frame import Frame
-from tracking.model_card import WEIGHTS_NAME
-from tracking.photometric import albedo_template, has_texture, refine_rotation, rotate_about, rotation_jacobian
-from tracking.tracker import Tracker, TrackerConfig
+from synth_data.objects.mesh import load_model
+from synth_data.renderer.raycast import Light, render
+from synth_data.scene import clutter
+from synth_data.sensor.d415 import noisy_depth, noisy_rgb
+from synth_data.sensor.intrinsics import D415_640x480
+from tracking.runtime.frame import Frame
+from tracking.runtime.model_card import WEIGHTS_NAME
+from tracking.runtime.photometric import albedo_template, has_texture, refine_rotation, rotate_about, rotation_jacobian
+from tracking.runtime.tracker import Tracker, TrackerConfig
 
 CAM = D415_640x480
 SPHERE_MODEL = Path(__file__).resolve().parents[1] / "models" / "sphere"

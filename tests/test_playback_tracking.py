@@ -8,13 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synth_data.mesh import load_model
-from synth_data.motion import SequenceConfig
-from synth_data.sequence import generate_sequence
-from tracking.camera import PlaybackCamera, SceneCamera
-from tracking.metrics import rotation_error_deg
+from synth_data.bop.sequence import generate_sequence
+from synth_data.objects.mesh import load_model
+from synth_data.scene.motion import SequenceConfig
+from tracking.cameras.realsense import PlaybackCamera
+from tracking.cameras.scene import SceneCamera
+from tracking.offline.metrics import rotation_error_deg
 from tracking.recording import record_frames
-from tracking.tracker import Tracker
+from tracking.runtime.tracker import Tracker
 
 ROOT = Path(__file__).resolve().parents[1]
 CUBE_MODEL = ROOT / "models" / "cube"
@@ -42,7 +43,7 @@ def track(frames, first_pose: np.ndarray) -> list:
 
 @pytest.mark.skipif(not (CUBE_MODEL / "weights.pt").is_file(), reason="models/cube is not trained")
 def test_playback_tracks_like_the_direct_path(scene: Path, tmp_path: Path) -> None:
-    from synth_data.bop import read_scene
+    from synth_data.bop.scene import read_scene
 
     first = read_scene(scene).gt[0][0].T_cam_obj
     direct_frames = list(SceneCamera(scene).frames())

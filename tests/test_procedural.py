@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from synth_data import procedural
-from synth_data.intrinsics import Intrinsics
-from synth_data.renderer import Light, render
+from synth_data.objects import procedural
+from synth_data.renderer.raycast import Light, render
+from synth_data.sensor.intrinsics import Intrinsics
 
 TILE = 128
 DIST = 0.3  # camera to cube centre, metres

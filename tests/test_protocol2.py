@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hand import protocol2 as p2
+from hand.driver import protocol2 as p2
 
 # Worked examples of the ROBOTIS e-Manual, "Protocol 2.0" (instruction and status packets, hex)
 PING_TO_1 = "FF FF FD 00 01 03 00 01 19 4E"

@@ -1,10 +1,10 @@
-"""tracking.ransac: seeded plane and feature-matching RANSACs, Kabsch, the edge-length check, the near-point grid."""
+"""runtime.ransac: seeded plane and feature-matching RANSACs, Kabsch, the edge-length check, the near-point grid."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tracking.ransac import (
+from tracking.runtime.ransac import (
     NearGrid,
     apply,
     edge_lengths_agree,

@@ -1,17 +1,17 @@
-"""tracking.registration: the 24 cube rotations, finding the cube with no pose, telling its faces apart by colour."""
+"""runtime.registration: the 24 cube rotations, finding the cube with no pose, telling its faces apart by colour."""
 
 import numpy as np
 import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter
-from synth_data.intrinsics import D415_640x480
-from synth_data.renderer import Light, crop_window, render
-from synth_data.sensor import noisy_depth, noisy_rgb
-from tracking.frame import Frame, crop_frame
-from tracking.icp import depth_agreement, facing_points
-from tracking.registration import (
+from synth_data.renderer.raycast import Light, crop_window, render
+from synth_data.scene import clutter
+from synth_data.sensor.d415 import noisy_depth, noisy_rgb
+from synth_data.sensor.intrinsics import D415_640x480
+from tracking.runtime.frame import Frame, crop_frame
+from tracking.runtime.icp import depth_agreement, facing_points
+from tracking.runtime.registration import (
     Workspace,
     colour_error,
     disambiguate,

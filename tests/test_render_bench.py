@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from qgait.errors import InputError
 from synth_data import bench
-from synth_data.errors import InputError
-from synth_data.mesh import load_model
+from synth_data.objects.mesh import load_model
 
 
 def test_pair_cost_parts_add_up():

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import pytest
 
-from synth_data.errors import run_cli
+from qgait.errors import run_cli
 from synth_data.render import main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter, procedural
-from synth_data.intrinsics import D415_640x480, Intrinsics
-from synth_data.mesh import ObjectModel
-from synth_data.renderer import crop_window, render, render_crop, sample_texture
+from synth_data.objects import procedural
+from synth_data.objects.mesh import ObjectModel
+from synth_data.renderer.raycast import crop_window, render, render_crop, sample_texture
+from synth_data.scene import clutter
+from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 
 CAM = D415_640x480  # fx = fy = 615, cx = 319.5, cy = 239.5, 640 x 480
 SMALL = Intrinsics(fx=300.0, fy=300.0, cx=79.5, cy=59.5, width=160, height=120)
@@ -241,7 +242,7 @@ def test_lambert_shading_darkens_a_surface_turned_away_from_the_light():
 
 
 def test_a_plane_is_intersected_analytically_with_the_depth_embree_finds():
-    from synth_data.renderer import cast_target
+    from synth_data.renderer.raycast import cast_target
 
     plane = plane_model()
     assert cast_target(plane).rectangle is not None  # flat textured rectangles skip Embree

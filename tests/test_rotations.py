@@ -1,4 +1,4 @@
-"""Hand-worked numbers for control.rotations and the ModeAction vocabulary."""
+"""Hand-worked numbers for control.core.rotations and the ModeAction vocabulary."""
 
 import math
 
@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from control.modes import ModeAction
-from control.rotations import (
+from control.core.rotations import (
     R_x,
     R_z,
     angle_of_chord,
@@ -17,6 +16,7 @@ from control.rotations import (
     rotvec_between,
     wrap_angle,
 )
+from hand.modelq.modes import ModeAction
 
 
 def test_wrap_angle_hand_values():

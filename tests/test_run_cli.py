@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synth_data.bop import read_scene
-from synth_data.errors import run_cli
-from synth_data.mesh import load_model
-from tracking.poselog import POSE_LOG_HEADER, read_pose_log
+from qgait.errors import run_cli
+from synth_data.bop.scene import read_scene
+from synth_data.objects.mesh import load_model
+from tracking.offline.poselog import POSE_LOG_HEADER, read_pose_log
 from tracking.run import main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -11,9 +11,9 @@ rerun = pytest.importorskip("rerun", reason="rerun-sdk is an optional extra: pip
 
 @pytest.mark.timeout(300)
 def test_viz_writes_a_rerun_recording(tmp_path: Path, model_dir, monkeypatch) -> None:
-    from synth_data.mesh import load_model
-    from synth_data.motion import SequenceConfig
-    from synth_data.sequence import generate_sequence
+    from synth_data.bop.sequence import generate_sequence
+    from synth_data.objects.mesh import load_model
+    from synth_data.scene.motion import SequenceConfig
 
     monkeypatch.delenv("DISPLAY", raising=False)
     scene = tmp_path / "scene"

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from synth_data.intrinsics import D415_640x480, Intrinsics
-from synth_data.sensor import D415Model, depth_edges, incidence_cosine, noisy_depth, noisy_rgb
+from synth_data.sensor.d415 import D415Model, depth_edges, incidence_cosine, noisy_depth, noisy_rgb
+from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 
 CAM = D415_640x480
 SMALL = Intrinsics(fx=615.0, fy=615.0, cx=79.5, cy=59.5, width=160, height=120)  # the D415's centre 160 x 120
@@ -114,7 +114,7 @@ def test_noisy_rgb_keeps_shape_changes_pixels_and_is_deterministic_for_a_seed():
 
 
 def test_fast_standard_normal_is_a_standard_normal_and_repeats_for_a_seed():
-    from synth_data.sensor import standard_normal
+    from synth_data.sensor.d415 import standard_normal
 
     z = standard_normal(np.random.default_rng(0), (400, 500), fast=True)
     assert z.shape == (400, 500) and z.dtype == np.float32

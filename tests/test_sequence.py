@@ -9,12 +9,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import bop, motion, sequence
-from synth_data.errors import InputError
-from synth_data.hand_scene import bbox_xywh, look_at_T_cam_hand, make_setup, render_object_alone
-from synth_data.mesh import load_model
-from synth_data.motion import SequenceConfig
-from synth_data.renderer import Light
+from qgait.errors import InputError
+from synth_data.bop import scene as bop
+from synth_data.bop import sequence
+from synth_data.objects.mesh import load_model
+from synth_data.renderer.raycast import Light
+from synth_data.scene import motion
+from synth_data.scene.hand_scene import bbox_xywh, look_at_T_cam_hand, make_setup, render_object_alone
+from synth_data.scene.motion import SequenceConfig
 
 SHORT = SequenceConfig(n_frames=30, start_pause_s=0.0, perturbations_per_s=2.0, first_perturbation_s=0.1)
 """30 frames (0.5 s): a stroke from the first frame and one perturbation between 0.1 s and 0.2 s."""
@@ -235,8 +237,8 @@ def test_other_settings_are_refused(scene_dir, cube):
 
 
 def test_cli_bad_input_exit_2(tmp_path, capsys):
+    from qgait.errors import run_cli
     from synth_data import render
-    from synth_data.errors import run_cli
 
     code = run_cli(render.main, ["--mesh", "cube", "--sequence", "--frames", "0", "--out", str(tmp_path / "s")])
     assert code == 2 and "at least 1 frame" in capsys.readouterr().err
@@ -272,7 +274,7 @@ def test_benchmark_scores_a_perfect_tracker(scene_dir, tmp_path):
 
     class Replay:
         def init(self, frame, T):
-            assert frame.intrinsics.fx == 615.0 and frame.depth.shape == (480, 640)  # a tracking.frame.Frame
+            assert frame.intrinsics.fx == 615.0 and frame.depth.shape == (480, 640)  # a tracking.runtime.frame.Frame
 
         def update(self, frame):
             return type("E", (), {"T_cam_obj": scene.gt[frame.index][0].T_cam_obj, "state": "tracking"})()

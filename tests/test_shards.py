@@ -1,4 +1,4 @@
-"""The shard writer (synth_data.shards.write_npz): a plain zip that numpy, zipfile and unzip read, the same bytes
+"""The shard writer (training.shards.write_npz): a plain zip that numpy, zipfile and unzip read, the same bytes
 for the same arrays, deflated where asked, and ZIP64 through zipfile when an entry is too large."""
 
 import hashlib
@@ -8,10 +8,11 @@ import zipfile
 import numpy as np
 import pytest
 
-from synth_data import procedural, shards
-from synth_data.dataset import DatasetSpec, generate
-from synth_data.errors import InputError
-from synth_data.pairs import DRAWS, PairConfig
+from qgait.errors import InputError
+from synth_data.objects import procedural
+from synth_data.training import shards
+from synth_data.training.dataset import DatasetSpec, generate
+from synth_data.training.pairs import DRAWS, PairConfig
 
 
 def _arrays() -> dict[str, np.ndarray]:

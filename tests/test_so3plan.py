@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from control.rotations import R_x, R_z, geodesic_angle, random_rotations
-from control.so3plan import (
+from control.core.rotations import R_x, R_z, geodesic_angle, random_rotations
+from control.core.so3plan import (
     PlannerCosts,
     PlanningError,
     RotationPlan,

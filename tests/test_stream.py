@@ -1,4 +1,4 @@
-"""tracking.stream: PoseStream with a fake tracker: counts, latest value and staleness, the pose log, faults,
+"""tracking.runtime.stream: PoseStream with a fake tracker: counts, latest value and staleness, the pose log, faults,
 and a background thread that stops when asked."""
 
 from __future__ import annotations
@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from synth_data.intrinsics import Intrinsics
-from tracking.frame import Frame
-from tracking.poselog import read_pose_log
-from tracking.stream import PoseStream, StreamStats
-from tracking.tracker import PoseEstimate
+from synth_data.sensor.intrinsics import Intrinsics
+from tracking.offline.poselog import read_pose_log
+from tracking.runtime.frame import Frame
+from tracking.runtime.stream import PoseStream, StreamStats
+from tracking.runtime.tracker import PoseEstimate
 
 CAM = Intrinsics(100.0, 100.0, 3.5, 3.5, 8, 8)
 

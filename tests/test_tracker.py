@@ -1,4 +1,4 @@
-"""tracking.tracker: training and tracking crops agree, tracking a rendered sequence (models/cube), bad input.
+"""tracking.runtime.tracker: training and tracking crops agree, tracking a rendered sequence (models/cube), bad input.
 
 Most tests use a throwaway model folder written here in a second: the real card format (tracking.train's
 model_card) with an untrained network whose output layers are zero, so the network step moves nothing and
@@ -16,16 +16,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter
-from synth_data.errors import InputError
-from synth_data.intrinsics import D415_640x480
-from synth_data.mesh import load_model
-from synth_data.renderer import crop_window, render, render_crop
-from synth_data.sensor import noisy_depth, noisy_rgb
-from tracking.frame import Frame, crop_frame
-from tracking.icp import ICPConfig
-from tracking.model_card import CARD_NAME, WEIGHTS_NAME
-from tracking.tracker import PoseEstimate, Tracker, TrackerConfig
+from qgait.errors import InputError
+from synth_data.objects.mesh import load_model
+from synth_data.renderer.raycast import crop_window, render, render_crop
+from synth_data.scene import clutter
+from synth_data.sensor.d415 import noisy_depth, noisy_rgb
+from synth_data.sensor.intrinsics import D415_640x480
+from tracking.runtime.frame import Frame, crop_frame
+from tracking.runtime.icp import ICPConfig
+from tracking.runtime.model_card import CARD_NAME, WEIGHTS_NAME
+from tracking.runtime.tracker import PoseEstimate, Tracker, TrackerConfig
 
 CAM = D415_640x480
 ROOT = Path(__file__).resolve().parents[1]
@@ -347,13 +347,13 @@ def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames):
 
 
 def test_card_mesh_lookup_in_a_folder_under_the_root(tmp_path, monkeypatch):
-    from tracking.model_card import resolve_mesh_source
+    from tracking.runtime.model_card import resolve_mesh_source
 
     monkeypatch.chdir(tmp_path)  # not found relative to the working directory
 
     assert resolve_mesh_source("meshes/duck.ply", Path("/cube")) == "meshes/duck.ply"  # not found: as given
     assert resolve_mesh_source("builtin:cube", Path("/cube")) == "cube"
-    assert resolve_mesh_source("tracking/icp.py", ROOT / "models" / "cube") == str(ROOT / "tracking" / "icp.py")
+    assert resolve_mesh_source("tracking/run.py", ROOT / "models" / "cube") == str(ROOT / "tracking" / "run.py")
 
 
 @pytest.mark.skipif(not (ROOT / "models" / "bunny" / WEIGHTS_NAME).is_file(), reason="models/bunny absent")

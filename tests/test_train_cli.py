@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synth_data.errors import run_cli
-from synth_data.mesh import load_model
-from tracking.model_card import load_tracker_model
-from tracking.network import count_parameters
+from qgait.errors import run_cli
+from synth_data.objects.mesh import load_model
+from tracking.runtime.model_card import load_tracker_model
+from tracking.runtime.network import count_parameters
 from tracking.train import TrainConfig, cosine_lr, main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from control.translation import translation_error, translation_step, uncontrollable_offset
+from control.core.translation import translation_error, translation_step, uncontrollable_offset
 
 
 def test_largest_controllable_axis_capped_at_sigma():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from synth_data import clutter
+from synth_data.scene import clutter
 from synth_data.vec3 import cross3, norm3, random_rotation, rotvec_matrix
 
 

@@ -3,7 +3,7 @@
     python -m tracking.benchmark make [--cache DIR] [--frames 600] [--workers 1] [--objects cube duck]
     python -m tracking.benchmark run --models models/ [--cache DIR] [--objects ...] [--out runs/bench]
 
-``make`` writes for each object of BENCHMARK_OBJECTS a seeded sequence (synth_data.sequence) into
+``make`` writes for each object of BENCHMARK_OBJECTS a seeded sequence (synth_data.bop.sequence) into
 ``CACHE/<object>/`` (default ``.cache/benchmark`` under the repository root, git-ignored), skipping the
 ones already complete, so everyone measures on the same frames. ``run`` runs each object's shipped
 tracker (``MODELS/<object>/``; an object without one is skipped with a note) frame by frame from the first
@@ -31,13 +31,14 @@ from typing import Any
 
 import numpy as np
 
-from synth_data import bop
-from synth_data.errors import InputError, run_cli
-from synth_data.intrinsics import Intrinsics
-from synth_data.mesh import ObjectModel, load_model
+from qgait.errors import InputError, run_cli
+from qgait.io import atomic_write_text, write_json
+from synth_data.bop import scene as bop
+from synth_data.objects.mesh import ObjectModel, load_model
+from synth_data.sensor.intrinsics import Intrinsics
 from tracking import evaluate
 from tracking.evaluate import EvalConfig, Frame, PoseEstimate, PoseTracker
-from tracking.frame import Frame as CameraFrame
+from tracking.runtime.frame import Frame as CameraFrame
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -80,7 +81,7 @@ def _objects(names: list[str] | None) -> list[str]:
 
 def _complete_with(scene: Path, frames: int, seed: int) -> bool:
     """Whether scene holds a finished sequence of ``frames`` frames made from ``seed``."""
-    from synth_data.sequence import is_complete
+    from synth_data.bop.sequence import is_complete
 
     if not is_complete(scene):
         return False
@@ -91,8 +92,8 @@ def _complete_with(scene: Path, frames: int, seed: int) -> bool:
 def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int = 1,
          objects: list[str] | None = None, progress: bool = True) -> dict[str, str]:
     """Write the benchmark sequences into cache/<object>/; returns per object 'made' or 'complete'."""
-    from synth_data.motion import SequenceConfig
-    from synth_data.sequence import generate_sequence
+    from synth_data.bop.sequence import generate_sequence
+    from synth_data.scene.motion import SequenceConfig
 
     if frames < 1:
         raise InputError(f"--frames {frames} must be at least 1")
@@ -113,7 +114,7 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
 
 
 def camera_frame(frame: Frame) -> CameraFrame:
-    """The tracker's Frame (tracking.frame: index, t, rgb, depth, intrinsics) of an evaluator's scene frame
+    """The tracker's Frame (tracking.runtime.frame: index, t, rgb, depth, intrinsics) of an evaluator's scene frame
     (index, timestamp_s, rgb, depth_m, K); a frame that already is one is returned as it is."""
     if hasattr(frame, "intrinsics"):
         return frame  # type: ignore[return-value]
@@ -124,7 +125,7 @@ def camera_frame(frame: Frame) -> CameraFrame:
 
 
 class TimedTracker:
-    """A PoseTracker that hands the wrapped tracker camera frames (tracking.frame.Frame) and records the wall
+    """A PoseTracker that hands the wrapped tracker camera frames (tracking.runtime.frame.Frame) and records the wall
     time (s) of each of its update() calls."""
 
     def __init__(self, tracker: PoseTracker):
@@ -153,7 +154,7 @@ def network_inference_ms(model_dir: Path, repeats: int = 300, threads: int = 1) 
     rendering or encoding."""
     import torch
 
-    from tracking.model_card import load_tracker_model
+    from tracking.runtime.model_card import load_tracker_model
 
     tm = load_tracker_model(model_dir)
     previous = torch.get_num_threads()
@@ -206,7 +207,7 @@ def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalC
     estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
     pf = evaluate.score_estimates(scene, obj_id, model, estimates, cfg)
     m = evaluate.summarize(pf, model, scene.width or 640, cfg)
-    bop.atomic_write_text(out_dir / "per_frame.csv", evaluate.per_frame_csv(pf))
+    atomic_write_text(out_dir / "per_frame.csv", evaluate.per_frame_csv(pf))
     err = pf["adds_m"] if model.symmetric else pf["add_m"]
     failed = (pf["state"] == "lost") | ~(err <= 0.1 * model.diameter)
     lost = frames_lost_after(pf["frame"], failed, perturbation_starts(scene_dir), int(RECOVERY_WINDOW_S * cfg.fps))
@@ -283,7 +284,7 @@ configuration, whose network learnt no rotation; for the others the one before i
 
 def make_variant(model_dir: Path, variant: str) -> PoseTracker:
     """A tracker for a model folder with one ablation variant's stages switched on."""
-    from tracking.tracker import Tracker, TrackerConfig
+    from tracking.runtime.tracker import Tracker, TrackerConfig
 
     return Tracker(model_dir, cfg=dataclasses.replace(TrackerConfig(), **ABLATION[variant]))
 
@@ -299,7 +300,7 @@ def same_stages(a: PoseTracker, b: PoseTracker) -> bool:
 def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = None,
         out: Path = DEFAULT_OUT, ablation: bool = False) -> dict:
     """Score every object's shipped tracker on its benchmark sequence; print the table, write out/tracker.json."""
-    from synth_data.sequence import is_complete
+    from synth_data.bop.sequence import is_complete
 
     rows, skipped, ablation_rows = {}, {}, {}
     if not models.is_dir():
@@ -338,7 +339,7 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
         "eval_config": dataclasses.asdict(EvalConfig()),
         "columns": "AUC percent; errors deg / mm; within percent; lost/pert frames; Hz; latency ms",
     }
-    bop.atomic_write_text(out / "tracker.json", json.dumps(evaluate._jsonable(report), indent=2) + "\n")
+    write_json(out / "tracker.json", report)
     print(table(rows, skipped))
     print(stage_table(rows))
     if ablation_rows:

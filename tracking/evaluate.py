@@ -2,8 +2,8 @@
 
     python -m tracking.evaluate --scene DIR (--poses FILE | --model models/<obj>) --out DIR [--obj-id N]
 
-``--poses`` scores given estimates: a BOP results CSV or our pose log (tracking.poselog), told apart by
-content. ``--model`` runs ``tracking.tracker.Tracker`` frame by frame from the first ground-truth pose
+``--poses`` scores given estimates: a BOP results CSV or our pose log (tracking.offline.poselog), told apart by
+content. ``--model`` runs ``tracking.runtime.tracker.Tracker`` frame by frame from the first ground-truth pose
 (``run_tracker_on_scene``), logs its poses to OUT/poses.csv and scores them. Outputs in OUT:
 ``per_frame.csv`` (errors per frame), ``summary.json`` (all metrics, the configuration, the inputs'
 paths) and ``plots/{errors_over_time,accuracy_curves,trajectory}.png``; a table is printed.
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -29,12 +28,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from synth_data import bop
-from synth_data.bop import BopFormatError, BopScene
-from synth_data.intrinsics import Intrinsics
-from tracking import metrics, plots
-from tracking.frame import Frame
-from tracking.poselog import PoseLogWriter, PoseRecord, read_bop_results, read_pose_log, sniff_pose_file
+from qgait.io import atomic_write_text, write_json
+from synth_data.bop import scene as bop
+from synth_data.bop.scene import BopFormatError, BopScene
+from synth_data.sensor.intrinsics import Intrinsics
+from tracking.offline import metrics, plots
+from tracking.offline.poselog import PoseLogWriter, PoseRecord, read_bop_results, read_pose_log, sniff_pose_file
+from tracking.runtime.frame import Frame
 
 try:
     import tomllib
@@ -143,14 +143,14 @@ def run_tracker_on_scene(
 
 
 def make_tracker(model_dir: Path) -> PoseTracker:
-    """tracking.tracker.Tracker.from_model_dir(model_dir), imported lazily; EvalInputError if unavailable."""
+    """tracking.runtime.tracker.Tracker.from_model_dir(model_dir), imported lazily; EvalInputError if unavailable."""
     if not model_dir.is_dir():
         raise EvalInputError(f"{model_dir}: model folder not found (expected models/<object>/)")
     try:
-        from tracking.tracker import Tracker  # noqa: PLC0415 -- the tracker is optional here
+        from tracking.runtime.tracker import Tracker  # noqa: PLC0415 -- the tracker is optional here
     except ImportError as e:
         raise EvalInputError(
-            f"tracking.tracker.Tracker is not available ({e}); score saved poses with --poses FILE instead"
+            f"tracking.runtime.tracker.Tracker is not available ({e}); score saved poses with --poses FILE instead"
         ) from None
     return Tracker.from_model_dir(model_dir)
 
@@ -356,20 +356,6 @@ def per_frame_csv(pf: dict[str, np.ndarray]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float | np.floating):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, Path):
-        return str(x)
-    return x
-
-
 def summary_table(m: dict[str, Any]) -> str:
     """A printable two-column table of the summary metrics."""
     rows = [(k, "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))) for k, v in m.items()]
@@ -424,7 +410,7 @@ def evaluate(
         "units": "distances mm, angles deg, projections px, AUC percent, recalls and fractions 0..1",
     }
     out_dir.mkdir(parents=True, exist_ok=True)
-    bop.atomic_write_text(out_dir / "per_frame.csv", per_frame_csv(pf))
+    atomic_write_text(out_dir / "per_frame.csv", per_frame_csv(pf))
     lost = pf["state"] != "tracking"
     lost &= pf["state"] != "recovered"
     title = f"{scene_dir.name} obj {obj_id}"
@@ -442,7 +428,7 @@ def evaluate(
         out_dir / "plots" / "accuracy_curves.png", pf["add_m"], pf["adds_m"], cfg.auc_max_m, title
     )
     plots.plot_trajectory(out_dir / "plots" / "trajectory.png", pf["timestamp_s"], pf["T_est"], pf["T_gt"], lost, title)
-    bop.atomic_write_text(out_dir / "summary.json", json.dumps(_jsonable(summary), indent=2) + "\n")
+    write_json(out_dir / "summary.json", summary)
     return summary
 
 

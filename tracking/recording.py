@@ -5,7 +5,7 @@ both with the Frame's intrinsics and identity extrinsics (depth is already regis
 wrapped in ``rs.recorder``; each Frame is pushed as one depth and one colour software frame with
 timestamp ``Frame.t`` (s -> ms, global time domain) and frame number ``Frame.index``. librealsense 2.59
 writes a ROS 2 bag: one SQLite3 file that must be named ``*.db3`` (rosbag2 storage, CDR messages).
-``tracking.camera.PlaybackCamera`` reads it back.
+``tracking.cameras.realsense.PlaybackCamera`` reads it back.
 
 The bag's message times are the host times at which the frames reached the recorder, not ``Frame.t``:
 a real-time playback follows the push timing, so pass ``pace=True`` to push at ``Frame.t`` in wall time
@@ -32,9 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from synth_data.errors import run_cli
-from tracking.camera import CameraError, SceneCamera, _rs, check_recording_path
-from tracking.frame import Frame
+from qgait.errors import run_cli
+from tracking.cameras.base import CameraError
+from tracking.cameras.realsense import _rs, check_recording_path
+from tracking.cameras.scene import SceneCamera
+from tracking.runtime.frame import Frame
 
 MAX_Z16 = 65535
 """Largest depth value a Z16 pixel holds, in depth units."""
@@ -202,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cfg = RecordConfig()
     if args.config:
-        from synth_data.config import load_overrides
+        from qgait.config import load_overrides
 
         cfg = dataclasses.replace(cfg, **load_overrides(args.config, "recording",
                                                         {f.name for f in dataclasses.fields(RecordConfig)}))
@@ -217,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
                       pace=cfg.pace)
     info = {"config": dataclasses.asdict(cfg), "scene": str(args.scene), "frames": n,
             "format": "ROS 2 bag, SQLite3 (.db3), written by librealsense " + _rs().__version__}
-    from synth_data.bop import atomic_write_text
+    from qgait.io import atomic_write_text
 
     atomic_write_text(out.with_suffix(".config.json"), json.dumps(info, indent=2) + "\n")
     print(f"{out}: {n} frames")

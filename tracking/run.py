@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from synth_data.errors import InputError, run_cli
-from synth_data.shards import write_json
-from tracking.stream import PoseStream
-from tracking.tracker import Tracker, TrackerConfig
+from qgait.errors import InputError, run_cli
+from qgait.io import write_json
+from tracking.runtime.stream import PoseStream
+from tracking.runtime.tracker import Tracker, TrackerConfig
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,7 +56,7 @@ def read_pose_file(path: Path) -> np.ndarray:
         raise InputError(f"--init {path}: pose file not found")
     text = path.read_text().strip()
     if text.startswith("frame,"):
-        from tracking.poselog import read_pose_log
+        from tracking.offline.poselog import read_pose_log
 
         records = read_pose_log(path)
         if not records:
@@ -78,25 +78,26 @@ def read_pose_file(path: Path) -> np.ndarray:
 
 def open_camera(args: argparse.Namespace):
     """The frame source the --camera flags describe, and the ground-truth first pose when there is one."""
-    from tracking import camera
+    from tracking.cameras.realsense import PlaybackCamera, RealSenseCamera
+    from tracking.cameras.scene import SceneCamera
 
     kind = args.camera[0]
     if kind == "sim":
         if args.scene is None:
             raise InputError("--camera sim needs --scene DIR (a BOP scene, e.g. made by "
                              "python -m tracking.benchmark make)")
-        from synth_data.bop import read_scene
+        from synth_data.bop.scene import read_scene
 
         scene = read_scene(args.scene)
         first = scene.im_ids[0]
         gt = [g.T_cam_obj for g in scene.gt.get(first, [])]
-        return camera.SceneCamera(args.scene, realtime=args.realtime), (gt[0] if gt else None)
+        return SceneCamera(args.scene, realtime=args.realtime), (gt[0] if gt else None)
     if kind == "playback":
         if len(args.camera) != 2:
             raise InputError("--camera playback needs a recording: --camera playback FILE.db3")
-        return camera.PlaybackCamera(args.camera[1], realtime=args.realtime), None
+        return PlaybackCamera(args.camera[1], realtime=args.realtime), None
     if kind == "realsense":
-        return camera.RealSenseCamera(serial=args.serial, record_to=args.record), None
+        return RealSenseCamera(serial=args.serial, record_to=args.record), None
     raise InputError(f"--camera {kind!r}: use sim, realsense or playback FILE")
 
 

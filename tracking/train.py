@@ -31,13 +31,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from synth_data.errors import InputError, run_cli
-from synth_data.mesh import ObjectModel
-from synth_data.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
+from qgait.errors import InputError, run_cli
+from qgait.io import write_json
+from synth_data.objects.mesh import ObjectModel
 from synth_data.render import add_mesh_arguments, model_from_args
-from synth_data.shards import write_json
-from tracking.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME
-from tracking.network import NetConfig, TrackNet, count_parameters, encode_rgbd
+from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
+from tracking.runtime.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME
+from tracking.runtime.network import NetConfig, TrackNet, count_parameters, encode_rgbd
 
 VAL_STREAM = 1_000_000
 """Chunk indices from here on are the validation stream (never used for training)."""
@@ -101,7 +101,7 @@ def load_shards(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm)."""
     import json
 
-    from synth_data.shards import read_npz
+    from synth_data.training.shards import read_npz
 
     meta_path = folder / "metadata.json"
     if not meta_path.is_file():
@@ -395,7 +395,7 @@ def export_checkpoint(out: Path) -> dict:
     if rc["pairs"] != pair_cfg.to_dict():
         raise InputError(f"{ckpt_path}: made with a pair configuration this export cannot rebuild")
     flags = {k: rc["mesh"].get(k) for k in ("units_flag", "scale_flag", "size_flag")}
-    from synth_data.mesh import load_model
+    from synth_data.objects.mesh import load_model
 
     spec = rc["mesh"]
     source = spec["source"].split(":", 1)[1] if spec["source"].startswith("builtin:") else spec["source"]

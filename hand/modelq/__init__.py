@@ -1,0 +1,1 @@
+"""The Model Q: description (hand/modelq_params.toml), mode vocabulary, gait library, backend port, executor, CLI."""

@@ -1,0 +1,1 @@
+"""Object models: meshes loaded with their colour and units fixed, and the builtin procedural objects."""

@@ -1,0 +1,296 @@
+"""Object models: loading OBJ/PLY/STL/glTF meshes with their colour, fixing units, and derived data.
+
+A model is kept in the user's own model frame (never recentred or reoriented) in metres. Units are
+fixed here, once, at the boundary: ``--units m|cm|mm``, ``--scale`` (a factor) or ``--size`` (target
+largest extent in metres). A mesh whose largest extent falls outside 1 cm - 50 cm with none of those
+given is refused with a message that prints the extent and suggests a flag.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from qgait.errors import InputError
+
+UNIT_FACTORS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+"""Metres per unit for the accepted ``--units`` values."""
+
+PLAUSIBLE_EXTENT_M = (0.01, 0.5)
+"""Largest extent (metres) accepted without an explicit units/scale/size flag."""
+
+MESH_SUFFIXES = {".obj", ".ply", ".stl", ".gltf", ".glb", ".off"}
+
+DEFAULT_COLOUR = (0.7, 0.7, 0.7)
+"""Plain colour (linear RGB in [0, 1]) of a mesh that carries none."""
+
+
+@dataclass
+class ObjectModel:
+    """A triangle mesh in metres in its own model frame, with what the renderer needs to colour it.
+
+    Colour comes, per face, from a texture (``face_texture >= 0``: per-corner UVs into ``textures``,
+    OpenGL convention, v up), else from per-vertex colours, else from the plain ``face_colour``.
+    """
+
+    name: str
+    vertices: np.ndarray  # (N, 3) float64, metres
+    faces: np.ndarray  # (M, 3) int32
+    face_colour: np.ndarray  # (M, 3) float32 in [0, 1]: plain/base colour per face
+    vertex_colours: np.ndarray | None = None  # (N, 3) float32 in [0, 1]
+    face_uv: np.ndarray | None = None  # (M, 3, 2) float32 per-corner texture coordinates
+    face_texture: np.ndarray | None = None  # (M,) int16, index into textures, -1 for none
+    textures: list[np.ndarray] = field(default_factory=list)  # (H, W, 3) uint8 images
+    symmetric: bool = False  # geometrically symmetric (ADD-S is the fitting metric)
+    source: str = ""  # path or builtin name
+    sha256: str = ""  # of the source file (or of the builtin's definition)
+    units: str = "m"  # how the source was interpreted
+    scale: float = 1.0  # metres per source unit applied at load
+    info: dict = field(default_factory=dict)  # extra descriptive data (e.g. the cube's letter table)
+
+    @property
+    def extents(self) -> np.ndarray:
+        """Axis-aligned extents (3,) in metres."""
+        return self.vertices.max(axis=0) - self.vertices.min(axis=0)
+
+    @property
+    def diameter(self) -> float:
+        """Largest distance between two vertices, metres (as BOP defines an object's diameter)."""
+        if "_diameter" not in self.__dict__:
+            self.__dict__["_diameter"] = _diameter(self.vertices)
+        return self.__dict__["_diameter"]
+
+    @property
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """Centre (3,) and radius (metres) of the minimum enclosing sphere of the vertices."""
+        if "_bsphere" not in self.__dict__:
+            hull = _hull_points(self.vertices)
+            try:
+                centre, radius = trimesh.nsphere.minimum_nsphere(hull)
+            except Exception:  # flat or degenerate point sets: the bounding box's centre
+                centre = 0.5 * (hull.min(axis=0) + hull.max(axis=0))
+                radius = float(np.linalg.norm(hull - centre, axis=1).max())
+            self.__dict__["_bsphere"] = (np.asarray(centre, dtype=float), float(radius))
+        return self.__dict__["_bsphere"]
+
+    @property
+    def uid(self) -> str:
+        """A short identifier of the model's geometry and units (used to cache render structures)."""
+        return f"{self.name}:{self.sha256[:12]}:{self.scale:.9g}:{len(self.faces)}"
+
+    def to_trimesh(self) -> trimesh.Trimesh:
+        """The geometry as a trimesh (no colour), metres."""
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+    def surface_samples(self, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` points (n, 3) metres sampled uniformly by area on the surface, with their face normals (n, 3)."""
+        rng = np.random.default_rng(seed)
+        tri = self.vertices[self.faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        area = 0.5 * np.linalg.norm(cross, axis=1)
+        face = rng.choice(len(self.faces), size=n, p=area / area.sum())
+        r1, r2 = rng.random(n), rng.random(n)
+        s1 = np.sqrt(r1)
+        w = np.stack([1 - s1, s1 * (1 - r2), s1 * r2], axis=1)
+        points = np.einsum("nk,nkd->nd", w, tri[face])
+        normals = cross[face] / np.maximum(np.linalg.norm(cross[face], axis=1, keepdims=True), 1e-15)
+        return points, normals
+
+
+def _hull_points(vertices: np.ndarray) -> np.ndarray:
+    """Vertices of the convex hull (all vertices when the hull cannot be built)."""
+    try:
+        from scipy.spatial import ConvexHull
+
+        return vertices[ConvexHull(vertices).vertices]
+    except Exception:  # degenerate (flat) point sets
+        return vertices
+
+
+def _diameter(vertices: np.ndarray) -> float:
+    """Largest pairwise distance of the points, metres, computed over their convex hull."""
+    hull = _hull_points(vertices)
+    best = 0.0
+    for start in range(0, len(hull), 512):
+        d = np.linalg.norm(hull[start:start + 512, None, :] - hull[None, :, :], axis=2)
+        best = max(best, float(d.max()))
+    return best
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 hex digest of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _colour_arrays(geom: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """Plain face colour, vertex colours, per-corner UVs and the texture image of one trimesh part."""
+    m = len(geom.faces)
+    face_colour = np.tile(np.asarray(DEFAULT_COLOUR, dtype=np.float32), (m, 1))
+    vertex_colours = uv = image = None
+    visual = geom.visual
+    if isinstance(visual, trimesh.visual.TextureVisuals):
+        material = visual.material
+        factor = getattr(material, "baseColorFactor", None)
+        if factor is None:
+            factor = getattr(material, "diffuse", None)
+        if factor is not None:
+            face_colour[:] = np.asarray(factor, dtype=np.float32)[:3] / 255.0
+        tex = getattr(material, "baseColorTexture", None)
+        if tex is None:
+            tex = getattr(material, "image", None)
+        if tex is not None and visual.uv is not None and len(visual.uv) == len(geom.vertices):
+            image = np.asarray(tex.convert("RGB"), dtype=np.uint8)
+            uv = np.asarray(visual.uv, dtype=np.float32)[geom.faces]
+    elif isinstance(visual, trimesh.visual.ColorVisuals):
+        if visual.kind == "vertex":
+            vertex_colours = np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
+        elif visual.kind == "face":
+            face_colour = np.asarray(visual.face_colors, dtype=np.float32)[:, :3] / 255.0
+    return face_colour, vertex_colours, uv, image
+
+
+def _merge_parts(parts: list[trimesh.Trimesh], name: str) -> ObjectModel:
+    """One ObjectModel from several coloured trimesh parts (a glTF scene's nodes, already transformed)."""
+    verts, faces, face_col, vcols, face_uv, face_tex, textures = [], [], [], [], [], [], []
+    offset = 0
+    any_vcol = any(
+        isinstance(p.visual, trimesh.visual.ColorVisuals) and p.visual.kind == "vertex" for p in parts
+    )
+    for part in parts:
+        fc, vc, uv, image = _colour_arrays(part)
+        n, m = len(part.vertices), len(part.faces)
+        verts.append(np.asarray(part.vertices, dtype=np.float64))
+        faces.append(np.asarray(part.faces, dtype=np.int64) + offset)
+        face_col.append(fc)
+        if any_vcol:
+            vcols.append(vc if vc is not None else np.tile(fc[:1], (n, 1)))
+        if image is not None:
+            face_uv.append(uv)
+            face_tex.append(np.full(m, len(textures), dtype=np.int16))
+            textures.append(image)
+        else:
+            face_uv.append(np.zeros((m, 3, 2), dtype=np.float32))
+            face_tex.append(np.full(m, -1, dtype=np.int16))
+        offset += n
+    has_tex = bool(textures)
+    return ObjectModel(
+        name=name,
+        vertices=np.concatenate(verts),
+        faces=np.concatenate(faces).astype(np.int32),
+        face_colour=np.concatenate(face_col).astype(np.float32),
+        vertex_colours=np.concatenate(vcols).astype(np.float32) if any_vcol else None,
+        face_uv=np.concatenate(face_uv) if has_tex else None,
+        face_texture=np.concatenate(face_tex) if has_tex else None,
+        textures=textures,
+    )
+
+
+def _read_parts(path: Path) -> list[trimesh.Trimesh]:
+    """The triangle parts of a mesh file, with scene-graph transforms applied (raises InputError)."""
+    try:
+        loaded = trimesh.load(str(path), process=False, force=None)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise InputError(f"{path}: cannot read this mesh file ({type(exc).__name__}: {exc}); "
+                         "check that it is a valid OBJ, PLY, STL or glTF/GLB file") from None
+    if isinstance(loaded, trimesh.Scene):
+        parts = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
+    elif isinstance(loaded, trimesh.Trimesh):
+        parts = [loaded]
+    else:
+        parts = []
+    parts = [p for p in parts if len(p.faces) > 0]
+    if not parts:
+        raise InputError(f"{path}: the file holds no triangle faces (a point cloud or an empty mesh?); "
+                         "give a mesh with faces")
+    return parts
+
+
+def resolve_scale(extent: float, units: str | None, scale: float | None, size: float | None,
+                  source: str) -> tuple[float, str]:
+    """Metres per source unit and the units label, from the flags and the raw largest extent.
+
+    ``size`` (metres, the target largest extent) wins; else ``units`` times ``scale``; else ``scale``
+    alone; else the mesh must already be in metres and 1 cm - 50 cm large.
+    """
+    if units is not None and units not in UNIT_FACTORS:
+        raise InputError(f"--units {units!r} is not one of m, cm, mm")
+    if scale is not None and not (np.isfinite(scale) and scale > 0):
+        raise InputError(f"--scale {scale} must be a positive number")
+    if size is not None:
+        if not (np.isfinite(size) and size > 0):
+            raise InputError(f"--size {size} must be a positive length in metres")
+        return size / extent, "size"
+    factor = UNIT_FACTORS[units] if units else 1.0
+    if scale is not None:
+        factor *= scale
+    if units is None and scale is None:
+        lo, hi = PLAUSIBLE_EXTENT_M
+        if not lo <= extent <= hi:
+            units_hint = ("--units mm, " if 10 <= extent <= 500 else
+                          "--units cm, " if 1 <= extent <= 50 else "")
+            raise InputError(
+                f"{source}: the largest extent is {extent:.4g} in the file's units, outside "
+                f"{lo * 100:.0f} cm - {hi * 100:.0f} cm if read as metres; say what the units are or how "
+                f"large it is, e.g. {units_hint}--size 0.1 (largest extent in metres) "
+                f"or --scale {0.1 / extent:.3g}")
+        return 1.0, "m"
+    return factor, (units or "m") if scale is None else f"{units or 'm'}*{scale:g}"
+
+
+def load_mesh(path: str | Path, units: str | None = None, scale: float | None = None,
+              size: float | None = None, symmetric: bool = False) -> ObjectModel:
+    """Load a mesh file (OBJ, PLY, STL, OFF, glTF/GLB; multi-part scenes merged) into metres.
+
+    Raises InputError for a missing or unreadable file, no faces, NaN vertices, a degenerate size, or
+    an implausible size with no units/scale/size flag.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: mesh file not found; give the path of an OBJ, PLY, STL or glTF file "
+                         "or a builtin object name (cube, sphere)")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, not a mesh file")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"{path}: unsupported mesh format {path.suffix!r}; use one of "
+                         f"{', '.join(sorted(MESH_SUFFIXES))}")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: the file is empty; give a mesh with faces")
+    parts = _read_parts(path)
+    model = _merge_parts(parts, name=path.stem)
+    if not np.all(np.isfinite(model.vertices)):
+        bad = int((~np.isfinite(model.vertices)).any(axis=1).sum())
+        raise InputError(f"{path}: {bad} vertices have NaN or infinite coordinates; repair the mesh")
+    extent = float(model.extents.max())
+    if not extent > 1e-12:
+        raise InputError(f"{path}: the mesh has zero size (all vertices coincide); repair the mesh")
+    factor, label = resolve_scale(extent, units, scale, size, str(path))
+    model.vertices = model.vertices * factor
+    model.scale, model.units = factor, label
+    model.source, model.sha256, model.symmetric = str(path), file_sha256(path), symmetric
+    if model.extents.max() < 1e-4:
+        raise InputError(f"{path}: after scaling, the object is only {model.extents.max() * 1000:.3g} mm "
+                         "large; check --units/--scale/--size")
+    return model
+
+
+def load_model(spec: str | Path, units: str | None = None, scale: float | None = None,
+               size: float | None = None, symmetric: bool = False) -> ObjectModel:
+    """A builtin object by name (``cube``, ``sphere``) or a mesh file by path, in metres."""
+    from synth_data.objects import procedural
+
+    if str(spec) in procedural.BUILTINS:
+        model = procedural.BUILTINS[str(spec)]()
+        if size is not None or scale is not None:
+            factor, _ = resolve_scale(float(model.extents.max()), None, scale, size, str(spec))
+            model.vertices = model.vertices * factor
+            model.scale = factor
+        return model
+    return load_mesh(spec, units=units, scale=scale, size=size, symmetric=symmetric)

@@ -1,0 +1,1 @@
+"""Offline tools: pose-error metrics, pose logs and BOP results files, evaluation plots."""

@@ -1,0 +1,388 @@
+"""The per-frame 6D pose tracker: crop at the last pose, render there, network step, ICP, Kalman filter.
+
+    tracker = Tracker("models/cube", intrinsics)
+    tracker.init(frame, T_cam_obj)          # or tracker.init(frame) to find the object by registration
+    estimate = tracker.update(next_frame)   # PoseEstimate(t, T_cam_obj, covariance, state, score, ...)
+
+Each update predicts the pose at the frame's time (constant velocity), crops the observed RGB-D
+around it, renders the object there (crop window only), lets the network estimate the remaining
+motion, refines with point-to-plane ICP against the crop's depth points, and fuses the result in a
+Kalman filter (on the pose of the object's centre) with a Mahalanobis gate. A textured symmetric
+object has its rotation aligned to the frame's colours (tracking.runtime.photometric); when its network learnt
+no rotation (its card), the network step is left out: one albedo rendering at the prediction serves
+ICP and the colour alignment, and the network's translation runs only on frames whose depth agreement
+drops. A pose the depth does not confirm for a few frames in a row makes the track ``lost``; the
+tracker then searches the workspace by global registration each frame until it finds the object
+again (``recovered``), then goes on ``tracking``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from synth_data.renderer.raycast import Light, crop_window, render
+from synth_data.sensor.intrinsics import Intrinsics
+from synth_data.training.pairs import perturb_pose
+from tracking.runtime.frame import Frame, crop_frame
+from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
+from tracking.runtime.kalman import KalmanConfig, PoseKalman
+from tracking.runtime.model_card import load_tracker_model, rotation_learnt
+from tracking.runtime.network import decode_output, encode_rgbd
+from tracking.runtime.photometric import PhotometricConfig, Template, albedo_template, has_texture, refine_rotation
+from tracking.runtime.registration import RegistrationConfig, Workspace, colour_error, disambiguate, register
+
+STATES = ("tracking", "lost", "recovered")
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Which stages run and their thresholds (metres, seconds)."""
+
+    use_network: bool | None = None  # None: unless the network learnt no rotation and colour alignment does it
+    use_icp: bool = True
+    use_kalman: bool = True
+    use_photometric: bool = True  # colour alignment of the rotation, for textured symmetric objects only
+    extra_iterations: int = 1  # further network (+ICP) steps on a frame whose result the depth does not confirm
+    retry_below_score: float = 0.2  # ... that is, whose depth agreement is below this
+    rescue_below: float = 0.8  # without the network: its step is taken only where the depth agreement falls
+    # below this fraction of its running mean (a push too fast for ICP); its rotation is left out
+    samples: int = 2500  # model surface samples for ICP and scoring
+    score_tolerance_m: float = 0.01
+    icp_score_margin: float = 0.02  # ICP's pose is kept unless the depth agrees with it this much less
+    min_score: float = 0.2  # depth agreement below this is a bad frame
+    lost_after: int = 3  # bad frames in a row before the track is declared lost
+    workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
+    nominal_dt_s: float = 1 / 60
+    threads: int = 1
+    icp: ICPConfig = field(default_factory=ICPConfig)
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
+
+
+@dataclass
+class PoseEstimate:
+    """One tracker output: time (s), pose (4x4 metres), 6x6 covariance (m^2, rad^2) of (the position of the
+    object's centre, rotation), state, score (depth agreement in [0, 1]), the frame index, flags about the
+    input, and stage timings (s)."""
+
+    t: float
+    T_cam_obj: np.ndarray
+    covariance: np.ndarray
+    state: str
+    score: float
+    frame_index: int
+    flags: tuple[str, ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class Tracker:
+    """Tracks one object with a trained model (see module docstring)."""
+
+    def __init__(self, model_dir: str | Path, intrinsics: Intrinsics | None = None,
+                 cfg: TrackerConfig = TrackerConfig(), mesh: str | None = None,
+                 workspace: Workspace | None = None):
+        self.cfg = cfg
+        self.tm = load_tracker_model(model_dir, mesh)
+        self.model = self.tm.model
+        self.intrinsics = intrinsics
+        self.workspace = workspace
+        self.points, self.normals = self.model.surface_samples(cfg.samples, seed=0)
+        self.centre = self.model.bounding_sphere[0]
+        _ = self.model.diameter  # computed (and cached) now rather than in the first frame (~1 s for the sphere)
+        self.light = Light()
+        self.rng = np.random.default_rng(0)
+        # depth cannot see a symmetric object's rotation; its texture can
+        self.photometric = cfg.use_photometric and self.model.symmetric and has_texture(self.model)
+        # a network that learnt no rotation of a symmetric textured object only adds noise to what ICP (its
+        # position) and the colour alignment (its rotation) measure better
+        self.use_network = cfg.use_network if cfg.use_network is not None else \
+            not (self.photometric and not rotation_learnt(self.tm.card))
+        self.kf: PoseKalman | None = None
+        self.last: PoseEstimate | None = None
+        self.last_good_T: np.ndarray | None = None
+        self.bad_frames = 0
+        self.typical_score: float | None = None  # running mean of the depth agreement of good frames
+        self.icp_cfg = replace(cfg.icp, iterations=min(cfg.icp.iterations, cfg.icp.symmetric_iterations)) \
+            if self.model.symmetric else cfg.icp
+        torch.set_num_threads(cfg.threads)
+        self._warm_up()
+
+    @classmethod
+    def from_model_dir(cls, model_dir: str | Path, **kwargs) -> Tracker:
+        """A tracker for a model folder; intrinsics are taken from the first frame."""
+        return cls(model_dir, **kwargs)
+
+    # ------------------------------------------------------------------------------------------- api
+    def init(self, frame: Frame, T_cam_obj: np.ndarray | None = None) -> PoseEstimate:
+        """Start tracking at a known pose, or (``T_cam_obj`` None) find the object by global registration
+        in the workspace (the tracker's ``workspace``, else the whole depth image up to 1.5 m)."""
+        self.intrinsics = self.intrinsics or frame.intrinsics
+        frame = self._clean(frame)[0]
+        state, score = "tracking", 1.0
+        if T_cam_obj is None:
+            ws = self.workspace or Workspace(centre=(0.0, 0.0, 0.75), half_extents=(0.75, 0.75, 0.75))
+            found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
+                             self.rng)
+            T_cam_obj, score = found.T_cam_obj, found.agreement
+            state = "tracking" if found.success else "lost"
+            if found.success:
+                T_cam_obj = self._by_appearance(frame, T_cam_obj)
+        T_cam_obj = np.asarray(T_cam_obj, float)
+        R = T_cam_obj[:3, :3] if T_cam_obj.shape == (4, 4) else None
+        if R is None or not np.all(np.isfinite(T_cam_obj)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
+                or np.linalg.det(R) <= 0:
+            raise ValueError("Tracker.init: the first pose must be a finite 4x4 rigid transform (T_cam_obj, metres)")
+        self.kf = PoseKalman(self._to_centre(T_cam_obj), self.cfg.kalman)
+        self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
+        self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
+        self.typical_score = None
+        self.last = PoseEstimate(frame.t, T_cam_obj, self.kf.pose_covariance(), state, score, frame.index)
+        return self.last
+
+    def update(self, frame: Frame) -> PoseEstimate:
+        """Track into a new frame; never raises for bad frames (they are flagged in the estimate)."""
+        if self.last is None or self.kf is None:
+            raise RuntimeError("Tracker.update called before init")
+        t_start = time.perf_counter()
+        frame, flags = self._clean(frame)
+        if frame.index == self.last.frame_index:
+            return self._repeat(self.last, flags + ("repeated",))
+        if frame.index > self.last.frame_index + 1:
+            flags += (f"dropped:{frame.index - self.last.frame_index - 1}",)
+        dt = frame.t - self.last.t
+        if dt <= 0:  # the frame keeps a time just after the last good one, so the next dt stays sane
+            flags += ("time_backwards",)
+            dt = self.cfg.nominal_dt_s
+            frame = Frame(frame.index, self.last.t + dt, frame.rgb, frame.depth, frame.intrinsics)
+        timings: dict[str, float] = {}
+        T_prior = self._from_centre(self.kf.predict(dt)) if self.cfg.use_kalman else self.last.T_cam_obj
+        if "no_depth" in flags and self.last.state != "lost":  # nothing to measure: coast on the prediction
+            self.bad_frames += 1
+            state = "lost" if self.bad_frames >= self.cfg.lost_after else self.last.state
+            self.last = PoseEstimate(frame.t, T_prior, self.kf.pose_covariance(), state, 0.0, frame.index, flags,
+                                     {"total": time.perf_counter() - t_start})
+            return self.last
+        if self.last.state == "lost":
+            return self._lost_or_recover(frame, T_prior, flags, timings, t_start)
+        T_meas, score = self._measure(frame, T_prior, timings)
+        t0 = time.perf_counter()
+        if self.cfg.use_kalman:
+            if not self.kf.update(self._to_centre(T_meas)):
+                flags += ("gated",)
+            if self.model.symmetric:  # only the network and colour see this rotation, not depth: a velocity
+                self.kf.set_rotation(T_meas[:3, :3])  # model on it would integrate their bias and run off
+            T_out = self._from_centre(self.kf.T)
+        else:
+            T_out = T_meas
+            self.kf.reset(self._to_centre(T_meas))
+        timings["filter"] = time.perf_counter() - t0
+        if score < self.cfg.min_score:
+            self.bad_frames += 1
+        else:
+            self.bad_frames = 0
+            self.last_good_T = T_out
+        state = "lost" if self.bad_frames >= self.cfg.lost_after else "tracking"
+        timings["total"] = time.perf_counter() - t_start
+        self.last = PoseEstimate(frame.t, T_out, self.kf.pose_covariance(), state, score, frame.index, flags,
+                                 timings)
+        return self.last
+
+    # ------------------------------------------------------------------------------------- internals
+    def _warm_up(self) -> None:
+        """Render the object and run the network once, so that loading the renderer's compiled kernels,
+        building its ray-casting structure (~0.3 s) and the network's first pass happen here and not in the
+        first tracked frame."""
+        T = np.eye(4)
+        T[:3, 3] = [0.0, 0.0, 0.5] - self.centre
+        render(self.model, T, Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32), light=self.light, nthreads=1)
+        x = torch.zeros((1, 4, self.tm.cfg.crop_px, self.tm.cfg.crop_px))
+        with torch.inference_mode():
+            self.tm.net(x, x)
+
+    def _to_centre(self, T_cam_obj: np.ndarray) -> np.ndarray:
+        """The pose moved to the object's centre (the Kalman filter's state: a rotation about the centre,
+        as in-hand motion mostly is, then leaves its position alone, wherever the model's origin lies)."""
+        T = np.array(T_cam_obj, float)
+        T[:3, 3] = T[:3, :3] @ self.centre + T[:3, 3]
+        return T
+
+    def _from_centre(self, T_cam_centre: np.ndarray) -> np.ndarray:
+        """Inverse of ``_to_centre``: the model origin's pose."""
+        T = np.array(T_cam_centre, float)
+        T[:3, 3] = T[:3, 3] - T[:3, :3] @ self.centre
+        return T
+
+    def _clean(self, frame: Frame) -> tuple[Frame, tuple[str, ...]]:
+        """The frame with NaN/negative depth zeroed, and flags saying what was wrong."""
+        flags: tuple[str, ...] = ()
+        depth = frame.depth
+        bad = ~np.isfinite(depth) | (depth < 0)
+        if bad.any():
+            depth = np.where(bad, 0.0, depth).astype(np.float32)
+            flags += ("nan_depth",)
+        if not np.any(depth > 0):
+            flags += ("no_depth",)
+        if depth is not frame.depth:
+            frame = Frame(frame.index, frame.t, frame.rgb, depth, frame.intrinsics)
+        return frame, flags
+
+    def _repeat(self, est: PoseEstimate, flags: tuple[str, ...]) -> PoseEstimate:
+        """The previous estimate again, flagged (a repeated frame carries no new information)."""
+        return PoseEstimate(est.t, est.T_cam_obj, est.covariance, est.state, est.score, est.frame_index, flags, {})
+
+    def _net_step(self, frame: Frame, T: np.ndarray, timings: dict[str, float],
+                  rotation: bool = True) -> tuple[np.ndarray, dict]:
+        """One network correction of pose T on a frame (its translation alone unless ``rotation``); returns
+        the new pose and the crop data."""
+        cfg = self.tm.cfg
+        window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
+        crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
+        t0 = time.perf_counter()
+        ren = render(self.model, T, crop_cam, light=self.light, nthreads=1)
+        obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px)
+        t1 = time.perf_counter()
+        z_centre = (T[:3, :3] @ self.centre + T[:3, 3])[2]
+        x_ren = torch.from_numpy(encode_rgbd(ren.rgb, ren.depth, z_centre, self.model.diameter))
+        x_obs = torch.from_numpy(encode_rgbd(obs_rgb, obs_depth, z_centre, self.model.diameter))
+        with torch.inference_mode():
+            t_norm, r_norm = self.tm.net(x_ren, x_obs)
+        d_t, d_rot = decode_output(t_norm.numpy()[0], r_norm.numpy()[0], cfg)
+        t2 = time.perf_counter()
+        timings["render"] = timings.get("render", 0.0) + (t1 - t0)
+        timings["network"] = timings.get("network", 0.0) + (t2 - t1)
+        crop = {"cam": crop_cam, "depth": obs_depth, "ren_depth": ren.depth, "ren_mask": ren.mask > 0,
+                "z_centre": z_centre}
+        return perturb_pose(T, d_t, d_rot if rotation else np.zeros(3)), crop
+
+    def _icp(self, T: np.ndarray, crop: dict, timings: dict[str, float]) -> np.ndarray:
+        """ICP of the crop's depth points (near the rendered surface) onto the model at T."""
+        t0 = time.perf_counter()
+        ren_depth, obs = crop["ren_depth"], crop["depth"]
+        inner = cv2.erode(crop["ren_mask"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        near_render = inner & (np.abs(obs - ren_depth) < self.cfg.icp.depth_gate_m)  # not fingers, not palm
+        points = backproject(obs, crop["cam"], near_render)
+        model_pts, model_nrm = facing_points(self.points, self.normals, T)
+        result = refine(points, model_pts, model_nrm, T, self.icp_cfg, self.rng)
+        T_new = result.T_cam_obj if result.converged else T
+        if result.converged and self.model.symmetric:  # geometry cannot fix a symmetric object's rotation
+            c = T_new[:3, :3] @ self.centre + T_new[:3, 3]
+            T_new = T.copy()
+            T_new[:3, 3] = c - T[:3, :3] @ self.centre
+        timings["icp"] = timings.get("icp", 0.0) + time.perf_counter() - t0
+        return T_new
+
+    def _by_appearance(self, frame: Frame, T: np.ndarray) -> np.ndarray:
+        """Of T and its axis-permuted variants that the depth confirms, the one whose rendering matches the
+        frame's colours best (depth alone cannot tell a cube's faces apart)."""
+        cfg = self.tm.cfg
+        window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
+        crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
+        obs_rgb, _ = crop_frame(frame, window, cfg.crop_px)
+
+        def appearance(T_candidate: np.ndarray) -> float:
+            ren = render(self.model, T_candidate, crop_cam, light=self.light, nthreads=1)
+            return colour_error(obs_rgb, ren.rgb, ren.mask > 0)
+
+        return disambiguate(T, lambda T_c: self._score(frame, T_c), appearance, self.centre)
+
+    def _score(self, frame: Frame, T: np.ndarray) -> float:
+        """Depth agreement of the model's camera-facing samples at T with the frame's depth."""
+        pts, _ = facing_points(self.points, self.normals, T)
+        return depth_agreement(pts, frame.depth, self.intrinsics, self.cfg.score_tolerance_m)
+
+    def _measure(self, frame: Frame, T_prior: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, float]:
+        """Network (+ICP) steps from the prior; more steps while the depth does not confirm the result."""
+        if not self.use_network:
+            return self._measure_without_network(frame, T_prior, timings)
+        T = T_prior
+        score = -1.0
+        for _ in range(1 + self.cfg.extra_iterations):
+            T_step, crop = self._net_step(frame, T, timings)
+            t0 = time.perf_counter()
+            step_score = self._score(frame, T_step)
+            timings["score"] = timings.get("score", 0.0) + time.perf_counter() - t0
+            if self.cfg.use_icp:
+                T_step, step_score = self._icp_step(frame, T_step, step_score, crop, timings)
+            if step_score > score:
+                T, score = T_step, step_score
+            if score >= self.cfg.retry_below_score:
+                break
+        if self.photometric and score >= self.cfg.min_score:
+            T = self._photometric_step(frame, T, None, timings)
+        return T, score
+
+    def _icp_step(self, frame: Frame, T: np.ndarray, score: float, crop: dict,
+                  timings: dict[str, float]) -> tuple[np.ndarray, float]:
+        """ICP from T (with its depth agreement ``score``); ICP's pose and score are kept unless the depth
+        agrees with it ``icp_score_margin`` less than with T."""
+        T_icp = self._icp(T, crop, timings)
+        icp_score = self._score(frame, T_icp)
+        return (T_icp, icp_score) if icp_score >= score - self.cfg.icp_score_margin else (T, score)
+
+    def _photometric_step(self, frame: Frame, T: np.ndarray, template: Template | None,
+                          timings: dict[str, float]) -> np.ndarray:
+        """T with its rotation aligned to the frame's colours (tracking.runtime.photometric), timed."""
+        t0 = time.perf_counter()
+        T = refine_rotation(self.model, T, frame, self.intrinsics, self.centre, self.cfg.photometric,
+                            template).T_cam_obj
+        timings["photometric"] = time.perf_counter() - t0
+        return T
+
+    def _measure_without_network(self, frame: Frame, T_prior: np.ndarray,
+                                 timings: dict[str, float]) -> tuple[np.ndarray, float]:
+        """ICP (+ colour alignment) from the prior, with one rendering: the albedo at the prior, whose depth
+        gates ICP's points and whose colours are the alignment's template."""
+        t0 = time.perf_counter()
+        tpl = albedo_template(self.model, T_prior, frame, self.intrinsics, self.centre, self.cfg.photometric)
+        t1 = time.perf_counter()
+        score = self._score(frame, T_prior)
+        timings["render"] = t1 - t0
+        timings["score"] = time.perf_counter() - t1
+        T = T_prior
+        if self.cfg.use_icp:
+            crop = {"cam": tpl.cam, "depth": tpl.obs_depth, "ren_depth": tpl.render.depth,
+                    "ren_mask": tpl.render.mask > 0}
+            T, score = self._icp_step(frame, T_prior, score, crop, timings)
+        if self.typical_score is not None and score < self.cfg.rescue_below * self.typical_score:
+            T_net, crop = self._net_step(frame, T, timings, rotation=False)
+            if self.cfg.use_icp:
+                T_net = self._icp(T_net, crop, timings)
+            net_score = self._score(frame, T_net)
+            if net_score > score:
+                T, score = T_net, net_score
+        if score >= self.cfg.min_score:
+            self.typical_score = score if self.typical_score is None else 0.9 * self.typical_score + 0.1 * score
+        if self.photometric and score >= self.cfg.min_score:
+            T = self._photometric_step(frame, T, tpl, timings)
+        return T, score
+
+    def _lost_or_recover(self, frame: Frame, T_prior: np.ndarray, flags: tuple[str, ...],
+                         timings: dict[str, float], t_start: float) -> PoseEstimate:
+        """While lost (or with no depth), search the workspace; report recovered when found."""
+        state, T_out, score = "lost", self.last.T_cam_obj, 0.0
+        if "no_depth" not in flags:
+            t0 = time.perf_counter()
+            ws = self.workspace
+            if ws is None:
+                centre = (self.last_good_T if self.last_good_T is not None else T_prior)[:3, 3]
+                ws = Workspace(tuple(centre), (self.cfg.workspace_half_m,) * 3)
+            found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
+                             self.rng)
+            timings["registration"] = time.perf_counter() - t0
+            if found.success:
+                state, T_out, score = "recovered", self._by_appearance(frame, found.T_cam_obj), found.agreement
+                self.kf.reset(self._to_centre(T_out))
+                self.bad_frames = 0
+                self.typical_score = None
+                self.last_good_T = T_out
+        timings["total"] = time.perf_counter() - t_start
+        cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
+        self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings)
+        return self.last
