@@ -28,6 +28,7 @@ from hand.modelq.gaits import (
     posture,
     rotary_to_normalized,
 )
+from hand.modelq.modes import ModeAction
 
 P = GaitParams(
     rotary_min_rad=math.radians(-55.0), rotary_max_rad=math.radians(55.0), pair_grasp=0.55, pair_clear=0.35,
@@ -262,9 +263,5 @@ def test_modelq_drives_a_backend_and_carries_state():
 
 
 def test_control_mode_actions_are_accepted():
-    modes = pytest.importorskip("hand.modelq.modes")
-    from hand.modelq.gaits import MODES
-
-    assert set(modes.MODES) == set(MODES)  # the two vocabularies must not drift apart
-    plan = plan_action(modes.ModeAction("rot_z", math.radians(80.0)), GaitState(), P)
+    plan = plan_action(ModeAction("rot_z", math.radians(80.0)), GaitState(), P)
     assert len(kinds(plan, "rot_z_regrasp")) == 1

@@ -25,10 +25,10 @@ from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 from hand.faults import UnsupportedModeError
+from hand.modelq.modes import MODES
 
 PAIR, ROTARY, FINGER_3, FINGER_4 = 1, 2, 3, 4
 ACTUATOR_IDS = (PAIR, ROTARY, FINGER_3, FINGER_4)
-MODES = ("rot_x", "rot_z", "trans_y", "trans_z")
 _EPS = 1e-9
 
 # Finger contact status names used in GaitState
