@@ -1,9 +1,23 @@
-"""Configuration files: TOML or YAML tables of dataclass values, checked against the fields they set."""
+"""Configuration files: TOML or YAML tables of dataclass values, checked against the fields they set.
+
+One way to turn a table into a dataclass, for every parameter and configuration file of the project:
+``build_dataclass(cls, table, source=..., section=...)`` refuses unknown keys, missing required keys and
+values of the wrong type, with an InputError that names the file, the section and the key. The type of each
+field comes from the dataclass's own annotations, so a nested table becomes the nested dataclass its field
+names (``sensor: D415Model``), a list becomes a tuple where the field is a tuple; a caller may name the
+class of a nested table itself (``nested={"sensor": D415Model}``) where the annotation does not say it.
+This module imports no project package: it knows dataclasses, not what they describe.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import types
+import typing
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from qgait.errors import InputError
 
@@ -11,6 +25,8 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
+
+__all__ = ["build_dataclass", "load_overrides", "load_section", "read_config_file", "read_toml"]
 
 
 def read_config_file(path: str | Path) -> dict:
@@ -33,55 +49,156 @@ def read_config_file(path: str | Path) -> dict:
     return data
 
 
-def load_overrides(path: str | Path, section: str, allowed: set[str]) -> dict:
-    """The values of one section of a configuration file, lists turned into tuples, nested tables
-    ``sensor`` and ``intrinsics`` turned into their dataclasses; unknown keys are an InputError."""
-    table = read_config_file(path).get(section, {})
-    unknown = set(table) - allowed
-    if unknown:
-        raise InputError(f"{path}: [{section}] has unknown keys {sorted(unknown)}; known: {sorted(allowed)}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
-    if isinstance(values.get("sensor"), dict):
-        from synth_data.sensor.d415 import D415Model
-
-        values["sensor"] = _nested(path, f"{section}.sensor", D415Model, values["sensor"])
-    if isinstance(values.get("intrinsics"), dict):
-        from synth_data.sensor.intrinsics import Intrinsics
-
-        values["intrinsics"] = _nested(path, f"{section}.intrinsics", Intrinsics, values["intrinsics"])
-    return values
-
-
-def _nested(path: Path, where: str, cls: type, table: dict) -> object:
-    """A dataclass from a nested table of a configuration file; unknown or missing keys are an InputError."""
-    from dataclasses import fields
-
-    known = {f.name for f in fields(cls)}
-    unknown = set(table) - known
-    if unknown:
-        raise InputError(f"{path}: [{where}] has unknown keys {sorted(unknown)}; known: {sorted(known)}")
+def read_toml(path: str | Path) -> dict:
+    """A TOML parameter file as a dict (a package's data file, read by path); InputError names what is wrong."""
+    path = Path(path)
     try:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in table.items()})
-    except TypeError as exc:  # a required field left out
-        raise InputError(f"{path}: [{where}]: {exc}") from None
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise InputError(f"{path}: parameter file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
 
 
-def check_types(path: str | Path, section: str, values: dict, defaults: object) -> None:
-    """InputError unless each value has the type of the matching field of ``defaults`` (a dataclass
-    instance): integers for ints, numbers for floats, tuples of numbers of the same length for tuples."""
-    for name, value in values.items():
-        default = getattr(defaults, name)
-        where = f"{path}: [{section}] {name} = {value!r}"
-        if isinstance(default, bool):
-            ok = isinstance(value, bool)
-        elif isinstance(default, int):
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif isinstance(default, float):
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        elif isinstance(default, tuple):
-            ok = (isinstance(value, tuple) and len(value) == len(default)
-                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
+def build_dataclass(cls: type, table: Mapping[str, Any], *, source: str | Path = "<table>", section: str = "",
+                    base: Any = None, nested: Mapping[str, type] | None = None,
+                    given: Mapping[str, Any] | None = None) -> Any:
+    """An instance of dataclass ``cls`` from ``table``, every key checked.
+
+    ``base``: an instance whose values stand for the keys the table leaves out (a file of overrides); without it
+    the class's defaults do, and a required field the table leaves out is an error. ``nested``: the dataclass of a
+    nested table by field name, where the field's annotation does not name one. ``given``: values the caller
+    works out itself (not settable in the table). Errors are InputError ``"<source>: [<section>] <key> ..."``.
+    """
+    if not isinstance(table, Mapping):
+        raise InputError(f"{source}: [{section}] must be a table, got {table!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    given = dict(given or {})
+    settable = set(fields) - set(given)
+    unknown = sorted(set(table) - settable)
+    if unknown:
+        taken = sorted(set(unknown) & set(given))
+        why = f" ({', '.join(taken)} set elsewhere)" if taken else ""
+        raise InputError(f"{source}: [{section}] has unknown key(s) {unknown}{why}; known: {sorted(settable)}")
+    hints = _hints(cls)
+    values = dict(given)
+    for key, value in table.items():
+        hint = (nested or {}).get(key, hints.get(key, Any))
+        inner = getattr(base, key, None) if base is not None else None
+        values[key] = _convert(value, hint, f"{source}: [{section}] {key}", source, _sub(section, key), inner)
+    if base is not None:
+        return dataclasses.replace(base, **values)
+    missing = sorted(n for n, f in fields.items() if n not in values and f.default is dataclasses.MISSING
+                     and f.default_factory is dataclasses.MISSING)
+    if missing:
+        raise InputError(f"{source}: [{section}] is missing required key(s) {missing}")
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:  # a check of the dataclass's own (__post_init__)
+        raise InputError(f"{source}: [{section}]: {exc}") from None
+
+
+def load_section(path: str | Path, section: str, base: Any, *, nested: Mapping[str, type] | None = None) -> Any:
+    """``base`` (a dataclass instance) with the values of the file's ``[section]`` table (none: ``base``)."""
+    table = read_config_file(path).get(section, {})
+    return build_dataclass(type(base), table, source=path, section=section, base=base, nested=nested)
+
+
+def load_overrides(path: str | Path, section: str, allowed: set[str]) -> dict:
+    """The values of one section of a configuration file by key, lists turned into tuples; unknown keys are an
+    InputError. The values are not checked against their fields' types: prefer ``load_section``."""
+    table = read_config_file(path).get(section, {})
+    unknown = set(table) - set(allowed)
+    if unknown:
+        raise InputError(f"{path}: [{section}] has unknown key(s) {sorted(unknown)}; known: {sorted(allowed)}")
+    for key, value in table.items():
+        if isinstance(value, Mapping):
+            raise InputError(f"{path}: [{section}.{key}] is a nested table, which this reader does not build; "
+                             "the program must read its file with qgait.config.load_section")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+
+
+def _sub(section: str, key: str) -> str:
+    return f"{section}.{key}" if section else key
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    """The dataclass's field annotations resolved to types (Any for those that cannot be resolved)."""
+    try:
+        return typing.get_type_hints(cls)
+    except Exception:  # an annotation naming something its module imports only for type checking
+        return {}
+
+
+def _convert(value: Any, hint: Any, where: str, source: str | Path, section: str, base: Any = None) -> Any:
+    """``value`` checked against the annotation ``hint`` and converted (table -> dataclass over ``base`` when
+    that is one, list -> tuple, int -> float, str -> Path); InputError naming ``where`` when it does not fit."""
+    if hint is Any or hint is None:
+        return tuple(value) if isinstance(value, list) else value
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        if not isinstance(value, Mapping):
+            raise InputError(f"{where} = {value!r}: expected a table of {hint.__name__} values")
+        inner = base if isinstance(base, hint) else None
+        return build_dataclass(hint, value, source=source, section=section, base=inner)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        for option in args:
+            if option is type(None):
+                continue
+            try:
+                return _convert(value, option, where, source, section)
+            except InputError:
+                pass
+        raise InputError(f"{where} = {value!r}: expected {_name(hint)}")
+    if origin is typing.Literal:
+        if value not in args:
+            raise InputError(f"{where} = {value!r}: expected one of {list(args)}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise InputError(f"{where} = {value!r}: expected a list ({_name(hint)})")
+        if len(args) == 2 and args[1] is Ellipsis:
+            kinds = [args[0]] * len(value)
+        elif args:
+            if len(value) != len(args):
+                raise InputError(f"{where} = {value!r}: expected {len(args)} values ({_name(hint)})")
+            kinds = list(args)
         else:
-            ok = isinstance(value, type(default))
-        if not ok:
-            raise InputError(f"{where}: expected a value like {default!r}")
+            kinds = [Any] * len(value)
+        pairs = enumerate(zip(value, kinds, strict=True))
+        return tuple(_convert(v, k, f"{where}[{i}]", source, section) for i, (v, k) in pairs)
+    if origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise InputError(f"{where} = {value!r}: expected a list ({_name(hint)})")
+        kind = args[0] if args else Any
+        return [_convert(v, kind, f"{where}[{i}]", source, section) for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise InputError(f"{where} = {value!r}: expected a table ({_name(hint)})")
+        return dict(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise InputError(f"{where} = {value!r}: expected true or false")
+        return value
+    if hint is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise InputError(f"{where} = {value!r}: expected an integer")
+        return value
+    if hint is float:
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise InputError(f"{where} = {value!r}: expected a number")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise InputError(f"{where} = {value!r}: expected a string")
+        return value
+    if hint is Path:
+        if not isinstance(value, (str, Path)):
+            raise InputError(f"{where} = {value!r}: expected a path")
+        return Path(value)
+    return tuple(value) if isinstance(value, list) else value  # a type this reader does not check
+
+
+def _name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 if __package__ in (None, ""):  # run as a script: make the project importable
@@ -21,7 +21,7 @@ if __package__ in (None, ""):  # run as a script: make the project importable
 
 import numpy as np  # noqa: E402
 
-from qgait.config import check_types, load_overrides  # noqa: E402
+from qgait.config import load_section  # noqa: E402
 from qgait.errors import InputError, run_cli  # noqa: E402
 from synth_data.objects.mesh import load_model  # noqa: E402
 from synth_data.training.pairs import PairConfig, PairMaker  # noqa: E402
@@ -63,9 +63,7 @@ def pair_config(args: argparse.Namespace) -> PairConfig:
     """PairConfig from defaults, then the --config file's [pairs] table, then CLI flags."""
     cfg = PairConfig()
     if args.config:
-        values = load_overrides(args.config, "pairs", {f.name for f in fields(PairConfig)})
-        check_types(args.config, "pairs", values, cfg)
-        cfg = replace(cfg, **values)
+        cfg = load_section(args.config, "pairs", cfg)
     if args.crop:
         cfg = replace(cfg, crop_px=args.crop)
     return cfg

@@ -7,7 +7,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from synth_data.objects import procedural
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.renderer import kernels as render_kernels
 from synth_data.renderer.convex_cast import cast_convex, convex_of
 from synth_data.renderer.raycast import _pixel_rays, cast_target, render

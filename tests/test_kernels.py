@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from synth_data.objects import procedural
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.renderer import kernels as render_kernels
 from synth_data.renderer.plane_cast import cast_rectangle
 from synth_data.renderer.raycast import Light, _cast, _pixel_rays, cast_target, render

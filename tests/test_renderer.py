@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from synth_data.objects import procedural
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.renderer.raycast import crop_window, render, render_crop, sample_texture
 from synth_data.scene import clutter
 from synth_data.sensor.intrinsics import D415_640x480, Intrinsics

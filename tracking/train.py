@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from qgait.errors import InputError, run_cli
 from qgait.io import write_json
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.render import add_mesh_arguments, model_from_args
 from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
 from tracking.runtime.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME

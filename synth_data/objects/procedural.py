@@ -10,7 +10,7 @@ import hashlib
 import cv2
 import numpy as np
 
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 
 CUBE_SIZE_M = 0.05
 """Edge length of the builtin cube, metres."""

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from synth_data.jit import kernel
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 
 __all__ = ["MAX_PLANES", "ConvexPolyhedron", "cast_convex", "convex_of"]
 

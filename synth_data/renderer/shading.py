@@ -8,6 +8,7 @@ in normalized image coordinates.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import cv2
@@ -16,7 +17,17 @@ import numpy as np
 from synth_data.renderer import kernels as render_kernels
 
 if TYPE_CHECKING:  # pragma: no cover
-    from synth_data.renderer.raycast import Light, _CastTarget
+    from synth_data.renderer.targets import CastTarget
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light in the camera frame plus ambient; intensities scale the surface colour."""
+
+    direction: tuple[float, float, float] = (0.3, -0.5, 1.0)  # direction the light travels, camera frame
+    diffuse: float = 0.75
+    ambient: float = 0.35
+
 
 _REMAP_ROW = 4096
 
@@ -63,7 +74,7 @@ def _to_light(direction: tuple[float, float, float]) -> np.ndarray:
     return d
 
 
-def face_shading(target: _CastTarget, R_cam_obj: np.ndarray, origin_obj: np.ndarray,
+def face_shading(target: CastTarget, R_cam_obj: np.ndarray, origin_obj: np.ndarray,
                  light: Light) -> tuple[np.ndarray, np.ndarray]:
     """Per face of a flat-shaded model: camera-frame unit normals (M, 3) float32 turned toward the camera
     (whose centre is ``origin_obj`` in the model frame, metres) and light factors (M,) float32
@@ -72,7 +83,7 @@ def face_shading(target: _CastTarget, R_cam_obj: np.ndarray, origin_obj: np.ndar
                               np.float32(light.ambient), np.float32(light.diffuse))
 
 
-def face_shading_terms(target: _CastTarget, R32T: np.ndarray, origin_obj: np.ndarray, light_dir: np.ndarray,
+def face_shading_terms(target: CastTarget, R32T: np.ndarray, origin_obj: np.ndarray, light_dir: np.ndarray,
                        ambient: np.float32, diffuse: np.float32) -> tuple[np.ndarray, np.ndarray]:
     """face_shading from the terms as the kernels take them: R32T = R_cam_obj^T (float32, contiguous), the light's
     direction toward the light (float32) and its intensities (float32)."""
@@ -84,7 +95,7 @@ def face_shading_terms(target: _CastTarget, R32T: np.ndarray, origin_obj: np.nda
     return fn_cam, shade
 
 
-def colour_lut(target: _CastTarget, shade: np.float32) -> np.ndarray:
+def colour_lut(target: CastTarget, shade: np.float32) -> np.ndarray:
     """8-bit output (1, 256, 3) uint8 of one face (face 0) of a single-texture model for each 8-bit texel
     value, for cv2.LUT: the same float32 arithmetic as ``shade_hits`` applies to a sample."""
     colour = target.lut_colour
@@ -98,7 +109,7 @@ def colour_lut(target: _CastTarget, shade: np.float32) -> np.ndarray:
     return out[None]
 
 
-def shade_hits(target: _CastTarget, prim: np.ndarray, bary: np.ndarray, R_cam_obj: np.ndarray, xs: np.ndarray,
+def shade_hits(target: CastTarget, prim: np.ndarray, bary: np.ndarray, R_cam_obj: np.ndarray, xs: np.ndarray,
                ys: np.ndarray, light: Light, origin_obj: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Colour (N, 3) float32 in [0, 1] and camera-frame unit normals (N, 3) of hits on one model: triangles
     ``prim`` (N,), barycentric coordinates ``bary`` (N, 2), rays (xs, ys, 1) (N,) each.
@@ -128,7 +139,7 @@ def shade_hits(target: _CastTarget, prim: np.ndarray, bary: np.ndarray, R_cam_ob
     return _base_colour(target, prim, u, v) * shade_px, n_cam
 
 
-def _base_colour(target: _CastTarget, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def _base_colour(target: CastTarget, prim: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Unlit surface colour (N, 3) float32 of hits: plain, vertex or face colour times the texture."""
     if target.plain_white:
         colour = None

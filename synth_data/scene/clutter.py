@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.vec3 import norm3, random_rotation, rotvec_matrix
 
 FINGER_WIDTH_M = 0.018

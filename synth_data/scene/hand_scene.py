@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 
 from synth_data.bop import scene as bop
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.renderer.raycast import Light, RenderResult, cast_target, render
 from synth_data.scene import clutter, motion
 from synth_data.scene.motion import SequenceConfig, Track

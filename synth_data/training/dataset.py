@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from qgait.errors import InputError
 from qgait.io import json_round_trip, write_json
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.training.pairs import DRAWS, PairConfig, PairMaker, stack_pairs, unstack_depth
 from synth_data.training.shards import DEFLATE, read_npz, write_npz
 

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.renderer.raycast import Light, cast_target, crop_window, render
 from synth_data.scene import clutter
 from synth_data.sensor import kernels as noise_kernels

@@ -15,7 +15,8 @@ from pathlib import Path
 import torch
 
 from qgait.errors import InputError
-from synth_data.objects.mesh import ObjectModel, load_model
+from synth_data.objects.mesh import load_model
+from synth_data.objects.model import ObjectModel
 from tracking.runtime.network import NetConfig, TrackNet
 
 CARD_NAME = "card.json"

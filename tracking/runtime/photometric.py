@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from synth_data.objects.mesh import ObjectModel
+from synth_data.objects.model import ObjectModel
 from synth_data.renderer.raycast import Light, RenderResult, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.runtime.frame import Frame, crop_frame
