@@ -115,17 +115,21 @@ def test_gait_sequence_moves_the_servos(emu, desc):
         q.grasp()
         r = q.mode_action(Action("rot_z", math.radians(80.0)))
         assert [s.kind for s in r.contact_switches] == ["rot_z_regrasp"] and r.unreached == ()
-        # rotary at -30 deg after the regrasp: normalized 25/110 -> 1422 + 0.22727 x 1252 = 1706.5 ticks
-        assert abs(emu.servos[2].get(xm430.PRESENT_POSITION) - 1706.5) <= desc.servo.position_tolerance_ticks + 1
+        # rotary at -30 deg after the regrasp: its fraction of the rotary range, mapped onto the encoder range
+        rotary, (lo, hi) = desc.actuators[2], desc.rotary_range_rad
+        u = (math.radians(-30.0) - lo) / (hi - lo)
+        expected = rotary.encoder_min + u * (rotary.encoder_max - rotary.encoder_min)
+        assert abs(emu.servos[2].get(xm430.PRESENT_POSITION) - expected) <= desc.servo.position_tolerance_ticks + 1
         assert abs(emu.servos[1].get(xm430.PRESENT_POSITION) - desc.actuators[1].to_ticks(0.55)) <= 21
         r = q.mode_action(Action("rot_x", math.radians(20.0)))
         assert "realign" in [s.kind for s in r.contact_switches]
-        assert abs(emu.servos[2].get(xm430.PRESENT_POSITION) - 2048) <= 21
+        centre = rotary.encoder_min + (0.0 - lo) / (hi - lo) * (rotary.encoder_max - rotary.encoder_min)
+        assert abs(emu.servos[2].get(xm430.PRESENT_POSITION) - centre) <= 21
         finger3 = desc.actuators[3].to_ticks(0.42 + math.radians(20.0) * 0.03 / 0.12)
         assert abs(emu.servos[3].get(xm430.PRESENT_POSITION) - finger3) <= 21
         q.mode_action(Action("trans_y", 0.006))
-        # finger 4 is mirror-mounted: closing to 0.55 moves its shaft DOWN from 3100
-        assert abs(emu.servos[4].get(xm430.PRESENT_POSITION) - (3100 - 0.55 * 2700)) <= 21
+        # finger 4 is mirror-mounted (direction -1 in the file): closing to 0.55 moves its shaft down from encoder_max
+        assert abs(emu.servos[4].get(xm430.PRESENT_POSITION) - desc.actuators[4].to_ticks(0.55)) <= 21
         assert hand.events == []
     assert_goals_in_range(emu, desc)
 
@@ -224,7 +228,8 @@ def test_overload_holds_at_the_present_position(emu, desc):
 def test_out_of_range_commands_never_reach_the_bus(emu, desc):
     with DynamixelHand(desc, emu.path) as hand:
         sent = hand.send_ticks({1: -500, 2: 99_999, 3: 5000, 4: 0})
-        assert sent == {1: 900, 2: 2674, 3: 3700, 4: 400}
+        a = desc.actuators  # each clamped to the end of its encoder range it went past
+        assert sent == {1: a[1].encoder_min, 2: a[2].encoder_max, 3: a[3].encoder_max, 4: a[4].encoder_min}
         hand.send({1: 1.7, 2: -3.0, 3: float("inf"), 4: -float("inf")})
         with pytest.raises(ValueError, match="NaN"):
             hand.send({2: float("nan")})
@@ -235,7 +240,8 @@ def test_out_of_range_commands_never_reach_the_bus(emu, desc):
         assert emu.settle()
         assert 99_999 not in emu.goal_log(2) and 5000 not in emu.goal_log(3)
     assert_goals_in_range(emu, desc)
-    assert emu.goal_log(1)[1:3] == [900, 3800]  # the clamped -500 and 1.7 (pair direction +1)
+    pair = desc.actuators[1]
+    assert emu.goal_log(1)[1:3] == [pair.encoder_min, pair.encoder_max]  # the clamped -500 and 1.7 (direction +1)
 
 
 @pytest.mark.timeout(60)

@@ -8,15 +8,15 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tomllib
-
 from hand.driver import xm430
 from hand.modelq.gaits import (
     ACTUATOR_IDS,
     GaitParams,
 )
+from qgait.config import build_dataclass, read_toml
+from qgait.params import HAND_PARAMS_FILE
 
-DEFAULT_PARAMS_PATH = Path(__file__).resolve().parents[1] / "modelq_params.toml"
+DEFAULT_PARAMS_PATH = HAND_PARAMS_FILE
 SAFE_STATES = ("hold", "torque_off")
 OPERATING_MODES = {
     "position": xm430.OPERATING_MODE_POSITION,
@@ -120,41 +120,33 @@ class ModelQDescription:
     source: str = ""
 
 
-def _fields(cls, table: dict, where: str) -> dict:
-    """Keys of ``table`` that are fields of dataclass ``cls``; unknown keys are an error."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(table) - names
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; expected some of {sorted(names)}")
-    return dict(table)
-
-
 def description_from_dict(data: dict, source: str = "<dict>") -> ModelQDescription:
-    """Build and validate a ModelQDescription from the parsed parameter file (degrees converted here)."""
+    """Build and validate a ModelQDescription from the parsed parameter file (degrees converted here); a missing,
+    unknown or mistyped key is an InputError (a ValueError) naming the file, the table and the key."""
+    def build(cls, table, section, **given):
+        return build_dataclass(cls, table, source=source, section=section, given=given)
+
     try:
-        finger = data["finger"]
-        rotary = data["rotary"]
-        actuators = {int(a["id"]): ActuatorSpec(**_fields(ActuatorSpec, a, f"{source} [[actuators]]"))
-                     for a in data["actuators"]}
-        fingers = tuple(
-            FingerSpec(name=f["name"], actuator=int(f["actuator"]), base_xyz_m=tuple(f["base_xyz_m"]), **finger)
-            for f in data["fingers"]
-        )
+        finger, rotary = data["finger"], data["rotary"]
+        actuators = {}
+        for a in data["actuators"]:
+            spec = build(ActuatorSpec, a, "actuators")
+            actuators[spec.id] = spec
+        fingers = tuple(build(FingerSpec, {**finger, **f}, f"fingers {f.get('name', i)!s} + finger")
+                        for i, f in enumerate(data["fingers"]))
         rotary_range = (math.radians(rotary["min_deg"]), math.radians(rotary["max_deg"]))
-        gait_table = dict(data.get("gait", {}))
-        if "rot_x_realign_tolerance_deg" in gait_table:
-            gait_table["rot_x_realign_tolerance_rad"] = math.radians(gait_table.pop("rot_x_realign_tolerance_deg"))
-        speeds = {i: a.max_speed_rad_s / xm430.ticks_to_rad(a.encoder_max - a.encoder_min)
-                  for i, a in actuators.items()}
-        gait = GaitParams(rotary_min_rad=rotary_range[0], rotary_max_rad=rotary_range[1],
-                          actuator_speed_per_s=speeds, **_fields(GaitParams, gait_table, f"{source} [gait]"))
-        servo = ServoSettings(**_fields(ServoSettings, data.get("servo", {}), f"{source} [servo]"))
-        execution = ExecutionSettings(**_fields(ExecutionSettings, data.get("execution", {}),
-                                                f"{source} [execution]"))
-        desc = ModelQDescription(fingers, actuators, rotary_range, float(rotary.get("gear_ratio", 1.0)),
-                                 servo, execution, gait, source)
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"{source}: missing or malformed entry ({exc}); compare with {DEFAULT_PARAMS_PATH}") from exc
+    except KeyError as exc:
+        raise ValueError(f"{source}: missing entry {exc}; compare with {DEFAULT_PARAMS_PATH}") from None
+    gait_table = dict(data.get("gait", {}))
+    if "rot_x_realign_tolerance_deg" in gait_table:
+        gait_table["rot_x_realign_tolerance_rad"] = math.radians(gait_table.pop("rot_x_realign_tolerance_deg"))
+    speeds = {i: a.max_speed_rad_s / xm430.ticks_to_rad(a.encoder_max - a.encoder_min) for i, a in actuators.items()}
+    gait = build(GaitParams, gait_table, "gait", rotary_min_rad=rotary_range[0], rotary_max_rad=rotary_range[1],
+                 actuator_speed_per_s=speeds)
+    servo = build(ServoSettings, data.get("servo", {}), "servo")
+    execution = build(ExecutionSettings, data.get("execution", {}), "execution")
+    desc = ModelQDescription(fingers, actuators, rotary_range, float(rotary.get("gear_ratio", 1.0)),
+                             servo, execution, gait, source)
     validate_description(desc)
     return desc
 
@@ -190,9 +182,7 @@ def validate_description(desc: ModelQDescription) -> None:
 def load_description(path: str | Path | None = None, **servo_overrides) -> ModelQDescription:
     """Read the parameter file (default: hand/modelq_params.toml), apply [servo] overrides (e.g. baudrate)."""
     path = Path(path) if path is not None else DEFAULT_PARAMS_PATH
-    with open(path, "rb") as f:
-        data = tomllib.load(f)
-    desc = description_from_dict(data, str(path))
+    desc = description_from_dict(read_toml(path), str(path))
     overrides = {k: v for k, v in servo_overrides.items() if v is not None}
     if overrides:
         desc = dataclasses.replace(desc, servo=dataclasses.replace(desc.servo, **overrides))

@@ -1,10 +1,17 @@
-"""Pinhole camera intrinsics (OpenCV convention: x right, y down, z forward; pixel centres at integers)."""
+"""Pinhole camera intrinsics (OpenCV convention: x right, y down, z forward; pixel centres at integers), and the
+D415's own, read from the camera parameter file (synth_data/sensor/d415_camera.toml, its ``[intrinsics]``)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from qgait.config import build_dataclass, read_toml
+
+CAMERA_FILE = Path(__file__).resolve().with_name("d415_camera.toml")
+"""The camera parameter file (package data): the D415's colour intrinsics and its placement, T_cam_hand."""
 
 
 @dataclass(frozen=True)
@@ -41,5 +48,12 @@ class Intrinsics:
                           out_px, out_px)
 
 
-D415_640x480 = Intrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
-"""Typical colour-stream intrinsics of a RealSense D415 at 640x480 (69 x 42 degree field of view)."""
+def load_intrinsics(path: str | Path | None = None) -> Intrinsics:
+    """The ``[intrinsics]`` table of a camera parameter file (default: CAMERA_FILE); InputError names a bad key."""
+    path = Path(path) if path is not None else CAMERA_FILE
+    data = read_toml(path)
+    return build_dataclass(Intrinsics, data.get("intrinsics", {}), source=path, section="intrinsics")
+
+
+D415_640x480 = load_intrinsics()
+"""The D415's colour-stream intrinsics at 640x480, as the camera parameter file gives them."""
