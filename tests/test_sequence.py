@@ -15,7 +15,7 @@ from synth_data.bop import sequence
 from synth_data.objects.mesh import load_model
 from synth_data.renderer.raycast import Light
 from synth_data.scene import motion
-from synth_data.scene.hand_scene import bbox_xywh, look_at_T_cam_hand, make_setup, render_object_alone
+from synth_data.scene.hand_scene import bbox_xywh, make_setup, render_object_alone
 from synth_data.scene.motion import SequenceConfig
 
 SHORT = SequenceConfig(n_frames=30, start_pause_s=0.0, perturbations_per_s=2.0, first_perturbation_s=0.1)
@@ -123,14 +123,6 @@ def test_fingers_follow_the_gait():
     changed = {k for k in range(1, len(elevation)) if not np.allclose(elevation[k], elevation[k - 1])}
     assert changed and changed <= set(tr.event_frames("regrasp"))
     assert elevation.min() >= -10.0 and elevation.max() <= 40.0 and elevation.max() > 25.0
-
-
-def test_camera_sees_the_palm_from_045_m():
-    T_cam_hand = look_at_T_cam_hand(SequenceConfig())
-    assert np.linalg.norm(T_cam_hand[:3, 3]) == pytest.approx(0.45)
-    assert np.allclose(T_cam_hand[:3, :3] @ T_cam_hand[:3, :3].T, np.eye(3))
-    up = T_cam_hand[:3, :3] @ [0, 0, 1.0]
-    assert up[1] < -0.8  # hand z (out of the palm) points up in the image (camera -y)
 
 
 # ------------------------------------------------------------------------------------------ the scene files

@@ -60,7 +60,8 @@ class ActuatorSpec:
 
 @dataclass(frozen=True)
 class FingerSpec:
-    """One two-link flexure finger: its actuator, base position in the hand frame (m) and link lengths (m)."""
+    """One two-link flexure finger: its actuator, base position in the hand frame (m), link lengths, width and
+    thickness (m), fingertip pad radius (m) and the flexures' stiffness ratio."""
 
     name: str
     actuator: int
@@ -69,6 +70,8 @@ class FingerSpec:
     distal_link_m: float
     fingertip_radius_m: float
     flexure_stiffness_ratio: float
+    link_width_m: float
+    link_thickness_m: float
 
 
 @dataclass(frozen=True)

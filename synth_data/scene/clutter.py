@@ -1,7 +1,8 @@
-"""What surrounds the object in training data: Model Q-like fingertips, distractor objects, backgrounds.
+"""What surrounds the object in training data: Model Q fingertips, distractor objects, backgrounds.
 
 All models here are built procedurally in metres; placements are 4x4 ``T_cam_x`` poses drawn from a
-numpy Generator.
+numpy Generator. The fingertips are the hand's distal links, of the size hand/modelq_params.toml gives
+(synth_data.scene.hand_geometry).
 """
 
 from __future__ import annotations
@@ -14,12 +15,15 @@ import numpy as np
 import trimesh
 
 from synth_data.objects.model import ObjectModel
+from synth_data.scene.hand_geometry import HAND
 from synth_data.vec3 import norm3, random_rotation, rotvec_matrix
 
-FINGER_WIDTH_M = 0.018
-"""Width of a Model Q distal link (estimate from the open-hardware CAD, 3D-printed link with a pad)."""
-FINGER_THICKNESS_M = 0.012
-FINGER_LENGTH_M = 0.045
+FINGER_WIDTH_M = HAND.link.link_width_m
+"""Width of a Model Q finger link (m), from hand/modelq_params.toml."""
+FINGER_THICKNESS_M = HAND.link.link_thickness_m
+"""Thickness of a finger link, pad face to back (m), from hand/modelq_params.toml."""
+FINGER_LENGTH_M = HAND.link.distal_link_m
+"""Length of the distal link (m), from hand/modelq_params.toml."""
 
 
 def _solid(name: str, mesh: trimesh.Trimesh, colour: np.ndarray) -> ObjectModel:

@@ -1,10 +1,14 @@
 """The scene of a tracking sequence: a Model Q-like hand holding the object before a fixed D415, one frame.
 
-A fixed, calibrated camera (``T_cam_hand``: palm ``camera_distance_m`` away, looking down at
-``camera_elevation_deg``), a palm plate on a hand body on a textured table before a textured wall, and
+A fixed, calibrated camera (``T_cam_hand`` and its intrinsics from the camera parameter file,
+synth_data.sensor.camera), a palm plate on a hand body on a textured table before a textured wall, and
 four fingers of two links each (synth_data.scene.clutter.finger_model) whose pads touch the object where its
 surface meets the contact direction (never beyond its bounding sphere) and follow the gait of
-synth_data.scene.motion. A finger that would hide more than ``max_occlusion`` of the object is lowered down
+synth_data.scene.motion. The hand's geometry is hand/modelq_params.toml's (synth_data.scene.hand_geometry):
+each finger's base stands at the file's radius from the palm centre (turned with the palm rotary for the
+coupled pair) and the palm plate reaches the farthest bases; the object's size enters through the contacts,
+on its surface, from which each distal link leaves toward its base, so a larger object spreads the fingers
+wider as on the real hand. A finger that would hide more than ``max_occlusion`` of the object is lowered down
 its side (20 degrees at a time), then lifted away. Every frame goes through the D415 model
 (synth_data.sensor.d415) with the sequence's light, white balance, blur and slow exposure drift.
 
@@ -25,7 +29,9 @@ from synth_data.bop import scene as bop
 from synth_data.objects.model import ObjectModel
 from synth_data.renderer.raycast import Light, RenderResult, cast_target, render
 from synth_data.scene import clutter, motion
+from synth_data.scene.hand_geometry import HAND
 from synth_data.scene.motion import SequenceConfig, Track
+from synth_data.sensor.camera import Camera, load_camera
 from synth_data.sensor.d415 import noisy_depth, noisy_rgb
 from synth_data.sensor.intrinsics import Intrinsics
 
@@ -65,22 +71,6 @@ def proximal_model(length_m: float) -> ObjectModel:
     return _PROXIMALS[steps]
 
 
-def look_at_T_cam_hand(cfg: SequenceConfig, target_height_m: float = 0.05) -> np.ndarray:
-    """The fixed camera: ``camera_distance_m`` from the palm centre at the given elevation and azimuth,
-    looking at the point ``target_height_m`` above the palm, image up = hand z up (OpenCV camera frame)."""
-    el, az = np.radians(cfg.camera_elevation_deg), np.radians(cfg.camera_azimuth_deg)
-    eye = cfg.camera_distance_m * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    z = np.array([0.0, 0.0, target_height_m]) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T_hand_cam = np.eye(4)
-    T_hand_cam[:3, :3] = np.stack([x, y, z], axis=1)
-    T_hand_cam[:3, 3] = eye
-    return np.linalg.inv(T_hand_cam)
-
-
 @dataclass
 class Setup:
     """Everything a frame needs that is fixed for the sequence (built identically in every process)."""
@@ -92,7 +82,7 @@ class Setup:
     T_cam_hand: np.ndarray
     rest: np.ndarray  # (n, 4, 3) rest contact directions per frame
     radius: float
-    base_radius: float
+    base_radius: tuple[float, ...]  # (4,) m: each finger's base from the palm centre, FINGERS order
     palm_half: float
     light: Light
     white_balance: np.ndarray  # (3,)
@@ -115,8 +105,16 @@ class Setup:
         return self.gain0 * (1 + self.cfg.exposure_drift * np.sin(2 * np.pi * t / self.gain_period_s + self.gain_phase))
 
 
-def make_setup(model: ObjectModel, cfg: SequenceConfig, seed: int) -> Setup:
-    """The sequence's fixed parts drawn from ``seed``: motion, rest contacts, light, sensor drift, scene."""
+def make_setup(model: ObjectModel, cfg: SequenceConfig, seed: int, camera: Camera | None = None) -> Setup:
+    """The sequence's fixed parts drawn from ``seed``: motion, rest contacts, light, sensor drift, scene.
+
+    The camera stands where ``camera`` places it and, when it is given, images with its intrinsics; by default
+    it is the camera parameter file's, imaging with ``cfg.intrinsics`` (by default the same file's).
+    """
+    if camera is None:
+        camera = load_camera()
+    else:
+        cfg = replace(cfg, intrinsics=camera.intrinsics)
     centre_obj, radius = model.bounding_sphere
     track = motion.gait_track(cfg, np.random.default_rng([seed, 1]), radius, centre_obj)
     rng = np.random.default_rng([seed, 2])
@@ -129,14 +127,13 @@ def make_setup(model: ObjectModel, cfg: SequenceConfig, seed: int) -> Setup:
     blur, gamma, gain0 = rng.uniform(*s.blur_sigma_px), rng.uniform(*s.gamma), rng.uniform(*s.exposure_gain)
     period, phase = rng.uniform(*cfg.exposure_period_s), rng.uniform(0, 2 * np.pi)
     tex_seed = int(rng.integers(0, 2**31))
-    T_cam_hand = look_at_T_cam_hand(cfg)
+    T_cam_hand = camera.T_cam_hand.copy()
     dirs, reach = motion.finger_contacts(track, rest, cfg.release_factor)
-    base_radius = max(0.04, radius + 0.025)
-    palm_half = base_radius + 0.02
+    base_radius, palm_half = HAND.base_radius_m, HAND.palm_half_m
     tex_rng = np.random.default_rng(tex_seed)
     wall = clutter.textured_plane(clutter.random_texture(tex_rng), side_m=3.0, repeats=6.0, name="wall")
     table = clutter.textured_plane(clutter.random_texture(tex_rng), side_m=3.0, repeats=8.0, name="table")
-    az = np.radians(cfg.camera_azimuth_deg)
+    az = np.radians(camera.placement.azimuth_deg)
     n = np.array([np.cos(az), np.sin(az), 0.0])
     T_hand_wall = np.eye(4)
     T_hand_wall[:3, :3] = np.stack([np.array([-np.sin(az), np.cos(az), 0.0]), [0.0, 0.0, 1.0], n], axis=1)
@@ -185,7 +182,7 @@ def finger_links(setup: Setup, k: int, dirs: np.ndarray, reach: np.ndarray,
 
     Each pad touches the object's surface along its contact direction (times its reach), facing the
     centre; the distal link leaves the contact tangentially toward the finger's base on the palm (on a
-    circle of base_radius at the contact's azimuth, turned with the palm rotary for the coupled pair); the
+    circle of its base_radius at the contact's azimuth, turned with the palm rotary for the coupled pair); the
     proximal link runs from the knuckle to the base and just into the palm plate.
     """
     centre = setup.track.centre_hand[k]
@@ -196,7 +193,7 @@ def finger_links(setup: Setup, k: int, dirs: np.ndarray, reach: np.ndarray,
     for i in np.nonzero(present)[0]:
         d = dirs[i]
         az = np.arctan2(setup.rest[k, i, 1], setup.rest[k, i, 0]) + (rotary if i < 2 else 0.0)
-        base = np.array([setup.base_radius * np.cos(az), setup.base_radius * np.sin(az), 0.0])
+        base = np.array([setup.base_radius[i] * np.cos(az), setup.base_radius[i] * np.sin(az), 0.0])
         contact = centre + d * dist[i]
         u = (base - contact) - d * ((base - contact) @ d)
         if np.linalg.norm(u) < 1e-6:
