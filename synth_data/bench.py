@@ -8,9 +8,8 @@ importing open3d, loading the compiled kernels, building the ray-casting structu
 happens before each worker's first shard is written, so the steady rate counts the pairs of the
 remaining shards over the time from the moment every worker has written one shard to the last shard
 (the shard files' modification times). The workers start up at different times, and while only one
-of them is producing, the window counts one core's rate: with 5 shards of 25 pairs a worker this put
-the cube at 275 pairs/s where 6 shards of 100 gave 432, so a worker's share must be long against that
-skew (hence the defaults). The raw rate (all pairs over generate()'s wall time, start-up included) is
+of them is producing, the window counts one core's rate: short shares understate the rate badly, so a
+worker's share must be long against that skew (hence the defaults). The raw rate (all pairs over generate()'s wall time, start-up included) is
 reported too. Cost per pair in one process: making, stacking and writing 200 pairs with no workers and
 OpenCV on one thread, as in the workers (independent of how the cores scale). Full frame: the object at
 0.5 m in front of a textured background plane, 640 x 480, all threads, median of ``--frames`` renders

@@ -23,8 +23,8 @@ from synth_data.training.shards import DEFLATE, read_npz, write_npz
 FORMAT = "qgait-pairs/1"
 
 PAIR_SHARD_STORED = frozenset({"obs_rgb"})
-"""Pair arrays written uncompressed: the noisy observed colour crop deflates by only ~15 % (49 to 42 KB a pair, for
-0.13 ms a pair with ISA-L). The noisy depth deflates 2.4x (33 to 14 KB) for 0.09 ms and is compressed."""
+"""Pair arrays written uncompressed: the noisy observed colour crop deflates by only about 15 %, not worth its time;
+the noisy depth deflates about 2.4x and is compressed."""
 PAIR_SHARD_LEVEL = 1
 """Deflate level of the other pair arrays (shards.write_npz): the fastest."""
 

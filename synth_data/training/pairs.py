@@ -23,11 +23,11 @@ from synth_data.sensor.d415 import D415Model, noisy_depth, noisy_rgb
 from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 from synth_data.vec3 import norm3, random_rotation, rotvec_matrix
 
-DRAWS = 2
-"""Version of how pairs are drawn from a seed, recorded in a data set's metadata: raised whenever the same seed
-and configuration give other pairs, so that a folder begun by another version is not completed with pairs of
-this one. 1 (no number recorded): sessions 1-3. 2: normal draws from the quantile table, 16-bit dropout
-draws, rotations without scipy, per-face shading in a kernel, convex polyhedra cast analytically."""
+DRAWS = 3
+"""Version of how pairs are drawn from a seed, recorded in a data set's metadata (a folder without it is version 1):
+raised whenever the same seed and configuration give other pairs (other draws, or other occluders such as the
+hand's fingertips when its parameter file changes), so that a folder begun by another version is not completed
+with pairs of this one."""
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 numpy's own ``savez`` stamps each zip entry with the current time, so the same arrays give different
 bytes; here every entry carries a fixed timestamp, so the same seed gives the same file. The .npz is a
 plain zip archive (read by numpy.load and any zip tool); its deflated entries are compressed by ISA-L
-(the ``isal`` package: standard deflate, about 4x faster than zlib at a similar ratio for these arrays),
+(the ``isal`` package: standard deflate, faster than zlib at a similar ratio for these arrays),
 or by zlib where isal is not installed (``DEFLATE`` names which).
 """
 

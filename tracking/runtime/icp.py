@@ -26,9 +26,9 @@ class ICPConfig:
     max_correspondence_m: float = 0.006
     iterations: int = 30
     symmetric_iterations: int = 10  # for symmetric objects, whose ICP rotation is not used: the position converges
-    # in a few iterations, while the rotation depth cannot fix wanders on and kept a sphere's ICP at 30 (8-11 ms)
+    # in a few iterations, while the rotation depth cannot fix wanders on and would keep a sphere's ICP at 30
     relative_rmse: float = 1e-5  # stop once an iteration changes the inlier RMSE (and fitness) by less than this
-    single_thread: bool = False  # repeatable to the bit (open3d on one thread), at ~1 ms more per frame
+    single_thread: bool = False  # repeatable to the bit (open3d on one thread), at a slower frame
     kernel_scale_m: float = 0.003  # Tukey kernel on point-to-plane residuals
     depth_gate_m: float = 0.015  # observed points farther than this from the rendered surface are ignored
     max_points: int = 1200

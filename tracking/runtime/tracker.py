@@ -95,7 +95,7 @@ class Tracker:
         self.workspace = workspace
         self.points, self.normals = self.model.surface_samples(cfg.samples, seed=0)
         self.centre = self.model.bounding_sphere[0]
-        _ = self.model.diameter  # computed (and cached) now rather than in the first frame (~1 s for the sphere)
+        _ = self.model.diameter  # computed (and cached) now rather than in the first frame
         self.light = Light()
         self.rng = np.random.default_rng(0)
         # depth cannot see a symmetric object's rotation; its texture can
@@ -197,7 +197,7 @@ class Tracker:
     # ------------------------------------------------------------------------------------- internals
     def _warm_up(self) -> None:
         """Render the object and run the network once, so that loading the renderer's compiled kernels,
-        building its ray-casting structure (~0.3 s) and the network's first pass happen here and not in the
+        building its ray-casting structure and the network's first pass happen here and not in the
         first tracked frame."""
         T = np.eye(4)
         T[:3, 3] = [0.0, 0.0, 0.5] - self.centre
