@@ -15,7 +15,7 @@ import dataclasses
 import sys
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +26,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["build_dataclass", "load_overrides", "load_section", "read_config_file", "read_toml"]
+__all__ = ["build_dataclass", "load_overrides", "load_section", "load_sections", "parse_override", "read_config_file",
+           "read_toml"]
 
 
 def read_config_file(path: str | Path) -> dict:
@@ -103,6 +104,46 @@ def load_section(path: str | Path, section: str, base: Any, *, nested: Mapping[s
     """``base`` (a dataclass instance) with the values of the file's ``[section]`` table (none: ``base``)."""
     table = read_config_file(path).get(section, {})
     return build_dataclass(type(base), table, source=path, section=section, base=base, nested=nested)
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``section.key=value`` (e.g. a CLI's ``--set object_control.tau_R=0.08``) as (section, key, value); the value
+    in TOML syntax, a bare word taken as a string; InputError when it does not look like that."""
+    lhs, eq, rhs = text.partition("=")
+    section, dot, key = lhs.strip().partition(".")
+    if not eq or not dot or not section or not key.strip():
+        raise InputError(f"override {text!r} must look like section.key=value")
+    try:
+        value = tomllib.loads(f"v = {rhs.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = rhs.strip()
+    return section, key.strip(), value
+
+
+def load_sections(path: str | Path | None, sections: Mapping[str, type], overrides: Sequence[str] = (), *,
+                  bases: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Every config of ``sections`` (table name -> dataclass), each from its table of the file at ``path`` (none:
+    no file), then the ``section.key=value`` overrides, over ``bases[name]`` (default: the class's defaults). A
+    table or an override naming no section is an InputError, as is any key ``build_dataclass`` refuses."""
+    raw: dict[str, dict] = {}
+    source = "defaults"
+    if path is not None:
+        raw = read_config_file(path)
+        source = str(path)
+    unknown = sorted(set(raw) - set(sections))
+    if unknown:
+        raise InputError(f"{source}: unknown table(s) {unknown}; known: {sorted(sections)}")
+    raw = {name: dict(table) for name, table in raw.items()}
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section not in sections:
+            raise InputError(f"override {text!r}: unknown section {section!r}; known: {sorted(sections)}")
+        raw.setdefault(section, {})[key] = value
+    if overrides:
+        source = f"{source} + overrides"
+    bases = bases or {}
+    return {name: build_dataclass(cls, raw.get(name, {}), source=source, section=name, base=bases.get(name))
+            for name, cls in sections.items()}
 
 
 def load_overrides(path: str | Path, section: str, allowed: set[str]) -> dict:

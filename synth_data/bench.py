@@ -3,18 +3,17 @@
     python -m synth_data.bench [--repeats 3] [--workers 2] [--out runs/bench/render.json]
 
 Pairs per second: ``synth_data.training.dataset.generate`` makes a data set of ``--shards-per-worker`` shards
-of ``--shard-size`` pairs per worker into a temporary folder. Process start-up (spawning workers,
-importing open3d, loading the compiled kernels, building the ray-casting structures and the pools)
-happens before each worker's first shard is written, so the steady rate counts the pairs of the
-remaining shards over the time from the moment every worker has written one shard to the last shard
-(the shard files' modification times). The workers start up at different times, and while only one
-of them is producing, the window counts one core's rate: short shares understate the rate badly, so a
-worker's share must be long against that skew (hence the defaults). The raw rate (all pairs over generate()'s wall time, start-up included) is
-reported too. Cost per pair in one process: making, stacking and writing 200 pairs with no workers and
-OpenCV on one thread, as in the workers (independent of how the cores scale). Full frame: the object at
-0.5 m in front of a textured background plane, 640 x 480, all threads, median of ``--frames`` renders
-after a warm-up. Each figure is the median of ``--repeats`` runs. The results and the configuration go
-to ``--out`` (JSON, written atomically).
+of ``--shard-size`` pairs per worker into a temporary folder. Process start-up (spawning workers, importing
+open3d, loading the compiled kernels, building the ray-casting structures and the pools) happens before each
+worker's first shard is written, so the steady rate counts the pairs of the remaining shards over the time
+from the moment every worker has written one shard to the last shard (the shard files' modification times).
+The workers start up at different times, and while only one of them is producing, the window counts one core's
+rate: short shares understate the rate badly, so a worker's share must be long against that skew (hence the
+defaults). The raw rate (all pairs over generate()'s wall time, start-up included) is reported too. Cost per
+pair in one process: making, stacking and writing 200 pairs with no workers and OpenCV on one thread, as in
+the workers (independent of how the cores scale). Full frame: the object at 0.5 m in front of a textured
+background plane, 640 x 480, all threads, median of ``--frames`` renders after a warm-up. Each figure is the
+median of ``--repeats`` runs. The results and the configuration go to ``--out`` (JSON, written atomically).
 """
 
 from __future__ import annotations

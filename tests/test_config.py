@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from qgait.config import build_dataclass, load_overrides, load_section
+from qgait.config import build_dataclass, load_overrides, load_section, load_sections, parse_override
 from qgait.errors import InputError
 
 
@@ -88,3 +88,27 @@ def test_load_section_and_load_overrides(tmp_path):
     assert load_overrides(path, "s", {"name", "pair"}) == {"name": "z", "pair": (4, 5)}
     with pytest.raises(InputError, match=r"c\.toml\.missing: configuration file not found"):
         load_section(tmp_path / "c.toml.missing", "s", Outer("a"))
+
+
+def test_parse_override():
+    assert parse_override("s.ratio=0.25") == ("s", "ratio", 0.25)
+    assert parse_override("s.pair = [1, 2]") == ("s", "pair", [1, 2])
+    assert parse_override("s.name=word") == ("s", "name", "word")
+    for bad in ("s=1", "ratio", ".x=1", "s.=1"):
+        with pytest.raises(InputError, match="must look like section.key=value"):
+            parse_override(bad)
+
+
+def test_load_sections(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[outer]\nname = "z"\n[inner]\ngain = 3\n')
+    sections = {"outer": Outer, "inner": Inner}
+    got = load_sections(path, sections, ["inner.count=4", "outer.ratio=1"])
+    assert got == {"outer": Outer("z", ratio=1.0), "inner": Inner(3.0, 4)}
+    assert load_sections(None, {"inner": Inner}, bases={"inner": Inner(1.0)}) == {"inner": Inner(1.0)}
+    with pytest.raises(InputError, match=r"c\.toml: unknown table\(s\) \['inner'\]"):
+        load_sections(path, {"outer": Outer})
+    with pytest.raises(InputError, match=r"override 'x.y=1': unknown section 'x'"):
+        load_sections(path, sections, ["x.y=1"])
+    with pytest.raises(InputError, match=r"c\.toml \+ overrides: \[inner\] count = 'many': expected an integer"):
+        load_sections(path, sections, ["inner.count=many"])

@@ -8,9 +8,10 @@ from synth_data.objects import procedural
 from synth_data.objects.model import ObjectModel
 from synth_data.renderer.raycast import crop_window, render, render_crop, sample_texture
 from synth_data.scene import clutter
-from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
+from synth_data.sensor.intrinsics import Intrinsics
 
-CAM = D415_640x480  # fx = fy = 615, cx = 319.5, cy = 239.5, 640 x 480
+CAM = Intrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
+"""The tests' own camera (a D415-like one, not read from the camera file): the numbers below are worked out for it."""
 SMALL = Intrinsics(fx=300.0, fy=300.0, cx=79.5, cy=59.5, width=160, height=120)
 
 
@@ -276,7 +277,7 @@ def test_a_background_texture_sampled_last_gives_the_image_sampled_at_once():
     rng = np.random.default_rng(11)
     cube, finger = procedural.make_cube(), clutter.finger_model()
     bg = clutter.textured_plane(clutter.random_texture(rng))
-    cam = D415_640x480.crop(250, 170, 140, 128)
+    cam = CAM.crop(250, 170, 140, 128)
     for _ in range(5):
         T = np.eye(4)
         T[:3, :3] = Rotation.random(random_state=rng).as_matrix()

@@ -21,13 +21,14 @@ from synth_data.objects.mesh import load_model
 from synth_data.renderer.raycast import crop_window, render, render_crop
 from synth_data.scene import clutter
 from synth_data.sensor.d415 import noisy_depth, noisy_rgb
-from synth_data.sensor.intrinsics import D415_640x480
+from synth_data.sensor.intrinsics import Intrinsics
 from tracking.runtime.frame import Frame, crop_frame
 from tracking.runtime.icp import ICPConfig
 from tracking.runtime.model_card import CARD_NAME, WEIGHTS_NAME
 from tracking.runtime.tracker import PoseEstimate, Tracker, TrackerConfig
 
-CAM = D415_640x480
+CAM = Intrinsics(fx=615.0, fy=615.0, cx=319.5, cy=239.5, width=640, height=480)
+"""The tests' own D415-like camera (not the camera file's): the window sizes below are worked out for it."""
 ROOT = Path(__file__).resolve().parents[1]
 TRAINED = ROOT / "models" / "cube"
 DT = 1 / 60

@@ -26,7 +26,7 @@ import numpy as np
 from scipy import special
 
 from synth_data.sensor import kernels as noise_kernels
-from synth_data.sensor.intrinsics import Intrinsics
+from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ class D415Model:
     """Parameters of the D415 sensor model (SI units; pixel sizes are in full-resolution sensor pixels)."""
 
     baseline_m: float = 0.055
-    focal_px: float = 615.0
+    focal_px: float = D415_640x480.fx  # of the depth, aligned to the colour stream: the camera file's fx
     subpixel_rms: float = 0.2
     correlated_fraction: float = 0.5  # share of the noise variance that is spatially correlated
     correlation_px: float = 6.0  # correlation length of that part
