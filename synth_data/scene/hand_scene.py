@@ -243,7 +243,8 @@ _STATIC: dict = {}
 
 def static_layer(setup: Setup) -> RenderResult:
     """The palm, hand body, table and wall rendered once per process (they never move)."""
-    key = (setup.seed, json.dumps(setup.cfg.to_dict(), sort_keys=True, default=str), setup.model.uid)
+    key = (setup.seed, json.dumps(setup.cfg.to_dict(), sort_keys=True, default=str), setup.model.uid,
+           setup.T_cam_hand.tobytes())
     if key not in _STATIC:
         _STATIC.clear()
         models, poses = zip(*setup.statics, strict=True)
