@@ -3,10 +3,13 @@
     python synth_data/render.py --mesh bunny.obj --out data/bunny --pairs 20000 --workers 2
     python synth_data/render.py --mesh duck.ply --units mm --out data/duck --preview 8
     python synth_data/render.py --mesh cube --sequence --frames 600 --out data/cube_seq
+    python synth_data/render.py --mesh bunny.obj --out s3://bucket/bunny --pairs 200000 --ray auto
 
 Pairs go to DIR/shard_NNNNN.npz with DIR/metadata.json (the configuration used); ``--preview N`` writes
-DIR/preview.png, a contact sheet of N pairs; ``--sequence`` writes a BOP-format scene (see
-synth_data.bop.sequence). Exit code 2 on bad input, with one message saying what to fix.
+DIR/preview.png, a contact sheet of N pairs; ``--ray [ADDRESS]`` renders the pairs as Ray tasks on a local
+instance or a running cluster, into a folder or an fsspec URL (see synth_data.training.ray_render);
+``--sequence`` writes a BOP-format scene (see synth_data.bop.sequence). Exit code 2 on bad input, with one
+message saying what to fix.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The render CLI's arguments."""
     p = argparse.ArgumentParser(prog="synth_data/render.py", description=__doc__.split("\n\n")[0])
     add_mesh_arguments(p)
-    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--out", required=True, help="output folder (with --ray --pairs also an fsspec URL: s3://...)")
     p.add_argument("--pairs", type=int, default=0, help="number of training pairs to make")
     p.add_argument("--preview", type=int, default=0, help="write a contact sheet of this many pairs")
     p.add_argument("--sequence", action="store_true", help="write a BOP-format tracking sequence instead")
@@ -56,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", type=Path, help="TOML or YAML file of PairConfig/SequenceConfig values")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--ray", nargs="?", const="", metavar="ADDRESS",
+                   help="render the pairs as Ray tasks: on a local instance of --workers CPUs, or on the running "
+                        "cluster at ADDRESS (auto, HOST:PORT, ray://HOST:10001); needs pip install 'qgait[cluster]'")
     return p
 
 
@@ -72,6 +78,13 @@ def pair_config(args: argparse.Namespace) -> PairConfig:
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     args = build_parser().parse_args(argv)
+    out_url, args.out = args.out, Path(args.out)
+    if "://" in out_url and (args.ray is None or args.preview or args.sequence):
+        raise InputError(f"--out {out_url}: a URL is for --pairs with --ray; give a local folder otherwise")
+    if args.ray is not None:
+        from synth_data.training.ray_render import import_ray
+
+        import_ray()  # before any work: without Ray installed, one line saying how to install it
     for flag in ("pairs", "preview", "frames", "shard_size", "workers"):
         if getattr(args, flag) < 0:
             raise InputError(f"--{flag.replace('_', '-')} {getattr(args, flag)} must not be negative")
@@ -106,8 +119,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.shard_size < 1:
             raise InputError("--shard-size must be at least 1")
         spec = DatasetSpec(n_pairs=args.pairs, seed=args.seed, shard_size=args.shard_size, cfg=cfg)
-        generate(model, args.out, spec, workers=args.workers, progress=not args.quiet)
-        print(f"wrote {args.pairs} pairs to {args.out}")
+        if args.ray is not None:
+            from synth_data.training.ray_render import generate_ray
+
+            generate_ray(model, out_url, spec, address=args.ray or None, workers=max(args.workers, 1),
+                         progress=not args.quiet)
+        else:
+            generate(model, args.out, spec, workers=args.workers, progress=not args.quiet)
+        print(f"wrote {args.pairs} pairs to {out_url if '://' in out_url else args.out}")
     return 0
 
 

@@ -2,6 +2,11 @@
 
 Shard k holds pairs drawn from ``numpy.random.default_rng([seed, k])``, so the same seed gives the same
 bytes whatever the number of workers, and an interrupted run resumes by making only the missing shards.
+
+A set is whole when its metadata.json names shards that all exist. The local pool (:func:`generate`) writes
+metadata.json first and its readers check every shard; a set rendered elsewhere (synth_data.training.ray_render,
+where a reader may be another machine) records its settings in metadata.pending.json while it runs and writes
+metadata.json last. Either kind of run completes a set the other began, after checking the settings match.
 """
 
 from __future__ import annotations
@@ -21,6 +26,9 @@ from synth_data.training.pairs import DRAWS, PairConfig, PairMaker, stack_pairs,
 from synth_data.training.shards import DEFLATE, read_npz, write_npz
 
 FORMAT = "qgait-pairs/1"
+META_NAME = "metadata.json"
+PENDING_NAME = "metadata.pending.json"
+"""The settings of a set still being rendered where metadata.json is written last (removed once it is)."""
 
 PAIR_SHARD_STORED = frozenset({"obs_rgb"})
 """Pair arrays written uncompressed: the noisy observed colour crop deflates by only about 15 %, not worth its time;
@@ -73,14 +81,42 @@ def _init_worker(model: ObjectModel, cfg: PairConfig, seed: int, pool: bool = Fa
     _WORKER["maker"] = PairMaker(model, cfg, seed)
 
 
+def draw_shard(maker: PairMaker, seed: int, index: int, size: int) -> dict[str, np.ndarray]:
+    """The stacked pairs of shard ``index`` of a set of seed ``seed``."""
+    rng = np.random.default_rng([seed, index])
+    return stack_pairs([maker.make(rng) for _ in range(size)])
+
+
+def write_shard(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write a shard's arrays (atomically) as every writer of pair sets stores them."""
+    write_npz(path, arrays, level=PAIR_SHARD_LEVEL, stored=PAIR_SHARD_STORED)
+
+
 def _make_shard(job: tuple[int, int, int, str]) -> int:
     """Draw and write one shard (index, size, seed, path); returns its number of pairs."""
     index, size, seed, path = job
-    rng = np.random.default_rng([seed, index])
-    maker: PairMaker = _WORKER["maker"]
-    write_npz(path, stack_pairs([maker.make(rng) for _ in range(size)]), level=PAIR_SHARD_LEVEL,
-              stored=PAIR_SHARD_STORED)
+    write_shard(path, draw_shard(_WORKER["maker"], seed, index, size))
     return size
+
+
+def check_settings(text: str, meta: dict, where: str, folder: str) -> None:
+    """Raise InputError unless ``text`` (the metadata file ``where`` of the set in ``folder``) records the settings
+    of ``meta``."""
+    import json
+
+    try:
+        old = json.loads(text)
+    except ValueError:
+        raise InputError(f"{where}: not valid JSON; remove the folder or pick another --out") from None
+    if old != json_round_trip(meta):  # compare as JSON: tuples in the config read back as lists
+        raise InputError(f"{folder}: holds pairs made with other settings (object, seed, size, "
+                         "config or the version of the pair draws differ); use a new --out folder or delete this one")
+
+
+def missing_shards(spec: DatasetSpec, meta: dict, exists) -> list[tuple[int, int, str]]:
+    """(index, size, file name) of each shard of the set that ``exists(name)`` says is not written yet."""
+    return [(k, n, name) for k, (n, name) in enumerate(zip(spec.shard_sizes(), meta["shards"], strict=True))
+            if not exists(name)]
 
 
 def generate(model: ObjectModel, out: str | Path, spec: DatasetSpec, workers: int = 2,
@@ -88,24 +124,17 @@ def generate(model: ObjectModel, out: str | Path, spec: DatasetSpec, workers: in
     """Make (or complete) the data set in ``out``; returns its metadata. Existing shards are kept."""
     out = Path(out)
     meta = metadata(model, spec)
-    meta_path = out / "metadata.json"
-    if meta_path.exists():
-        import json
-
-        try:
-            old = json.loads(meta_path.read_text())
-        except ValueError:
-            raise InputError(f"{meta_path}: not valid JSON; remove the folder or pick another --out") from None
-        if old != json_round_trip(meta):  # compare as JSON: tuples in the config read back as lists
-            raise InputError(f"{out}: holds pairs made with other settings (object, seed, size, config or the "
-                             "version of the pair draws differ); use a new --out folder or delete this one")
+    meta_path, pending = out / META_NAME, out / PENDING_NAME
+    for path in (meta_path, pending):
+        if path.exists():
+            check_settings(path.read_text(), meta, str(path), str(out))
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(".*.tmp*"):  # temporary files of qgait.io.atomic_write
         stale.unlink()
     write_json(meta_path, meta)
-    jobs = [(k, n, spec.seed, str(out / name)) for k, (n, name) in enumerate(zip(spec.shard_sizes(), meta["shards"],
-                                                                                strict=True))
-            if not (out / name).exists()]
+    pending.unlink(missing_ok=True)
+    jobs = [(k, n, spec.seed, str(out / name))
+            for k, n, name in missing_shards(spec, meta, lambda name: (out / name).exists())]
     done = spec.n_pairs - sum(j[1] for j in jobs)
     bar = tqdm(total=spec.n_pairs, initial=done, unit="pair", desc=f"pairs {model.name}", disable=not progress)
     if workers <= 1 or len(jobs) <= 1:
@@ -121,14 +150,22 @@ def generate(model: ObjectModel, out: str | Path, spec: DatasetSpec, workers: in
     return meta
 
 
+def no_metadata_error(folder: str | Path) -> InputError:
+    """The error for a folder without metadata.json: a set still being rendered, or no set at all."""
+    if (Path(folder) / PENDING_NAME).exists():
+        return InputError(f"{folder}: the pairs are still being rendered (or the run stopped); run the same "
+                          "render command again to finish the data set")
+    return InputError(f"{folder}: no metadata.json; make pairs with synth_data/render.py --pairs N --out DIR")
+
+
 def iter_pairs(folder: str | Path) -> Iterator[dict[str, np.ndarray]]:
     """Yield each shard of a data set as arrays, depth converted back to float32 metres."""
     import json
 
     folder = Path(folder)
-    meta_path = folder / "metadata.json"
+    meta_path = folder / META_NAME
     if not meta_path.exists():
-        raise InputError(f"{folder}: no metadata.json; make pairs with synth_data/render.py --pairs N --out DIR")
+        raise no_metadata_error(folder)
     meta = json.loads(meta_path.read_text())
     for name in meta["shards"]:
         path = folder / name
