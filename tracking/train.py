@@ -4,12 +4,15 @@
     python -m tracking.train --mesh ../shared/meshes/lm_duck/duck.ply --units mm --out models/lm_duck
     python -m tracking.train --data data/bunny_pairs --mesh bunny.obj --out models/bunny
     python -m tracking.train --mesh cube --out models/cube --resume
+    torchrun --nproc-per-node 2 -m tracking.train --data data/bunny_pairs --mesh bunny.obj --out models/bunny
 
 On-the-fly mode renders fresh pairs in ``--workers`` background processes while the network trains,
 each chunk of pairs seeded from (seed, chunk index) so a run is reproducible and resumable; ``--data``
 trains from shards made by synth_data/render.py. Adam with a cosine learning-rate schedule, a held-out
 validation set drawn from a separate seed stream, a checkpoint every epoch, a log of train and
 validation loss (train_log.csv), the configuration used (train_config.json), and the model card.
+Under torchrun the ranks train one model with DistributedDataParallel, ``--batch`` being the global batch
+(see tracking.distributed); rank 0 writes the outputs, and a checkpoint resumes under any number of ranks.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ from qgait.io import write_json
 from synth_data.objects.model import ObjectModel
 from synth_data.render import add_mesh_arguments, model_from_args
 from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
+from tracking import distributed
+from tracking.distributed import SINGLE, Dist
 from tracking.runtime.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME
 from tracking.runtime.network import NetConfig, TrackNet, count_parameters, encode_rgbd
 
@@ -99,14 +104,9 @@ def prepare_batch(chunk: dict[str, np.ndarray], idx: np.ndarray, model_centre: n
 
 def load_shards(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm)."""
-    import json
-
     from synth_data.training.shards import read_npz
 
-    meta_path = folder / "metadata.json"
-    if not meta_path.is_file():
-        raise InputError(f"{folder}: no metadata.json; make pairs with synth_data/render.py --pairs N --out DIR")
-    meta = json.loads(meta_path.read_text())
+    meta = _shard_metadata(folder)
     chunks = []
     for name in meta["shards"]:
         if not (folder / name).is_file():
@@ -126,12 +126,13 @@ def evaluate_net(net: TrackNet, val: dict[str, np.ndarray], centre: np.ndarray, 
                  cfg: NetConfig) -> dict[str, float]:
     """Validation loss and the mean translation (mm) and rotation (deg) error of the predicted correction."""
     net.eval()
+    device = next(net.parameters()).device
     losses, t_err, r_err = [], [], []
     with torch.inference_mode():
         for start in range(0, len(val["d_t"]), 128):
             idx = np.arange(start, min(start + 128, len(val["d_t"])))
             ren, obs, t, r = prepare_batch(val, idx, centre, diameter, cfg)
-            pt, pr = net(ren, obs)
+            pt, pr = (x.cpu() for x in net(ren.to(device), obs.to(device)))
             losses.append(float(((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()) * len(idx))
             t_err.append(torch.linalg.norm((pt - t) * cfg.max_translation_m, dim=1).numpy())
             from scipy.spatial.transform import Rotation
@@ -147,17 +148,20 @@ def evaluate_net(net: TrackNet, val: dict[str, np.ndarray], centre: np.ndarray, 
 
 class PairFeed:
     """Batches for training: from a fixed in-memory set, or from chunks rendered in background processes
-    into a replay buffer (the trainer never waits while the buffer holds data)."""
+    into a replay buffer (the trainer never waits while the buffer holds data). Of several ranks, each renders
+    its own chunks (every ``world``-th index from ``first_chunk`` + its rank) and draws ``batch // world`` pairs."""
 
     def __init__(self, model: ObjectModel, pair_cfg: PairConfig, cfg: TrainConfig, first_chunk: int,
-                 fixed: dict[str, np.ndarray] | None = None):
+                 fixed: dict[str, np.ndarray] | None = None, dist: Dist = SINGLE):
         self.cfg, self.fixed, self.next_chunk = cfg, fixed, first_chunk
+        self.batch_size, self.chunks = cfg.batch // dist.world, iter(range(first_chunk + dist.rank, VAL_STREAM,
+                                                                          dist.world))
         self.buffer: deque[dict[str, np.ndarray]] = deque(maxlen=cfg.buffer_chunks)
         self.pool = self.results = None
         if fixed is None:
             ctx = mp.get_context("spawn")
             self.pool = ctx.Pool(cfg.workers, initializer=_init_generator, initargs=(model, pair_cfg, cfg.seed))
-            jobs = ((k, cfg.chunk_pairs, cfg.seed) for k in range(first_chunk, VAL_STREAM))
+            jobs = ((k, cfg.chunk_pairs, cfg.seed) for k in range(first_chunk + dist.rank, VAL_STREAM, dist.world))
             self.results = self.pool.imap(_make_chunk, jobs)
 
     def _pull(self, block: bool) -> None:
@@ -168,16 +172,16 @@ class PairFeed:
             except mp.TimeoutError:
                 return
             self.buffer.append(chunk)
-            self.next_chunk += 1
+            self.next_chunk = next(self.chunks) + 1  # one past the index of the chunk just taken
             block = False
 
     def batch(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A random batch of pairs."""
         if self.fixed is not None:
-            return take(self.fixed, rng.integers(0, len(self.fixed["d_t"]), self.cfg.batch))
+            return take(self.fixed, rng.integers(0, len(self.fixed["d_t"]), self.batch_size))
         self._pull(block=not self.buffer)
         sizes = np.array([len(c["d_t"]) for c in self.buffer])
-        which = rng.choice(len(sizes), self.cfg.batch, p=sizes / sizes.sum())
+        which = rng.choice(len(sizes), self.batch_size, p=sizes / sizes.sum())
         parts = [take(self.buffer[k], rng.integers(0, sizes[k], int((which == k).sum())))
                  for k in np.unique(which)]
         return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
@@ -238,9 +242,27 @@ def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:
     return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
+def _read_checkpoint(ckpt_path: Path, out: Path, run_config: dict, resume: bool) -> dict | str | None:
+    """The checkpoint to resume from (None for a fresh run), or the message of the InputError to raise."""
+    if resume:
+        if not ckpt_path.is_file():
+            return f"{ckpt_path}: no checkpoint to resume from; run without --resume"
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if not same_run(ckpt["run_config"], run_config):
+            return (f"{ckpt_path}: the checkpoint was made with another configuration; use the same "
+                    f"flags as before (only --epochs may change; see {out / 'train_config.json'}) or a new --out")
+        return ckpt
+    if ckpt_path.exists():
+        return f"{out}: holds a checkpoint of an earlier run; add --resume to continue it, or choose a new --out"
+    return None
+
+
 def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
-          mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
-    """Train (or resume) a tracker for ``model`` into ``out``; returns the model card."""
+          mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True,
+          dist: Dist = SINGLE) -> dict | None:
+    """Train (or resume) a tracker for ``model`` into ``out``; returns the model card (None on ranks other than
+    0 of a run of several, ``dist``: they train and rank 0 writes)."""
+    distributed.check_batch(cfg.batch, dist)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     ckpt_path = out / "checkpoint.pt"
@@ -249,18 +271,16 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
                            "symmetric": model.symmetric, **mesh_flags},
                   "data": str(data) if data else None}
     net = TrackNet(net_cfg)
+    module = distributed.wrap(net, dist)  # net itself in one process
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = cfg.epochs * cfg.steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: cosine_lr(step, total, cfg.lr, cfg.lr_min) / cfg.lr)
     epoch, next_chunk, elapsed, log_rows = 0, 0, 0.0, []
-    if resume:
-        if not ckpt_path.is_file():
-            raise InputError(f"{ckpt_path}: no checkpoint to resume from; run without --resume")
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if not same_run(ckpt["run_config"], run_config):
-            raise InputError(f"{ckpt_path}: the checkpoint was made with another configuration; use the same "
-                             f"flags as before (only --epochs may change; see {out / 'train_config.json'}) "
-                             "or a new --out")
+    # rank 0 reads the checkpoint and the others get it from rank 0 (their disks need not hold the folder)
+    ckpt = distributed.broadcast(dist, _read_checkpoint(ckpt_path, out, run_config, resume) if dist.main else None)
+    if isinstance(ckpt, str):
+        raise InputError(ckpt)
+    if ckpt is not None:
         net.load_state_dict(ckpt["net"])
         opt.load_state_dict(ckpt["opt"])
         # the schedule is a function of the step count and the run's length: a run extended by --epochs
@@ -269,75 +289,110 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
         for group in opt.param_groups:
             group["lr"] = cosine_lr(sched.last_epoch, total, cfg.lr, cfg.lr_min)
         epoch, next_chunk, elapsed, log_rows = ckpt["epoch"], ckpt["next_chunk"], ckpt["elapsed"], ckpt["log"]
-    elif ckpt_path.exists():
-        raise InputError(f"{out}: holds a checkpoint of an earlier run; add --resume to continue it, "
-                         "or choose a new --out")
 
     centre, diameter = model.bounding_sphere[0], model.diameter
-    fixed = None
+    fixed = feed = val = None
     if data is not None:
-        meta, arrays = load_shards(data)
+        if dist.world == 1:
+            meta, arrays = load_shards(data)
+        else:
+            meta = _shard_metadata(data)
         if meta["object"]["sha256"] != model.sha256:
             raise InputError(f"{data}: the pairs were made from another mesh (sha256 differs from {model.source})")
-        n_val = max(1, min(cfg.val_pairs, len(arrays["d_t"]) // 10))
-        val, fixed = take(arrays, np.arange(n_val)), take(arrays, np.arange(n_val, len(arrays["d_t"])))
-    else:
+        n_pairs = meta["n_pairs"] if dist.world > 1 else len(arrays["d_t"])
+        n_val = max(1, min(cfg.val_pairs, n_pairs // 10))
+        if dist.world == 1:
+            val, fixed = take(arrays, np.arange(n_val)), take(arrays, np.arange(n_val, len(arrays["d_t"])))
+        else:
+            feed = distributed.ShardSplit(data, meta, n_val, cfg.batch, dist)
+            val = distributed.load_validation(data, meta, n_val) if dist.main else None
+    elif dist.main:
         _init_generator(model, pair_cfg, cfg.seed)
         n_chunks = -(-cfg.val_pairs // cfg.chunk_pairs)
         parts = [_make_chunk((VAL_STREAM + k, cfg.chunk_pairs, cfg.seed)) for k in range(n_chunks)]
         val = {k: np.concatenate([p[k] for p in parts])[:cfg.val_pairs] for k in parts[0]}
-    out.mkdir(parents=True, exist_ok=True)  # only now: a bad --data leaves nothing behind
-    write_json(out / "train_config.json", run_config)
-    feed = PairFeed(model, pair_cfg, cfg, next_chunk, fixed)
-    rng = np.random.default_rng([cfg.seed, 99, epoch])
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)  # only now: a bad --data leaves nothing behind
+        write_json(out / "train_config.json", {**run_config, "world_size": dist.world} if dist.world > 1
+                   else run_config)
+    if feed is None:
+        feed = PairFeed(model, pair_cfg, cfg, next_chunk, fixed, dist)
+    # the global batch's indices: one stream on every rank for shards (each rank takes its own pairs of it),
+    # a stream of its own for each rank's replay buffer
+    rank_stream = [dist.rank] if dist.world > 1 and data is None else []
+    rng = np.random.default_rng([cfg.seed, 99, epoch, *rank_stream])
     try:
         while epoch < cfg.epochs:
             t0 = time.time()
-            net.train()
+            module.train()
             running = []
-            bar = tqdm(range(cfg.steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
-                       leave=False)
+            bar = tqdm(range(cfg.steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                       disable=not progress or not dist.main, leave=False)
             for _ in bar:
-                ren, obs, t, r = prepare_batch(feed.batch(rng), slice(None), centre, diameter, net_cfg)
-                pt, pr = net(ren, obs)
-                loss = ((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()
+                ren, obs, t, r = (x.to(dist.device) for x in prepare_batch(feed.batch(rng), slice(None), centre,
+                                                                           diameter, net_cfg))
+                pt, pr = module(ren, obs)
+                if dist.world == 1:
+                    loss = ((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()
+                else:
+                    loss = distributed.local_loss(pt, t, pr, r, cfg.batch, dist)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 sched.step()
-                running.append(loss.item())
+                # the global batch's loss: in one process the loss itself, of several the mean of the ranks' shares
+                running.append(loss.item() if dist.world == 1 else
+                               distributed.all_reduce(dist, loss.item()) / dist.world)
                 bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}")
             epoch += 1
             elapsed += time.time() - t0
+            chunks = int(distributed.all_reduce(dist, feed.next_chunk, op="max"))
+            if not dist.main:
+                continue
             row = {"epoch": epoch, "train_loss": float(np.mean(running)), **evaluate_net(net, val, centre, diameter,
                                                                                           net_cfg),
-                   "lr": sched.get_last_lr()[0], "elapsed_s": elapsed, "chunks_rendered": feed.next_chunk}
+                   "lr": sched.get_last_lr()[0], "elapsed_s": elapsed, "chunks_rendered": chunks}
             log_rows.append(row)
             print(f"epoch {epoch}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
                   f"({row['val_trans_mm']:.2f} mm, {row['val_rot_deg']:.2f} deg)  {elapsed / 60:.1f} min", flush=True)
             _write_log(out / "train_log.csv", log_rows)
             tmp = out / "checkpoint.pt.partial"
             torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "epoch": epoch, "next_chunk": feed.next_chunk, "elapsed": elapsed, "log": log_rows,
-                        "run_config": run_config}, tmp)
+                        "epoch": epoch, "next_chunk": chunks, "elapsed": elapsed, "log": log_rows,
+                        "run_config": run_config, "world_size": dist.world}, tmp)
             os.replace(tmp, ckpt_path)
     finally:
         feed.close()
-    return _finish(out, net, model, mesh_flags, net_cfg, pair_cfg, cfg, log_rows, feed.next_chunk, data,
-                   None if fixed is None else len(fixed["d_t"]))
+    if not dist.main:
+        return None
+    return _finish(out, net, model, mesh_flags, net_cfg, pair_cfg, cfg, log_rows, log_rows[-1]["chunks_rendered"],
+                   data, None if data is None else n_pairs - n_val, dist.world)
+
+
+def _shard_metadata(folder: Path) -> dict:
+    """The metadata of a shard data set (InputError when there is none)."""
+    import json
+
+    from synth_data.training.dataset import META_NAME, no_metadata_error
+
+    if not (folder / META_NAME).is_file():
+        raise no_metadata_error(folder)
+    return json.loads((folder / META_NAME).read_text())
 
 
 def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig,
             pair_cfg: PairConfig, cfg: TrainConfig, log_rows: list[dict], chunks: int, data: Path | None,
-            n_fixed: int | None) -> dict:
-    """Write the weights (float16) and the model card from a training log; returns the card."""
+            n_fixed: int | None, world_size: int = 1) -> dict:
+    """Write the weights (float16) and the model card from a training log; returns the card. ``world_size``:
+    the number of ranks (processes) that trained the last epochs."""
     last = log_rows[-1]
     figures = {"training_time_s": last["elapsed_s"], "epochs_completed": last["epoch"],
                "final_train_loss": last["train_loss"], "val_loss": last["val_loss"],
                "val_trans_mm": last["val_trans_mm"], "val_rot_deg": last["val_rot_deg"],
                "pairs_seen": last["epoch"] * cfg.steps_per_epoch * cfg.batch,
                "pairs_rendered": chunks * cfg.chunk_pairs if data is None else n_fixed,
-               "validation": "held-out pairs from a separate seed stream, never trained on"}
+               "validation": "held-out pairs from a separate seed stream, never trained on",
+               "world_size": world_size}
     tmp = out / (WEIGHTS_NAME + ".partial")
     torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, tmp)
     os.replace(tmp, out / WEIGHTS_NAME)
@@ -403,7 +458,8 @@ def export_checkpoint(out: Path) -> dict:
                        symmetric=bool(spec.get("symmetric", source == "sphere")))
     net = TrackNet(net_cfg)
     net.load_state_dict(ckpt["net"])
-    return _finish(out, net, model, flags, net_cfg, pair_cfg, cfg, ckpt["log"], ckpt["next_chunk"], None, None)
+    return _finish(out, net, model, flags, net_cfg, pair_cfg, cfg, ckpt["log"], ckpt["next_chunk"], None, None,
+                   ckpt.get("world_size", 1))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -411,6 +467,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     args = build_parser().parse_args(argv)
     if args.export:
+        if not distributed.from_env().main:
+            return 0
         card = export_checkpoint(args.out)
         print(f"exported {args.out / WEIGHTS_NAME} after {card['training']['epochs_completed']} epochs")
         return 0
@@ -435,8 +493,15 @@ def main(argv: list[str] | None = None) -> int:
     pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
                           max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
     mesh_flags = {"units_flag": args.units, "scale_flag": args.scale, "size_flag": args.size}
-    card = train(model, args.out, cfg, net_cfg, pair_cfg, mesh_flags, data=args.data, resume=args.resume,
-                 progress=not args.quiet)
+    dist = distributed.from_env()  # several ranks under torchrun, else one
+    distributed.init(dist)
+    try:
+        card = train(model, args.out, cfg, net_cfg, pair_cfg, mesh_flags, data=args.data, resume=args.resume,
+                     progress=not args.quiet, dist=dist)
+    finally:
+        distributed.shutdown(dist)
+    if card is None:  # a rank other than 0: it trained, rank 0 wrote
+        return 0
     t = card["training"]
     print(f"wrote {args.out / WEIGHTS_NAME} and {args.out / CARD_NAME}: {t['training_time_s'] / 60:.1f} min, "
           f"validation {t['val_trans_mm']:.2f} mm / {t['val_rot_deg']:.2f} deg")
