@@ -208,3 +208,36 @@ def test_torchrun_two_ranks_give_the_loss_of_one_and_resume_across_world_sizes(s
         assert x[1][key] == pytest.approx(y[1][key], rel=1e-4), key
     assert json.loads((one_then_two / "card.json").read_text())["training"]["world_size"] == 2
     assert json.loads((two_then_one / "card.json").read_text())["training"]["world_size"] == 1
+
+
+def _fly_rank(rank: int, port: int, out: str) -> None:
+    """One rank of a tiny on-the-fly run (small chunks and validation set, which the CLI does not expose)."""
+    from synth_data.objects.mesh import load_model
+    from synth_data.training.pairs import PairConfig
+    from tracking.runtime.network import NetConfig
+    from tracking.train import TrainConfig, train
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE="2", RANK=str(rank),
+                      LOCAL_RANK=str(rank), QGAIT_DIST_BACKEND="gloo")
+    dist = distributed.from_env()
+    distributed.init(dist)
+    net_cfg = NetConfig()
+    pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
+                          max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
+    cfg = TrainConfig(epochs=1, steps_per_epoch=2, batch=4, chunk_pairs=2, buffer_chunks=4, val_pairs=2, workers=1)
+    try:
+        train(load_model("cube"), Path(out), cfg, net_cfg, pair_cfg,
+              {"units_flag": None, "scale_flag": None, "size_flag": None}, progress=False, dist=dist)
+    finally:
+        distributed.shutdown(dist)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_on_the_fly_each_rank_renders_its_own_chunks(tmp_path):
+    out = tmp_path / "fly"
+    torch.multiprocessing.spawn(_fly_rank, args=(free_port(), str(out)), nprocs=2, join=True)
+    card = json.loads((out / "card.json").read_text())
+    assert card["training"]["world_size"] == 2 and card["training"]["batch"] == 4
+    # rank 1 renders the chunks 1, 3, 5, ...: after its first, one past the highest index taken is at least 2
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["next_chunk"] >= 2

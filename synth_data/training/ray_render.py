@@ -74,6 +74,12 @@ class Store:
         self.root = self.root.rstrip("/")
         self.local = Path(self.root) if isinstance(self.fs, LocalFileSystem) else None
 
+    @property
+    def address(self) -> str:
+        """The folder as any process of the job names it: an absolute path for a local one (a worker's working
+        folder is not the driver's), else the URL."""
+        return str(self.local) if self.local is not None else self.url
+
     def where(self, name: str) -> str:
         """The file ``name`` as a user would write it."""
         return str(self.local / name) if self.local is not None else f"{self.url.rstrip('/')}/{name}"
@@ -223,7 +229,7 @@ def generate_ray(model: ObjectModel, out: str | Path, spec: DatasetSpec, address
             while queue or pending:
                 while queue and len(pending) < window:
                     index, size, name = queue.pop(0)
-                    pending.append(task.remote(store.url, index, size, name, model_ref, spec.cfg, spec.seed, fault))
+                    pending.append(task.remote(store.address, index, size, name, model_ref, spec.cfg, spec.seed, fault))
                 ready, pending = ray.wait(pending, num_returns=1)
                 bar.update(ray.get(ready[0]))
         finally:
