@@ -29,6 +29,12 @@ def files(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
 
 
+@pytest.fixture
+def ray():
+    """The ray module (the test is skipped without it); listed first, before fixtures that take time."""
+    return pytest.importorskip("ray", reason="Ray not installed: pip install 'qgait[cluster]'")
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> Path:
     """The set as the local pool of 2 workers makes it."""
@@ -41,8 +47,7 @@ def reference(tmp_path_factory) -> Path:
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_ray_local_is_byte_identical_to_the_local_pool(reference, tmp_path):
-    pytest.importorskip("ray", reason="Ray not installed: pip install 'qgait[cluster]'")
+def test_ray_local_is_byte_identical_to_the_local_pool(ray, reference, tmp_path):
     out = tmp_path / "ray"
     r = subprocess.run([sys.executable, "synth_data/render.py", *FLAGS, "--workers", "2", "--ray", "--out", str(out)],
                        cwd=ROOT, capture_output=True, text=True, timeout=500)
@@ -52,8 +57,7 @@ def test_ray_local_is_byte_identical_to_the_local_pool(reference, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-def test_a_task_whose_worker_dies_is_retried_and_a_resumed_set_completes(reference, tmp_path, monkeypatch):
-    pytest.importorskip("ray", reason="Ray not installed: pip install 'qgait[cluster]'")
+def test_a_task_whose_worker_dies_is_retried_and_a_resumed_set_completes(ray, reference, tmp_path, monkeypatch):
     from synth_data.training.ray_render import generate_ray
 
     # an interrupted run: one shard written, the settings pending, a temporary file of a stopped writer
