@@ -1,0 +1,201 @@
+"""The MuJoCo twin (hand.worlds.mjcf, hand.worlds.physics): the generated model against the parameter files, and
+the world as a HandBackend driven by the gait library (grasp, hold, drop, rotary, overload, determinism).
+
+Numbers of the hand are read from hand/modelq_params.toml and hand/worlds/physics_params.toml in the tests, never
+copied. Every duration here is simulated time."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomllib
+from scipy.spatial.transform import Rotation
+
+mujoco = pytest.importorskip("mujoco")
+
+from hand.modelq.description import DEFAULT_PARAMS_PATH  # noqa: E402
+from hand.modelq.executor import ModelQ  # noqa: E402
+from hand.modelq.gaits import PAIR, ROTARY  # noqa: E402
+from hand.worlds.mjcf import DEFAULT_PHYSICS_PATH  # noqa: E402
+from hand.worlds.physics import PhysicsWorld  # noqa: E402
+from synth_data.objects.mesh import load_model  # noqa: E402
+
+DUCK = Path("/work/shared/meshes/lm_duck/duck.ply")
+
+
+class Action:
+    def __init__(self, mode: str, step: float) -> None:
+        self.mode, self.step = mode, step
+
+
+def hand_file() -> dict:
+    with open(DEFAULT_PARAMS_PATH, "rb") as f:
+        return tomllib.load(f)
+
+
+def physics_file() -> dict:
+    with open(DEFAULT_PHYSICS_PATH, "rb") as f:
+        return tomllib.load(f)
+
+
+def grasped(obj="cube", **kw) -> tuple[PhysicsWorld, ModelQ]:
+    world = PhysicsWorld(obj, **kw)
+    hand = ModelQ(world, world.description, settle=False)
+    result = hand.grasp()
+    assert result.unreached == ()
+    return world, hand
+
+
+def yaw_of(T: np.ndarray) -> float:
+    return float(Rotation.from_matrix(T[:3, :3]).as_euler("xyz")[2])
+
+
+def test_mjcf_compiles_for_the_cube():
+    world = PhysicsWorld("cube")
+    assert world.model.nu == len(hand_file()["actuators"])
+    assert world.model.ntendon == len({f["actuator"] for f in hand_file()["fingers"]})
+    # the cube (procedural, 50 mm by its own model) weighs its hull volume at the stated density
+    extents = load_model("cube").extents
+    assert world.body.mass_kg == pytest.approx(np.prod(extents) * physics_file()["object"]["density_kg_m3"])
+
+
+@pytest.mark.skipif(not DUCK.exists(), reason="the LM duck mesh is not on this machine")
+def test_mjcf_compiles_for_a_mesh_object_in_mm():
+    duck = load_model(DUCK, units="mm")
+    world = PhysicsWorld(duck)
+    assert world.model.geom("object_hull").type == mujoco.mjtGeom.mjGEOM_MESH
+    assert 0.0 < world.body.mass_kg < 1.0
+    # the hull's vertices sit where the mesh's are, in the object's model frame (metres)
+    assert world.body.hull_vertices.min(axis=0) == pytest.approx(duck.vertices.min(axis=0), abs=1e-6)
+    world.step(0.05)
+    assert np.all(np.isfinite(world.object_pose()))
+
+
+def test_generated_geometry_is_the_parameter_files():
+    hand, phys = hand_file(), physics_file()
+    world = PhysicsWorld("cube")
+    m, d = world.model, world.data
+    mujoco.mj_forward(m, d)
+    finger = hand["finger"]
+    for f in hand["fingers"]:
+        n = f["name"]
+        assert d.body(f"{n}_base").xpos == pytest.approx(f["base_xyz_m"], abs=1e-9)
+        prox = d.xanchor[m.joint(f"{n}_proximal").id]
+        dist = d.xanchor[m.joint(f"{n}_distal").id]
+        assert np.linalg.norm(dist - prox) == pytest.approx(finger["proximal_link_m"], abs=1e-9)
+        pad = m.geom(f"{n}_pad")
+        r, half = pad.size[0], pad.size[1]
+        assert r == pytest.approx(finger["fingertip_radius_m"])
+        assert 2 * half + r == pytest.approx(finger["distal_link_m"])  # distal joint to the pad's far end
+        kp, kd = m.jnt_stiffness[m.joint(f"{n}_proximal").id], m.jnt_stiffness[m.joint(f"{n}_distal").id]
+        assert kp == pytest.approx(phys["flexure"]["proximal_stiffness_nm_rad"])
+        assert kp / kd == pytest.approx(finger["flexure_stiffness_ratio"])
+    lo, hi = m.jnt_range[m.joint("rotary").id]
+    assert (lo, hi) == pytest.approx((math.radians(hand["rotary"]["min_deg"]), math.radians(hand["rotary"]["max_deg"])))
+    cap_nm = hand["servo"]["current_limit_fraction"] * 2.3 * phys["servo"]["torque_constant_nm_a"]
+    for a in hand["actuators"]:
+        act = m.actuator(a["name"])
+        assert act.forcerange == pytest.approx((-cap_nm, cap_nm))
+        if a["id"] != ROTARY:
+            span = (a["encoder_max"] - a["encoder_min"]) * 2 * math.pi / 4096
+            assert act.ctrlrange == pytest.approx((0.0, span))
+    assert m.opt.gravity == pytest.approx(phys["world"]["gravity_hand_m_s2"])
+
+
+def test_the_pair_is_one_tendon_over_both_fingers():
+    hand = hand_file()
+    world = PhysicsWorld("cube")
+    m = world.model
+    pair = next(a["name"] for a in hand["actuators"] if a["id"] == PAIR)
+    t = m.tendon(f"tendon_{pair}")
+    adr, num = int(m.tendon_adr[t.id]), int(m.tendon_num[t.id])
+    joints = {m.joint(int(m.wrap_objid[adr + k])).name for k in range(num)}
+    pair_fingers = [f["name"] for f in hand["fingers"] if f["actuator"] == PAIR]
+    assert len(pair_fingers) == 2
+    assert joints == {f"{n}_{j}" for n in pair_fingers for j in ("proximal", "distal")} | {f"spool_{PAIR}"}
+
+
+def test_a_grasp_holds_the_cube_against_gravity():
+    world, _ = grasped()
+    assert not world.supported  # the experimenter let go once the pair touched it
+    T0 = world.object_pose()
+    world.advance(3.0)
+    T1 = world.object_pose()
+    assert not world.dropped()
+    assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) < 0.003
+    assert world.finger_posture().touching >= {f["name"] for f in hand_file()["fingers"] if f["actuator"] == PAIR}
+
+
+def test_opening_the_hand_drops_the_cube():
+    world, hand = grasped()
+    assert not world.dropped()
+    hand.open()
+    world.advance(1.0)
+    assert world.dropped()
+    assert world.object_pose()[2, 3] > 0.2  # it fell away from the palm (gravity is +z for the palm-down hand)
+
+
+def test_a_rotary_command_turns_the_grasped_cube_about_hand_z():
+    world, hand = grasped()
+    yaw0 = yaw_of(world.object_pose())
+    step = 0.5
+    hand.mode_action(Action("rot_z", step))
+    world.advance(0.5)
+    turned = yaw_of(world.object_pose()) - yaw0
+    rotary = world.finger_posture().rotary_rad
+    assert turned == pytest.approx(step, abs=0.05)
+    assert turned == pytest.approx(rotary, abs=0.02)  # the pair carries the cube with the disc
+    assert not world.dropped()
+
+
+def test_a_blocked_actuator_reaches_less_than_commanded_and_says_so():
+    world, _ = grasped()
+    cap = world.description.servo.current_limit_a
+    world.send({PAIR: 1.0})
+    assert world.wait_until_reached(5.0)  # it stalls on the cube: settled, as the driver decides it
+    state = world.read_state()
+    r = state.actuators[PAIR]
+    assert r.normalized < 0.8
+    spec = world.description.actuators[PAIR]
+    assert abs(r.ticks - spec.to_ticks(1.0)) > 10 * world.description.servo.position_tolerance_ticks
+    assert r.current_a == pytest.approx(cap, rel=0.02)  # at the current cap
+
+
+def test_present_position_comes_from_the_simulation_through_each_mapping():
+    world = PhysicsWorld("cube")
+    world.send({3: 0.3, 4: 0.3}, duration_s=1.0)
+    world.step(0.5)
+    mid = world.read_state()
+    assert 0.05 < mid.normalized[3] < 0.25  # halfway through the ramp, not the target
+    assert world.wait_until_reached(3.0)
+    state = world.read_state()
+    for a in (3, 4):
+        spec = world.description.actuators[a]
+        assert state.normalized[a] == pytest.approx(0.3, abs=0.01)
+        assert state.actuators[a].ticks == pytest.approx(spec.to_ticks(state.normalized[a]), abs=1)
+    # finger 4 is mirror-mounted (direction -1): closing lowers its ticks
+    s4 = world.description.actuators[4]
+    assert (state.actuators[4].ticks < s4.to_ticks(0.0)) == (s4.direction < 0)
+    assert state.stamp_s == pytest.approx(world.sim_time_s)
+
+
+def _run(seed: int, noise: bool) -> np.ndarray:
+    import dataclasses
+
+    from hand.worlds.mjcf import load_physics_params
+
+    phys = load_physics_params()
+    if noise:
+        phys = dataclasses.replace(phys, start=dataclasses.replace(phys.start, pose_noise_m=0.001,
+                                                                   pose_noise_rad=0.02))
+    world, hand = grasped(seed=seed, physics=phys)
+    hand.mode_action(Action("rot_z", 0.3))
+    return np.concatenate([world.data.qpos.copy(), [world.sim_time_s]])
+
+
+def test_the_same_seed_gives_the_same_run():
+    assert np.array_equal(_run(3, noise=True), _run(3, noise=True))
+    assert not np.array_equal(_run(3, noise=True), _run(4, noise=True))
