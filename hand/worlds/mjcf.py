@@ -78,7 +78,7 @@ class FlexureSettings:
     open_splay_deg: float = 20.0
     proximal_range_deg: tuple[float, float] = (-10.0, 110.0)
     distal_range_deg: tuple[float, float] = (-10.0, 110.0)
-    abduction_stiffness_nm_rad: float = 0.3
+    abduction_stiffness_nm_rad: float = 5.0
     abduction_damping_nms_rad: float = 0.004
     abduction_range_deg: tuple[float, float] = (-30.0, 30.0)
 
@@ -111,8 +111,8 @@ class ServoModel:
     armature (kg m^2) and the temperature it reports (C)."""
 
     torque_constant_nm_a: float = 1.78
-    position_gain_nm_rad: float = 6.0
-    velocity_gain_nms_rad: float = 0.25
+    position_gain_nm_rad: float = 1.0
+    velocity_gain_nms_rad: float = 0.13
     armature_kgm2: float = 0.004
     ambient_c: float = 35.0
 
