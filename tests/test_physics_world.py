@@ -127,6 +127,10 @@ def test_a_grasp_holds_the_cube_against_gravity():
     assert not world.dropped()
     assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) < 0.003
     assert world.finger_posture().touching >= {f["name"] for f in hand_file()["fingers"] if f["actuator"] == PAIR}
+    links = world.link_poses()
+    for f in hand_file()["fingers"]:  # each distal link starts one proximal link length from its proximal one
+        gap = links[f"{f['name']}_distal_link"][:3, 3] - links[f"{f['name']}_proximal_link"][:3, 3]
+        assert np.linalg.norm(gap) == pytest.approx(hand_file()["finger"]["proximal_link_m"], abs=1e-6)
 
 
 def test_opening_the_hand_drops_the_cube():

@@ -344,6 +344,20 @@ class PhysicsWorld:
         rot = float(q[self._qadr[ROTARY]])
         return HandPosture(rot, fingers)
 
+    def link_poses(self) -> dict[str, np.ndarray]:
+        """T_hand_link (4x4, m) of every finger link body (``<finger>_proximal_link``, ``<finger>_distal_link``;
+        local z along the link, from its joint) and of the ``rotary_disc``, for a camera that draws the fingers."""
+        names = ["rotary_disc"] + [f"{f.name}_{link}_link" for f in self.description.fingers
+                                   for link in ("proximal", "distal")]
+        out = {}
+        for n in names:
+            b = self.model.body(n).id
+            T = np.eye(4)
+            T[:3, :3] = self.data.xmat[b].reshape(3, 3)
+            T[:3, 3] = self.data.xpos[b]
+            out[n] = T
+        return out
+
     def dropped(self) -> bool:
         """Whether the object has left the hand: its centre beyond the farthest pad along hand z (away from the
         palm) by the drop margin, or farther than the margin from every pad's surface."""
@@ -361,12 +375,12 @@ class PhysicsWorld:
 
 
 # ------------------------------------------------------------------------------------------- the bench
-def bench(obj: str = "cube", seconds: float = 0.0) -> dict:
+def bench(obj: str = "cube", seconds: float = 0.0, units: str | None = None) -> dict:
     """Speed of the twin (simulated s per wall s) on a scripted cube run: grasp, hold, rotary out and back,
     a hand-over to fingers 3+4 and back. Returns the figures as a dict."""
     from hand.modelq.executor import ModelQ
 
-    world = PhysicsWorld(obj, seed=0)
+    world = PhysicsWorld(load_model(obj, units=units), seed=0)
     hand = ModelQ(world, world.description, settle=False)
     t0 = time.perf_counter()
     hand.grasp()
@@ -392,12 +406,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m hand.worlds.physics", description=__doc__.split("\n\n")[0])
     p.add_argument("--bench", action="store_true", help="measure simulated seconds per wall-clock second")
     p.add_argument("--object", default="cube", help="builtin object name or mesh path (default: cube)")
+    p.add_argument("--units", choices=("m", "cm", "mm"), default=None, help="the mesh file's units")
     p.add_argument("--hold-s", type=float, default=0.0, help="extra simulated seconds of holding in the bench")
     args = p.parse_args(argv)
     if not args.bench:
         p.print_help()
         return 0
-    r = bench(args.object, args.hold_s)
+    r = bench(args.object, args.hold_s, args.units)
     print(f"{r['object']}: {r['simulated_s']:.2f} s simulated in {r['wall_s']:.2f} s wall "
           f"= {r['sim_s_per_wall_s']:.2f} x real time ({r['steps']} steps of {r['timestep_s'] * 1000:g} ms); "
           f"dropped: {r['dropped']}")
