@@ -279,14 +279,12 @@ class PhysicsWorld:
 
     def _set_support_pose(self, T: np.ndarray) -> None:
         """Make the support weld hold the object at T (world = hand frame)."""
-        x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
         # weld data: anchor (3), relpose pos (3), relpose quat (4), torquescale: body2 (world) in body1's frame
         Tinv = np.linalg.inv(T)
         xi, yi, zi, wi = Rotation.from_matrix(Tinv[:3, :3]).as_quat()
         eq = self.model.eq_data[self._weld]
         eq[3:6] = Tinv[:3, 3]
         eq[6:10] = [wi, xi, yi, zi]
-        del x, y, z, w
 
     def hold_support(self) -> None:
         """The experimenter takes the object again, where it is now (the support weld on)."""
