@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sdk = pytest.importorskip("dynamixel_sdk")
@@ -121,7 +122,7 @@ def test_refused_writes_carry_the_emanual_error_numbers(bus):
     # Profile Velocity above Velocity Limit (44, default 200): Data Limit error
     assert ph.write4ByteTxRx(port, 1, xm.PROFILE_VELOCITY.address, 201) == (sdk.COMM_SUCCESS, p2.ERR_DATA_LIMIT)
     # a read past the end of the modelled table: Access error
-    _, result, error = ph.readTxRx(port, 1, 140, 20)
+    _, result, error = ph.readTxRx(port, 1, 650, 20)
     assert (result, error) == (sdk.COMM_SUCCESS, p2.ERR_ACCESS)
 
 
@@ -227,16 +228,18 @@ def test_factory_reset_keeping_id_restores_defaults(bus):
     assert read(ph, port, 2, xm.LED) == 0
 
 
-def test_goal_outside_position_limits_is_clamped_but_logged_as_sent(bus):
+def test_goal_outside_position_limits_is_a_data_limit_error_and_not_stored(bus):
     emu, port, ph = bus
     ok_write(ph, port, 1, xm.MAX_POSITION_LIMIT, 3000)
     ok_write(ph, port, 1, xm.TORQUE_ENABLE, 1)
-    ok_write(ph, port, 1, xm.GOAL_POSITION, 3500)
-    assert read(ph, port, 1, xm.GOAL_POSITION) == 3000
-    sync_write_goals(port, ph, {1: -20})
+    assert ph.write4ByteTxRx(port, 1, xm.GOAL_POSITION.address, 3500) == (sdk.COMM_SUCCESS, p2.ERR_DATA_LIMIT)
+    assert read(ph, port, 1, xm.GOAL_POSITION) == 2048
+    sync_write_goals(port, ph, {1: -20})  # no status packet comes back from a sync write: ignored
     assert emu.settle()
-    assert read(ph, port, 1, xm.GOAL_POSITION) == 0
+    assert read(ph, port, 1, xm.GOAL_POSITION) == 2048
     assert emu.goal_log(1) == [3500, -20]
+    ok_write(ph, port, 1, xm.GOAL_POSITION, 2990)  # inside the limits: accepted
+    assert read(ph, port, 1, xm.GOAL_POSITION) == 2990
 
 
 def test_reg_write_applies_on_action(bus):
@@ -275,6 +278,166 @@ def test_blocked_servo_stops_and_draws_current_up_to_its_limits(bus):
     emu.block(1, None)
     assert wait_until(lambda: read(ph, port, 1, xm.PRESENT_POSITION) == 2600)
     assert abs(read(ph, port, 1, xm.PRESENT_CURRENT)) < 30
+
+
+def test_moving_reads_0_at_boot_and_goal_current_starts_at_current_limit(bus):
+    _, port, ph = bus
+    assert [read(ph, port, i, xm.MOVING) for i in IDS] == [0, 0, 0, 0]
+    assert read(ph, port, 1, xm.GOAL_CURRENT) == read(ph, port, 1, xm.CURRENT_LIMIT) == 1193
+
+
+def test_switching_operating_mode_resets_profile_and_goal_values(bus):
+    _, port, ph = bus
+    ok_write(ph, port, 2, xm.CURRENT_LIMIT, 400)
+    ok_write(ph, port, 2, xm.PWM_LIMIT, 600)
+    ok_write(ph, port, 2, xm.PROFILE_VELOCITY, 90)
+    ok_write(ph, port, 2, xm.PROFILE_ACCELERATION, 30)
+    ok_write(ph, port, 2, xm.GOAL_CURRENT, 100)
+    ok_write(ph, port, 2, xm.GOAL_PWM, 200)
+    ok_write(ph, port, 2, xm.OPERATING_MODE, xm.OPERATING_MODE_POSITION)  # the same mode: nothing changes
+    assert read(ph, port, 2, xm.PROFILE_VELOCITY) == 90 and read(ph, port, 2, xm.GOAL_CURRENT) == 100
+    ok_write(ph, port, 2, xm.OPERATING_MODE, xm.OPERATING_MODE_CURRENT_BASED_POSITION)
+    assert read(ph, port, 2, xm.PROFILE_VELOCITY) == 0 and read(ph, port, 2, xm.PROFILE_ACCELERATION) == 0
+    assert read(ph, port, 2, xm.GOAL_CURRENT) == 400 and read(ph, port, 2, xm.GOAL_PWM) == 600
+
+
+def test_after_reboot_goal_current_is_the_current_limit(bus):
+    _, port, ph = bus
+    ok_write(ph, port, 3, xm.CURRENT_LIMIT, 342)
+    assert ph.reboot(port, 3) == (sdk.COMM_SUCCESS, 0)
+    assert read(ph, port, 3, xm.GOAL_CURRENT) == 342  # not the 1193 default, which would exceed the limit
+    assert read(ph, port, 3, xm.CURRENT_LIMIT) == 342  # EEPROM kept
+
+
+def test_indirect_addresses_map_remote_registers_into_one_block(bus):
+    emu, port, ph = bus
+    # Indirect Address 1..4 -> Present Position (132..135), 5 -> Hardware Error Status (70), 6 -> LED (65)
+    for n, target in zip(range(1, 7), (132, 133, 134, 135, 70, 65), strict=True):
+        ok_write(ph, port, 1, xm.indirect_address_register(n), target)
+    data, result, error = ph.readTxRx(port, 1, xm.indirect_data_address(1), 6)
+    assert (result, error) == (sdk.COMM_SUCCESS, 0)
+    assert int.from_bytes(bytes(data[:4]), "little") == 2048 and data[4] == 0 and data[5] == 0
+    ok_write(ph, port, 1, xm.Register(xm.indirect_data_address(6), 1), 1)  # writes LED through the map
+    assert read(ph, port, 1, xm.LED) == 1
+    # the mapped byte keeps its own register's access: Present Position is read-only
+    result, error = ph.write1ByteTxRx(port, 1, xm.indirect_data_address(1), 7)
+    assert (result, error) == (sdk.COMM_SUCCESS, p2.ERR_ACCESS)
+    # an EEPROM address cannot be mapped: Data Range error
+    result, error = ph.write2ByteTxRx(port, 1, xm.indirect_address_register(7).address, xm.OPERATING_MODE.address)
+    assert (result, error) == (sdk.COMM_SUCCESS, p2.ERR_DATA_RANGE)
+    # the second bank (578.. -> 634..): Goal Position written as 4 mapped bytes moves the servo
+    for k in range(4):
+        ok_write(ph, port, 1, xm.indirect_address_register(29 + k), xm.GOAL_POSITION.address + k)
+    assert xm.indirect_address_register(29).address == 578 and xm.indirect_data_address(29) == 634
+    ok_write(ph, port, 1, xm.TORQUE_ENABLE, 1)
+    ok_write(ph, port, 1, xm.Register(634, 4, signed=True), 2100)
+    assert read(ph, port, 1, xm.GOAL_POSITION) == 2100
+    assert wait_until(lambda: read(ph, port, 1, xm.PRESENT_POSITION) == 2100)
+
+
+def test_clear_resets_the_multi_turn_position_only_while_stopped(bus):
+    emu, port, ph = bus
+    ok_write(ph, port, 4, xm.OPERATING_MODE, xm.OPERATING_MODE_EXTENDED_POSITION)
+    with emu._lock:  # two and a bit turns on
+        s = emu.servos[4]
+        s.position = s.trajectory = 2 * 4096 + 100.0
+        es.refresh_registers(s, emu.model)
+    assert read(ph, port, 4, xm.PRESENT_POSITION) == 8292
+    assert ph.clearMultiTurn(port, 4) == (sdk.COMM_SUCCESS, 0)
+    assert read(ph, port, 4, xm.PRESENT_POSITION) == 100
+    assert [pkt.params for pkt in emu.packet_log if pkt.instruction == p2.CLEAR] == [xm.CLEAR_MULTI_TURN]
+    ok_write(ph, port, 4, xm.PROFILE_VELOCITY, 20)
+    ok_write(ph, port, 4, xm.TORQUE_ENABLE, 1)
+    ok_write(ph, port, 4, xm.GOAL_POSITION, 3000)
+    assert wait_until(lambda: read(ph, port, 4, xm.MOVING) == 1)
+    assert ph.clearMultiTurn(port, 4) == (sdk.COMM_SUCCESS, p2.ERR_RESULT_FAIL)
+
+
+def test_time_based_profile_follows_its_time_span():
+    """Drive Mode bit 2: Profile Velocity 1000 ms span, Profile Acceleration 200 ms ramp, 1000 ticks to go."""
+    s = es.EmulatedServo(1, es.default_table(1), 0.0, 0.0, 30.0)
+    s.set(xm.DRIVE_MODE, xm.DRIVE_MODE_TIME_BASED_PROFILE)
+    s.set(xm.PROFILE_VELOCITY, 1000)
+    s.set(xm.PROFILE_ACCELERATION, 200)
+    prof = es.make_profile(s, 0.0, 1000.0, vmax=1e6)
+    assert (prof.t_acc, prof.t_total) == (0.2, 1.0)
+    # peak speed 1000 / (1.0 - 0.2) = 1250 ticks/s; after the ramp 0.5 x 1250 x 0.2 = 125 ticks
+    prof.elapsed = 0.2
+    assert prof.position() == pytest.approx(125.0)
+    prof.elapsed = 0.5
+    assert prof.position() == pytest.approx(500.0)
+    prof.elapsed = 1.0
+    assert prof.position() == 1000.0
+    s.set(xm.PROFILE_ACCELERATION, 900)  # the ramp never exceeds half the span
+    assert es.make_profile(s, 0.0, 1000.0, vmax=1e6).t_acc == 0.5
+
+
+def test_velocity_based_profile_with_acceleration_is_a_trapezoid():
+    """Profile Velocity 100 (x 0.229 rpm = 381.6 ticks/s), Acceleration 10 (x 214.577 rpm^2 = 610.4 ticks/s^2)."""
+    s = es.EmulatedServo(1, es.default_table(1), 0.0, 0.0, 30.0)
+    s.set(xm.PROFILE_VELOCITY, 100)
+    s.set(xm.PROFILE_ACCELERATION, 10)
+    prof = es.make_profile(s, 0.0, 2000.0, vmax=1e6)
+    v = 100 * 0.229 * 4096 / 60  # 1563.3 ticks/s
+    a = 10 * 214.577 * 4096 / 3600  # 2441.4 ticks/s^2
+    assert prof.t_acc == pytest.approx(v / a) and prof.t_total == pytest.approx(2000 / v + v / a)
+    model = es.ServoModel(current_noise_units=0.0)
+    s.set(xm.TORQUE_ENABLE, 1)
+    s.set(xm.GOAL_POSITION, 2000)
+    rng = np.random.default_rng(0)
+    for _ in range(int(prof.t_total / 0.001) + 5):
+        es.step_servo(s, 0.001, model, rng)
+    assert s.trajectory == pytest.approx(2000.0)
+
+
+def test_wire_timing_at_the_servos_baud_rate(bus):
+    """A PING at 57600 baud: 10 request + 14 reply bytes x 10 bits, plus the 500 us Return Delay Time."""
+    emu, port, ph = bus
+    t0 = time.monotonic()
+    assert ph.ping(port, 1)[1] == sdk.COMM_SUCCESS
+    elapsed = time.monotonic() - t0
+    expected = 24 * 10 / 57600 + 250 * 2e-6  # 4.67 ms
+    assert emu._reply_wire_s == pytest.approx(14 * 10 / 57600 + 250 * 2e-6)
+    assert elapsed >= expected * 0.95  # a lower bound: the reply cannot come earlier, however idle the machine
+
+
+def test_a_servo_only_hears_the_host_at_its_own_baud_rate():
+    with BusEmulator(ids=(1,), baudrate=1_000_000) as emu:
+        port = sdk.PortHandler(emu.path)
+        assert port.openPort() and port.setBaudRate(57600)
+        ph = sdk.PacketHandler(2.0)
+        assert ph.ping(port, 1)[1] == sdk.COMM_RX_TIMEOUT
+        assert port.setBaudRate(1_000_000)
+        assert ph.ping(port, 1)[:2] == (1020, sdk.COMM_SUCCESS)
+        ok_write(ph, port, 1, xm.BAUD_RATE, 1)  # answered at the old rate, then it listens at 57600
+        assert ph.ping(port, 1)[1] == sdk.COMM_RX_TIMEOUT
+        assert port.setBaudRate(57600)
+        assert ph.ping(port, 1)[:2] == (1020, sdk.COMM_SUCCESS)
+        port.closePort()
+
+
+def test_bus_watchdog_stops_the_servo_and_locks_the_goals_until_cleared():
+    now = [100.0]
+    with BusEmulator(ids=(1,), time_scale=4.0, clock=lambda: now[0]) as emu:
+        port = sdk.PortHandler(emu.path)
+        assert port.openPort() and port.setBaudRate(57600)
+        ph = sdk.PacketHandler(2.0)
+        ok_write(ph, port, 1, xm.PROFILE_VELOCITY, 10)  # slow: 156 ticks/s
+        ok_write(ph, port, 1, xm.TORQUE_ENABLE, 1)
+        ok_write(ph, port, 1, xm.BUS_WATCHDOG, 5)  # 100 ms
+        ok_write(ph, port, 1, xm.GOAL_POSITION, 4000)
+        now[0] += 0.09  # within the watchdog: still moving
+        assert emu.settle() and emu.servos[1].get(xm.BUS_WATCHDOG) == 5
+        now[0] += 0.02  # 110 ms without an instruction packet
+        assert wait_until(lambda: emu.servos[1].get(xm.BUS_WATCHDOG) == -1)
+        stopped_at = read(ph, port, 1, xm.PRESENT_POSITION)
+        assert read(ph, port, 1, xm.GOAL_POSITION) == stopped_at < 4000
+        assert ph.write4ByteTxRx(port, 1, xm.GOAL_POSITION.address, 3000) == (sdk.COMM_SUCCESS, p2.ERR_DATA_RANGE)
+        assert read(ph, port, 1, xm.TORQUE_ENABLE) == 1  # it stops, it does not let go
+        ok_write(ph, port, 1, xm.BUS_WATCHDOG, 0)  # clears the error
+        ok_write(ph, port, 1, xm.GOAL_POSITION, 3000)
+        assert read(ph, port, 1, xm.GOAL_POSITION) == 3000
+        port.closePort()
 
 
 # ---------------------------------------------------------------------------- faults
@@ -405,6 +568,16 @@ def test_cli_prints_a_path_serves_it_and_exits_on_sigterm():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.parametrize("args", [["--time-scale", "nan"], ["--time-scale", "-1"], ["--baudrate", "12345"]])
+def test_cli_bad_numbers_exit_2_with_one_error_line(args):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "-m", "hand.emulator", *args], capture_output=True, text=True, env=env,
+                          cwd=REPO, timeout=20)
+    assert proc.returncode == 2 and proc.stdout == ""
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: hand.emulator: ")
 
 
 def test_cli_bad_ids_exit_2_with_one_message():

@@ -62,7 +62,7 @@ POSITION_I_GAIN = Register(82, 2, 0)
 POSITION_P_GAIN = Register(84, 2, 800)
 FEEDFORWARD_2ND_GAIN = Register(88, 2, 0)
 FEEDFORWARD_1ST_GAIN = Register(90, 2, 0)
-BUS_WATCHDOG = Register(98, 1, 0)
+BUS_WATCHDOG = Register(98, 1, 0, signed=True)  # 0 off, 1..127 x 20 ms armed, -1 tripped
 GOAL_PWM = Register(100, 2, 885, signed=True)
 GOAL_CURRENT = Register(102, 2, 1193, signed=True)
 GOAL_VELOCITY = Register(104, 4, 0, signed=True)
@@ -81,13 +81,53 @@ POSITION_TRAJECTORY = Register(140, 4, 0, writable=False, signed=True)
 PRESENT_INPUT_VOLTAGE = Register(144, 2, 120, writable=False)
 PRESENT_TEMPERATURE = Register(146, 1, 30, writable=False)
 
-CONTROL_TABLE_SIZE = 147
-"""Bytes of control table modelled (addresses 0..146)."""
+CONTROL_TABLE_SIZE = 662
+"""Bytes of control table modelled (addresses 0..661, through the second bank of indirect data)."""
 
 REGISTERS: dict[str, Register] = {
     name: value for name, value in globals().items() if isinstance(value, Register)
 }
 """Every register above by its upper-case name."""
+
+# Indirect Address n (2 bytes each, RAM) holds a control-table address (64..661); Indirect Data n (1 byte)
+# reads and writes the byte at that address. Two banks of 28: (first address, first data, count).
+INDIRECT_BANKS: tuple[tuple[int, int, int], ...] = ((168, 224, 28), (578, 634, 28))
+INDIRECT_TARGET_RANGE = (64, 661)
+"""Addresses an Indirect Address may hold (the RAM area; EEPROM cannot be mapped)."""
+
+
+def indirect_address_register(n: int) -> Register:
+    """Indirect Address ``n`` (1..56): its register, whose default points at Indirect Data ``n`` itself."""
+    bank = 0 if n <= 28 else 1
+    first_addr, first_data, count = INDIRECT_BANKS[bank]
+    k = n - 1 - bank * count
+    if not 0 <= k < count:
+        raise ValueError(f"indirect address number {n} is outside 1..56")
+    return Register(first_addr + 2 * k, 2, first_data + k)
+
+
+def indirect_data_address(n: int) -> int:
+    """Control-table address of Indirect Data ``n`` (1..56)."""
+    return indirect_address_register(n).default
+
+
+# Drive Mode (address 10) bits
+DRIVE_MODE_REVERSE = 0x01
+DRIVE_MODE_TIME_BASED_PROFILE = 0x04
+"""Bit 2: Profile Velocity (112) is the profile's time span in ms, Profile Acceleration (108) its ramp time."""
+DRIVE_MODE_TORQUE_ON_BY_GOAL = 0x08
+
+# CLEAR instruction (0x10) parameters: reset the multi-turn part of Present Position (only while stopped)
+CLEAR_MULTI_TURN = bytes([0x01, 0x44, 0x58, 0x4C, 0x22])
+
+PROFILE_TIME_MAX_MS = 32737
+"""Largest Profile Velocity in time-based mode (ms)."""
+PROFILE_ACCELERATION_UNIT_RPM2 = 214.577
+"""Profile Acceleration unit in velocity-based mode: 214.577 rev/min^2."""
+BUS_WATCHDOG_UNIT_S = 0.020
+"""Bus Watchdog (98) unit: 20 ms."""
+RETURN_DELAY_UNIT_S = 2e-6
+"""Return Delay Time (9) unit: 2 us."""
 
 # Operating Mode (address 11) values
 OPERATING_MODE_CURRENT = 0
@@ -160,3 +200,11 @@ def rad_s_to_velocity_units(rad_s: float) -> int:
 def velocity_units_to_rad_s(units: int) -> float:
     """Profile/Present Velocity units (0.229 rev/min) to rad/s."""
     return units * VELOCITY_UNIT_RPM * 2.0 * 3.141592653589793 / 60.0
+
+
+def baud_register_value(bps: int) -> int:
+    """The Baud Rate (8) register value of a bit rate; ValueError for a rate the XM430 does not offer."""
+    for value, rate in BAUD_RATES.items():
+        if rate == int(bps):
+            return value
+    raise ValueError(f"{bps} baud is not an XM430 baud rate ({', '.join(str(r) for r in BAUD_RATES.values())})")

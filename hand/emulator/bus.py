@@ -9,21 +9,30 @@ status packets, and moves each servo toward its goal at its Profile Velocity in 
 Behaviour that follows the ROBOTIS e-Manual: writes to read-only or undefined addresses, and to the
 EEPROM area while Torque Enable is 1, are refused with the Access error (0x07); a write that covers a
 register only in part gets the Data Length error (0x05); out-of-range values the Data Range error
-(0x04); Goal Current/Velocity/PWM above their limits the Data Limit error (0x06). A hardware error
-whose bit is enabled in Shutdown (63) latches, turns torque off and sets the alert bit (0x80) in every
-status packet until REBOOT; while latched, Torque Enable = 1 is refused with Result Fail (0x01).
-Modelling choices (not from the e-Manual): in Position mode (3) a Goal Position outside the Min/Max
-Position Limits is clamped by the servo (``ServoModel.goal_outside_limits = "reject"`` answers the
-Data Limit error instead); turning torque on sets Goal Position to the present position, so the servo
-holds where it is until a goal arrives; Profile Acceleration is ignored (instant speed changes).
+(0x04); Goal Current/Velocity/PWM above their limits, and in Position mode (3) a Goal Position outside
+Min/Max Position Limit, the Data Limit error (0x06; the goal is not stored). A hardware error whose bit is
+enabled in Shutdown (63) latches, turns torque off and sets the alert bit (0x80) in every status packet
+until REBOOT; while latched, Torque Enable = 1 is refused with Result Fail (0x01). Changing Operating Mode
+resets Profile Velocity/Acceleration to 0 and Goal PWM/Current to their limits; REBOOT and power-on start
+Goal Current at Current Limit. Indirect Address/Data (168-251, 578-661) and CLEAR (0x10, multi-turn reset)
+are implemented. The Bus Watchdog (98): with torque on and 1..127 (x 20 ms) set, an interval without any
+instruction packet longer than that stops the servo, sets the register to -1 and makes the goal values
+read-only (Data Range error) until 0 is written. Each servo listens at its Baud Rate (8): a host whose port
+runs at another rate is not heard (read from the pty's termios). Wire timing: a reply is written only after
+the request's bytes, each servo's Return Delay Time (9, 2 us units) and its own bytes have taken their time
+at that rate (10 bits a byte), plus ``ServoModel.usb_latency_s`` per batch; ``wire_timing=False`` drops it.
+Modelling choices (not from the e-Manual): turning torque on sets Goal Position to the present position, so
+the servo holds where it is until a goal arrives; every new goal starts its profile from rest; the Bus
+Watchdog's clock is the real one (``clock``, default ``time.monotonic``), not the emulated time, since it
+watches the host.
 
 Test helpers: ``servos`` (id -> :class:`hand.emulator.servo.EmulatedServo`, removed servos stay in it
 flagged ``removed``), ``goal_log(id)``, ``packet_log`` and ``settle()`` (wait until every byte already
 sent has been handled, for broadcast writes that get no reply). Hardware-error bits are OR-ed in;
 only REBOOT (or FACTORY_RESET) clears them.
 
-CLI: ``python -m hand.emulator --ids 1 2 3 4 [--seed N] [--time-scale S]`` prints the device path on
-one line and serves until Ctrl-C or SIGTERM.
+CLI: ``python -m hand.emulator --ids 1 2 3 4 [--seed N] [--time-scale S] [--baudrate B]`` prints the device
+path on one line and serves until Ctrl-C or SIGTERM.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import math
 import os
 import select
 import signal
@@ -70,13 +80,18 @@ class BusEmulator:
     """Emulated XM430-W350 servos on a pseudo-terminal (see the module docstring)."""
 
     def __init__(self, ids: tuple[int, ...] | list[int] = (1, 2, 3, 4), baudrate: int = 57600,
-                 seed: int = 0, time_scale: float = 1.0, model: es.ServoModel | None = None) -> None:
+                 seed: int = 0, time_scale: float = 1.0, model: es.ServoModel | None = None,
+                 clock=time.monotonic) -> None:
         if len(set(ids)) != len(ids) or not all(0 <= i <= p2.MAX_ID for i in ids):
             raise ValueError(f"servo ids must be distinct and in 0..{p2.MAX_ID}, got {list(ids)}")
-        if time_scale <= 0:
-            raise ValueError(f"time_scale must be positive, got {time_scale}")
-        self.baudrate = baudrate  # not enforced on a pty
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time scale must be a positive finite number, got {time_scale}")
+        self.baudrate = int(baudrate)
+        """The servos' Baud Rate (8) at power-on, bits per second."""
+        self._baud_value = xm.baud_register_value(self.baudrate)
         self.time_scale = float(time_scale)
+        self.clock = clock
+        """The Bus Watchdog's clock (seconds); a test may pass a fake one."""
         self.model = model or es.ServoModel()
         self._rng = np.random.default_rng(seed)
         self._lock = threading.RLock()
@@ -89,13 +104,17 @@ class BusEmulator:
         self._fds: list[int] = []
         self.path: str | None = None
         self._loops = 0
+        self._line_free = 0.0
+        self._reply_wire_s = 0.0
+        self._host_baud: int | None = None
         self.emulated_time = 0.0
         """Emulated seconds since start()."""
 
     def _new_servo(self, servo_id: int) -> es.EmulatedServo:
         pos = self.model.initial_position
-        s = es.EmulatedServo(servo_id, es.default_table(servo_id), pos, pos, self.model.ambient_c)
+        s = es.EmulatedServo(servo_id, es.default_table(servo_id, self._baud_value), pos, pos, self.model.ambient_c)
         s.set(xm.GOAL_POSITION, round(pos))
+        s.last_instruction_s = self.clock()
         es.refresh_registers(s, self.model)
         return s
 
@@ -227,6 +246,7 @@ class BusEmulator:
                 return
             packets: list[p2.Packet] = []
             now = time.monotonic()
+            received = 0
             if self._master in ready:
                 try:
                     data = os.read(self._master, 4096)
@@ -234,15 +254,39 @@ class BusEmulator:
                     time.sleep(self.model.timer_period_s)
                     continue
                 packets = parser.feed(data)
+                received = len(data)
                 last_rx = now
             elif parser.pending and now - last_rx > self.model.stale_packet_s:
                 packets = parser.expire()
             with self._lock:
                 self._advance((now - last) * self.time_scale)
                 last = now
+                clock_now = self.clock()
+                for s in self.servos.values():
+                    if not s.removed:
+                        es.check_watchdog(s, clock_now)
+                self._host_baud = self._read_host_baud() if packets else self._host_baud
+                self._reply_wire_s = 0.0
                 out = b"".join(self._handle(pkt) for pkt in packets)
+                reply_s = self._reply_wire_s
+            if self.model.wire_timing and received:
+                bit_s = 10.0 / (self._host_baud or self.baudrate)
+                start = max(now, self._line_free)
+                self._line_free = start + received * bit_s + reply_s
+                if out:
+                    done = self._line_free + self.model.usb_latency_s
+                    while not self._stop.is_set() and time.monotonic() < done:
+                        time.sleep(max(0.0, min(done - time.monotonic(), 0.05)))
             if out:
                 self._write(out)
+
+    def _read_host_baud(self) -> int | None:
+        """The bit rate the host set on the pty (its termios output speed), or None if not a known rate."""
+        try:
+            speed = termios.tcgetattr(self._slave)[5]
+        except (OSError, termios.error):
+            return None
+        return _TERMIOS_RATES.get(speed)
 
     def _write(self, data: bytes) -> None:
         view = memoryview(data)
@@ -263,12 +307,17 @@ class BusEmulator:
             s.set(xm.REALTIME_TICK, tick)
 
     # ------------------------------------------------------------------ instructions
+    def _hears(self, s: es.EmulatedServo) -> bool:
+        """Whether a servo is on the bus and listening at the host's bit rate (unknown rate: assumed equal)."""
+        rate = xm.BAUD_RATES.get(s.get(xm.BAUD_RATE))
+        return not s.removed and (self._host_baud is None or rate == self._host_baud)
+
     def _present(self, servo_id: int) -> list[es.EmulatedServo]:
         """Servos an instruction to ``servo_id`` reaches (all present ones for broadcast), by id."""
         if servo_id == p2.BROADCAST_ID:
-            return [s for _, s in sorted(self.servos.items()) if not s.removed]
+            return [s for _, s in sorted(self.servos.items()) if self._hears(s)]
         s = self.servos.get(servo_id)
-        return [s] if s is not None and not s.removed else []
+        return [s] if s is not None and self._hears(s) else []
 
     def _reply(self, s: es.EmulatedServo, error: int = 0, data: bytes = b"", level: int = 2) -> bytes:
         """Status packet of ``s`` unless Status Return Level is below ``level`` or a fault eats it."""
@@ -279,6 +328,8 @@ class BusEmulator:
             return b""
         alert = p2.ERR_ALERT if s.hardware_error else 0
         pkt = p2.build_status(s.id, error | alert, data)
+        rate = self._host_baud or xm.BAUD_RATES.get(s.get(xm.BAUD_RATE), self.baudrate)
+        self._reply_wire_s += s.get(xm.RETURN_DELAY_TIME) * xm.RETURN_DELAY_UNIT_S + len(pkt) * 10.0 / rate
         if s.corrupt > 0:
             s.corrupt -= 1
             pkt = pkt[:-2] + bytes([pkt[-2] ^ 0xFF, pkt[-1] ^ 0x5A])
@@ -293,6 +344,10 @@ class BusEmulator:
         if pkt.instruction == p2.STATUS:
             return b""
         self._packet_log.append(LoggedPacket(pkt.id, pkt.instruction, pkt.params))
+        now = self.clock()
+        for s in self.servos.values():
+            if self._hears(s):
+                es.heard_instruction(s, now)
         handler = _HANDLERS.get(pkt.instruction)
         if handler is None:
             if pkt.id == p2.BROADCAST_ID:
@@ -320,9 +375,10 @@ class BusEmulator:
         return b"".join(out)
 
     def _read_reply(self, s: es.EmulatedServo, addr: int, length: int) -> bytes:
-        if length == 0 or addr + length > xm.CONTROL_TABLE_SIZE:
+        data = es.read_bytes(s, addr, length)
+        if data is None:
             return self._reply(s, p2.ERR_ACCESS, level=1)
-        return self._reply(s, 0, bytes(s.table[addr:addr + length]), level=1)
+        return self._reply(s, 0, data, level=1)
 
     def _on_write(self, pkt: p2.Packet) -> bytes:
         if len(pkt.params) < 3:
@@ -383,6 +439,15 @@ class BusEmulator:
             if pkt.id != p2.BROADCAST_ID:
                 out.append(self._reply(s))
             es.reboot(s, self.model)
+        return b"".join(out)
+
+    def _on_clear(self, pkt: p2.Packet) -> bytes:
+        out = []
+        for s in self._present(pkt.id):
+            err = es.clear(s, pkt.params)
+            es.refresh_registers(s, self.model)
+            if pkt.id != p2.BROADCAST_ID:
+                out.append(self._reply(s, err))
         return b"".join(out)
 
     def _on_sync_read(self, pkt: p2.Packet) -> bytes:
@@ -447,10 +512,14 @@ class BusEmulator:
             self.servos[new_id] = s
 
 
+_TERMIOS_RATES: dict[int, int] = {getattr(termios, f"B{rate}"): rate for rate in xm.BAUD_RATES.values()
+                                   if hasattr(termios, f"B{rate}")}
+
 _HANDLERS = {
     p2.PING: BusEmulator._on_ping, p2.READ: BusEmulator._on_read, p2.WRITE: BusEmulator._on_write,
     p2.REG_WRITE: BusEmulator._on_reg_write, p2.ACTION: BusEmulator._on_action,
     p2.FACTORY_RESET: BusEmulator._on_factory_reset, p2.REBOOT: BusEmulator._on_reboot,
+    p2.CLEAR: BusEmulator._on_clear,
     p2.SYNC_READ: BusEmulator._on_sync_read, p2.SYNC_WRITE: BusEmulator._on_sync_write,
     p2.BULK_READ: BusEmulator._on_bulk_read, p2.BULK_WRITE: BusEmulator._on_bulk_write,
 }
@@ -462,12 +531,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ids", type=int, nargs="+", default=[1, 2, 3, 4], help="servo ids on the bus")
     parser.add_argument("--seed", type=int, default=0, help="seed of the current-noise generator")
     parser.add_argument("--time-scale", type=float, default=1.0, help="emulated seconds per real second")
-    parser.add_argument("--baudrate", type=int, default=57600, help="accepted and ignored (a pty has none)")
+    parser.add_argument("--baudrate", type=int, default=57600,
+                        help="the servos' Baud Rate (8) at power-on, bits per second (57600 as from the factory)")
     args = parser.parse_args(argv)
     try:
         emulator = BusEmulator(tuple(args.ids), args.baudrate, args.seed, args.time_scale)
     except ValueError as exc:
-        print(f"hand.emulator: {exc}", file=sys.stderr)
+        print(f"error: hand.emulator: {exc}", file=sys.stderr)
         return 2
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
