@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import pytest
 
 from hand.driver import xm430
-from hand.driver.dynamixel import STATE_LENGTH, DynamixelHand
+from hand.driver.dynamixel import DIRECT_LENGTH, INDIRECT_LENGTH, DynamixelHand
 from hand.emulator.bus import BusEmulator
 from hand.faults import CommunicationFault, ConnectionFault, HandFault, HardwareErrorFault, OverheatFault
 from hand.modelq.description import load_description
@@ -51,23 +51,26 @@ def assert_goals_in_range(emu, desc):
 
 
 @pytest.mark.timeout(10)
-def test_state_block_is_current_through_temperature():
-    assert STATE_LENGTH == 21  # 126..146 inclusive
+def test_feedback_blocks():
+    # torque 1 + error 1 + watchdog 1 + moving 1 + current 2 + velocity 4 + position 4 + temperature 1
+    assert INDIRECT_LENGTH == 15
+    assert DIRECT_LENGTH == 83  # 64..146 inclusive
 
 
 @pytest.mark.timeout(60)
-def test_connect_configures_every_servo(emu, desc):
+def test_enable_configures_every_servo(emu, desc):
     with DynamixelHand(desc, emu.path) as hand:
         for i in IDS:
             s, a = emu.servos[i], desc.actuators[i]
             assert s.get(xm430.OPERATING_MODE) == xm430.OPERATING_MODE_CURRENT_BASED_POSITION
+            assert s.get(xm430.DRIVE_MODE) == xm430.DRIVE_MODE_TIME_BASED_PROFILE
             assert s.get(xm430.CURRENT_LIMIT) == 342  # 0.4 x 2.3 A = 0.92 A / 2.69 mA
             assert s.get(xm430.GOAL_CURRENT) == 342
             assert s.get(xm430.MIN_POSITION_LIMIT) == a.encoder_min
             assert s.get(xm430.MAX_POSITION_LIMIT) == a.encoder_max
-            assert s.get(xm430.PROFILE_VELOCITY) == xm430.rad_s_to_velocity_units(a.max_speed_rad_s)
             assert s.get(xm430.TORQUE_ENABLE) == 1
-        assert emu.servos[2].get(xm430.PROFILE_VELOCITY) == 63  # 1.5 rad/s = 14.3 rev/min / 0.229
+            assert s.get(xm430.BUS_WATCHDOG) == 15  # 0.3 s in 20 ms units
+            assert s.get(xm430.indirect_address_register(5)) == xm430.PRESENT_CURRENT.address
         state = hand.read_state()
         assert state.actuators[2].ticks == 2048 and state.actuators[2].normalized == pytest.approx(0.5)
         assert 0.0 < state.actuators[1].current_a < desc.servo.overload_threshold_a
@@ -75,11 +78,12 @@ def test_connect_configures_every_servo(emu, desc):
 
 
 @pytest.mark.timeout(60)
-def test_position_mode_at_one_megabaud(emu):
-    desc = load_description(baudrate=1_000_000, operating_mode="position")
-    with DynamixelHand(desc, emu.path) as hand:
+def test_one_megabaud_and_position_mode_refused():
+    with pytest.raises(ValueError, match="Position mode .* no Current Limit"):
+        load_description(operating_mode="position")
+    desc = load_description(baudrate=1_000_000)
+    with BusEmulator(ids=IDS, baudrate=1_000_000, time_scale=4.0) as emu, DynamixelHand(desc, emu.path) as hand:
         assert hand.bus.port.getBaudRate() == 1_000_000
-        assert all(emu.servos[i].get(xm430.OPERATING_MODE) == xm430.OPERATING_MODE_POSITION for i in IDS)
         hand.send({2: 0.75})
         assert hand.wait_until_reached(10.0)
         assert abs(hand.read_state().actuators[2].ticks - desc.actuators[2].to_ticks(0.75)) <= 20
@@ -100,11 +104,12 @@ def test_missing_port_wrong_model_and_missing_servo(desc):
 
 
 @pytest.mark.timeout(60)
-def test_a_latched_hardware_error_is_reported_at_connect(desc):
+def test_a_latched_hardware_error_is_reported_at_the_start_of_motion(desc):
     with BusEmulator(ids=IDS) as emu:
         emu.set_hardware_error(2, 1 << 5)
-        with pytest.raises(HardwareErrorFault, match="servo 2 .*overload error") as info:
-            DynamixelHand(desc, emu.path).connect()
+        with pytest.raises(HardwareErrorFault, match="servo 2 .*overload error") as info, \
+                DynamixelHand(desc, emu.path):
+            pass
         assert info.value.names == ["overload error"]
 
 

@@ -61,18 +61,21 @@ def test_status_prints_every_servo(capsys):
         assert main(["--port", emu.path, "status"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 5
-    assert lines[2].split()[:4] == ["2", "rotary", "2048", "0.500"]
+    assert lines[2].split()[:5] == ["2", "rotary", "2048", "1422..2674", "0.500"]
     assert all(line.endswith("none") for line in lines[1:])
+    assert all(line.split()[7:9] == ["off", "off"] for line in lines[1:])  # torque and watchdog as they were
 
 
 @pytest.mark.timeout(60)
 def test_gait_rot_z_30_degrees_turns_the_rotary(capsys):
     desc = load_description()
-    with BusEmulator(seed=0, time_scale=4.0) as emu:
+    with BusEmulator(seed=0, time_scale=4.0, baudrate=1_000_000) as emu:
         assert main(["--port", emu.path, "--baud", "1000000", "gait", "rot_z", "30"]) == 0
         # from 0 deg: normalized (30 + 55) / 110 = 0.77273 -> 1422 + 0.77273 x 1252 = 2389.5 ticks
         assert emu.settle()
         assert abs(emu.servos[2].get(xm430.PRESENT_POSITION) - 2389.5) <= desc.servo.position_tolerance_ticks + 1
         assert emu.servos[2].get(xm430.TORQUE_ENABLE) == 1  # default safe state: hold
     out = capsys.readouterr().out
-    assert out.startswith("rot_z: ") and "achieved +0.5236 of +0.5236" in out
+    assert out.startswith("rot_z: ")
+    achieved = float(out.split("achieved ")[1].split()[0])  # measured: the rotary's turn while the pair holds
+    assert achieved == pytest.approx(0.5236, abs=0.03)

@@ -1,21 +1,33 @@
 """The Model Q's command line, for people with a real hand::
 
-    python -m hand.modelq --port /dev/ttyUSB0 [--baud 57600] status|home|open|grasp|gait rot_z 30
+    python -m hand.modelq --port /dev/ttyUSB0 [--baud 57600] status|configure|home|open|grasp|gait rot_z 30
 
-(gait steps are degrees for rot_x/rot_z and millimetres for trans_y/trans_z on the command line; SI inside).
+``status`` only reads (PING, READ, SYNC_READ: torque and every register left as they are) and shows every servo,
+faulted or silent ones included; it is how the encoder ranges are measured. ``configure`` writes the servos'
+EEPROM settings (and baud rate) where they differ from the parameter file. The motion commands refuse a servo
+outside its configured range, configure what differs (torque-off servos only), move, and leave the safe state on
+every exit: normal, fault, Ctrl-C (SIGINT), SIGTERM or SIGHUP. Gait steps are degrees for rot_x/rot_z and
+millimetres for trans_y/trans_z on the command line (SI inside), at most one turn or 50 mm.
+
+Exit codes: 0 done; 1 the action ran but fell short (measured achievement under 90 % of the request, a waypoint
+not reached, an overload hold or a blocked finger: each is printed); 2 a bad argument, parameter file, port or a
+hand fault (one ``error:`` line naming the device and the safe state each servo was left in); 128 + the signal
+number when interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import tomllib
 
 from hand.driver import xm430
-from hand.faults import HandFault, UnsupportedModeError
+from hand.faults import HandFault, UnsupportedModeError, describe_event
 from hand.modelq.backend import HandState
 from hand.modelq.description import (
     DEFAULT_PARAMS_PATH,
@@ -23,11 +35,42 @@ from hand.modelq.description import (
     ModelQDescription,
     load_description,
 )
-from hand.modelq.executor import ActionResult, ModelQ
+from hand.modelq.executor import ModelQ
 from hand.modelq.gaits import (
+    HOLD,
+    GaitPlan,
     GaitState,
+    check_mode,
     plan_action,
+    plan_grasp,
+    plan_home,
+    plan_open,
 )
+
+MAX_ROTATION_DEG = 360.0
+MAX_TRANSLATION_MM = 50.0
+SHORTFALL = 0.9
+"""A motion command whose measured achievement is under this fraction of the request exits 1."""
+
+
+class Interrupted(BaseException):  # noqa: N818 -- a signal, like KeyboardInterrupt
+    """SIGINT, SIGTERM or SIGHUP arrived: unwind so the driver's close() applies the safe state."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, _frame) -> None:
+    raise Interrupted(signum)
+
+
+def _step(text: str) -> float:
+    """A gait step: a finite number (negative allowed)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"step must be a finite number, got {text!r}")
+    return value
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -37,14 +80,20 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--params", default=None, help=f"hand parameter file (default {DEFAULT_PARAMS_PATH.name})")
     p.add_argument("--safe-state", choices=SAFE_STATES, default=None, help="state on exit (default: hold)")
     sub = p.add_subparsers(dest="command", required=True)
-    sub.add_parser("status", help="print each servo's position, current, temperature and errors")
+    sub.add_parser("status", help="read-only: each servo's position, range, current, temperature, torque, errors")
+    sub.add_parser("configure", help="write the servos' EEPROM settings and baud rate where they differ")
     sub.add_parser("home", help="open every finger and centre the rotary")
     sub.add_parser("open", help="open every finger")
     sub.add_parser("grasp", help="close the coupled pair on the object")
-    g = sub.add_parser("gait", help="one mode action, e.g. `gait rot_z 30`")
+    g = sub.add_parser("gait", help="one mode action, e.g. `gait rot_z 30` or `gait rot_z -30`")
     g.add_argument("mode", help="rot_x | rot_z (step in degrees) | trans_y | trans_z (step in mm)")
-    g.add_argument("step", type=float, help="signed step: degrees for rotations, millimetres for translations")
-    return p.parse_args(argv)
+    g.add_argument("step", type=_step, help="signed step: degrees for rotations, millimetres for translations")
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "gait" in args:  # a negative step is a number, not an option: `gait rot_z -30`, `gait rot_z -1e9`
+        k = args.index("gait")
+        if len(args) > k + 2 and args[k + 2].startswith("-") and args[k + 2] != "--":
+            args.insert(k + 2, "--")
+    return p.parse_args(args)
 
 
 @dataclass(frozen=True)
@@ -53,59 +102,187 @@ class _CliAction:
     step: float
 
 
-def _print_status(state: HandState, desc: ModelQDescription) -> None:
-    print(f"{'id':>2} {'name':<9} {'ticks':>6} {'norm':>6} {'current_A':>9} {'temp_C':>6}  hardware error")
-    for i, r in sorted(state.actuators.items()):
-        errors = ", ".join(xm430.decode_hardware_error(r.hardware_error)) or "none"
-        print(f"{i:>2} {desc.actuators[i].name:<9} {r.ticks:>6} {r.normalized:>6.3f} {r.current_a:>9.3f} "
-              f"{r.temperature_c:>6.1f}  {errors}")
+def _print_status(statuses, desc: ModelQDescription) -> None:
+    print(f"{'id':>2} {'name':<9} {'ticks':>6} {'range':>11} {'norm':>6} {'current_A':>9} {'temp_C':>6} "
+          f"{'torque':>6} {'watchdog':>8}  hardware error")
+    for i, st in sorted(statuses.items()):
+        a = desc.actuators[i]
+        rng = f"{a.encoder_min}..{a.encoder_max}"
+        if st.values is None:
+            print(f"{i:>2} {st.name:<9} {'-':>6} {rng:>11} {'-':>6} {'-':>9} {'-':>6} {'-':>6} {'-':>8}  no reply")
+            continue
+        v = st.values
+        where = "" if st.in_range else "  OUTSIDE RANGE"
+        wd = {0: "off", -1: "tripped"}.get(v["watchdog"], f"{v['watchdog'] * 20}ms")
+        errors = ", ".join(xm430.decode_hardware_error(v["hardware_error"])) or "none"
+        print(f"{i:>2} {st.name:<9} {v['position']:>6} {rng:>11} {a.to_normalized(v['position']):>6.3f} "
+              f"{xm430.current_units_to_amps(v['current']):>9.3f} {float(v['temperature']):>6.1f} "
+              f"{'on' if v['torque'] else 'off':>6} {wd:>8}  {errors}{where}")
 
 
-def _print_result(result: ActionResult) -> None:
-    print(f"{result.mode}: {result.waypoints_sent} waypoints, planned {result.duration_s:.2f} s, "
-          f"took {result.elapsed_s:.2f} s, achieved {result.achieved:+.4f} of {result.requested:+.4f}")
+class _Recorder:
+    """A HandBackend around the driver that passes each waypoint's planned duration and keeps the readings
+    before and after it, so the CLI's report is measured from Present Position (``measured_achievement``)."""
+
+    def __init__(self, backend, plan: GaitPlan) -> None:
+        self.backend, self.plan = backend, plan
+        self.readings: list[tuple[HandState, HandState]] = []
+        self._before: HandState | None = None
+
+    def send(self, targets: dict[int, float], duration_s: float | None = None) -> None:
+        k = len(self.readings)
+        if duration_s is None and k < len(self.plan.waypoints):
+            duration_s = self.plan.waypoints[k].duration_s
+        self._before = self.backend.read_state()
+        self.backend.send(targets, duration_s)
+
+    def wait_until_reached(self, timeout_s: float) -> bool:
+        ok = self.backend.wait_until_reached(timeout_s)
+        self.readings.append((self._before or self.backend.read_state(), self.backend.read_state()))
+        return ok
+
+    def read_state(self) -> HandState:
+        return self.backend.read_state()
+
+
+def _mode_coordinate(mode: str, before: GaitState, after: GaitState, params) -> float:
+    """The planned motion of the object along the mode's axis in one waypoint (rad or m)."""
+    if mode == "rot_z":
+        return after.rotary_rad - before.rotary_rad if before.pair == HOLD and after.pair == HOLD else 0.0
+    if mode == "rot_x":
+        pushed = after.push_used_m - before.push_used_m
+        if after.push_finger is None or pushed <= 0.0:
+            return 0.0
+        sign = 1.0 if after.push_finger == params.rot_x_positive_finger else -1.0
+        return sign * pushed / params.push_lever_arm_m
+    if mode == "trans_y":
+        return after.y_offset_m - before.y_offset_m
+    if mode == "trans_z":
+        return after.z_offset_m - before.z_offset_m
+    return 0.0
+
+
+def measured_achievement(mode: str, start: GaitState, plan: GaitPlan, readings, params) -> float:
+    """The action's achievement from readings: each waypoint's planned object motion along the mode's axis times
+    the fraction of its planned actuator motion the servos made (measured change projected on the planned one)."""
+    total, state = 0.0, start
+    targets_before = None
+    for wp, (before, after) in zip(plan.waypoints, readings, strict=False):
+        c = _mode_coordinate(mode, state, wp.state, params)
+        if c:
+            planned = {i: wp.targets[i] - (targets_before or before.normalized).get(i, before.normalized[i])
+                       for i in wp.targets}
+            moved = {i: after.normalized[i] - before.normalized[i] for i in wp.targets}
+            norm = sum(d * d for d in planned.values())
+            fraction = sum(planned[i] * moved[i] for i in planned) / norm if norm > 1e-12 else 0.0
+            total += c * min(max(fraction, 0.0), 1.0)
+        targets_before, state = wp.targets, wp.state
+    return total
+
+
+def _run_motion(hand: ModelQ, backend, command: str, action: _CliAction | None, desc: ModelQDescription) -> int:
+    planners = {"home": plan_home, "open": plan_open, "grasp": plan_grasp}
+    start = hand.state
+    if command == "gait":
+        plan = plan_action(action, start, desc.gait)
+        mode, requested = action.mode, action.step
+    else:
+        plan = planners[command](start, desc.gait)
+        mode, requested = command, 0.0
+    recorder = _Recorder(backend, plan)
+    hand.backend = recorder
+    try:
+        result = hand.execute(plan, mode, requested)
+    finally:
+        hand.backend = backend
+    achieved = measured_achievement(mode, start, plan, recorder.readings, desc.gait)
+    unit = "rad" if mode.startswith("rot") else "m"
+    line = (f"{mode}: {result.waypoints_sent} waypoints, planned {result.duration_s:.2f} s, took "
+            f"{result.elapsed_s:.2f} s")
+    if command == "gait":
+        line += f", achieved {achieved:+.4f} of {requested:+.4f} {unit} (measured from Present Position)"
+    print(line)
     for s in result.contact_switches:
         print(f"  contact switch: {s.kind}: {s.detail}")
     for label in result.unreached:
         print(f"  not reached in time: {label}")
+    for event in backend.events:
+        print(f"  {describe_event(event, backend.names)}")
+    short = command == "gait" and abs(achieved) < SHORTFALL * abs(requested)
+    return 1 if short or result.unreached or backend.events else 0
+
+
+def _error(message: str) -> int:
+    print(f"error: {message}", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI entry point; returns the exit code (2 with one message for a bad port, argument or fault)."""
+    """CLI entry point; returns the exit code (module doc)."""
     args = _parse_args(argv)
+    params_path = Path(args.params) if args.params else DEFAULT_PARAMS_PATH
     try:
-        desc = load_description(args.params, baudrate=args.baud, safe_state=args.safe_state)
-    except (OSError, ValueError, tomllib.TOMLDecodeError) as exc:
-        print(f"hand.modelq: cannot use parameter file: {exc}", file=sys.stderr)
-        return 2
+        desc = load_description(params_path, baudrate=args.baud, safe_state=args.safe_state)
+    except tomllib.TOMLDecodeError as exc:
+        return _error(f"parameter file {params_path} is not valid TOML: {exc}")
+    except OSError as exc:
+        return _error(f"cannot read parameter file {params_path}: {exc.strerror or exc}")
+    except ValueError as exc:
+        return _error(f"parameter file {params_path}: {exc}" if str(params_path) not in str(exc) else str(exc))
     action = None
     if args.command == "gait":
-        scale = math.radians(1.0) if args.mode.startswith("rot") else 1e-3
-        action = _CliAction(args.mode, args.step * scale)
         try:
-            plan_action(action, GaitState(), desc.gait)  # refuse a bad mode before touching the hand
+            check_mode(args.mode)
+        except UnsupportedModeError as exc:
+            return _error(str(exc))
+        rotation = args.mode.startswith("rot")
+        limit, unit = (MAX_ROTATION_DEG, "degrees") if rotation else (MAX_TRANSLATION_MM, "mm")
+        if abs(args.step) > limit:
+            return _error(f"gait {args.mode} step {args.step:g} {unit} is too large for one action (at most "
+                          f"{limit:g} {unit}); split it into several actions")
+        action = _CliAction(args.mode, args.step * (math.radians(1.0) if rotation else 1e-3))
+        try:
+            plan_action(action, GaitState(), desc.gait)  # refuse a bad step before touching the hand
         except (UnsupportedModeError, ValueError) as exc:
-            print(f"hand.modelq: {exc}", file=sys.stderr)
-            return 2
+            return _error(str(exc))
     from hand.driver.dynamixel import DynamixelHand  # the CLI is the one place that needs the hardware driver
 
+    old = {sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    old[signal.SIGINT] = signal.signal(signal.SIGINT, _raise_interrupted)
+    backend = DynamixelHand(desc, args.port)
     try:
-        with DynamixelHand(desc, args.port) as backend:
-            hand = ModelQ(backend, desc)
-            hand.sync_rotary_from_backend()
+        try:
             if args.command == "status":
-                _print_status(backend.read_state(), desc)
-            elif args.command == "gait":
-                _print_result(hand.mode_action(action))
-            else:
-                _print_result(getattr(hand, args.command)())
+                backend.connect(check_range=False, require_all=False)
+                statuses = backend.status()
+                _print_status(statuses, desc)
+                silent = [i for i, st in statuses.items() if st.values is None]
+                if silent:
+                    return _error(f"no answer from {', '.join(backend.bus.who(i) for i in silent)} on {args.port} "
+                                  f"at {backend.bus.baudrate} baud: check power, wiring, servo id and baud rate")
+                return 0
+            if args.command == "configure":
+                changes = backend.configure()
+                for line in changes or ["every servo already matches the parameter file: nothing written"]:
+                    print(line)
+                return 0
+            with backend:
+                hand = ModelQ(backend, desc)
+                hand.sync_rotary_from_backend()
+                return _run_motion(hand, backend, args.command, action, desc)
+        finally:
+            backend.close()
     except HandFault as exc:
-        print(f"hand.modelq: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("hand.modelq: interrupted; the hand was left in its safe state", file=sys.stderr)
-        return 130
-    return 0
+        return _error(str(exc) if args.port in str(exc) else f"{args.port}: {exc}")
+    except (Interrupted, KeyboardInterrupt) as exc:
+        signum = exc.signum if isinstance(exc, Interrupted) else signal.SIGINT
+        report = backend.last_safe_state
+        state = report.summary() if report else "no motion had started"
+        print(f"error: interrupted by {signal.Signals(signum).name} on {args.port}; {state}", file=sys.stderr)
+        return 128 + int(signum)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

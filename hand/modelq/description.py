@@ -86,6 +86,9 @@ class ServoSettings:
     stall_time_s: float = 0.3
     stall_ticks: int = 2
     safe_state: str = "hold"
+    bus_watchdog_s: float = 0.3
+    return_delay_us: int = 500
+    profile_ramp_fraction: float = 0.2
 
     @property
     def current_limit_a(self) -> float:
@@ -176,6 +179,7 @@ def validate_description(desc: ModelQDescription) -> None:
         raise ValueError(f"{src}: servo.operating_mode must be one of {sorted(OPERATING_MODES)}")
     if s.baudrate not in xm430.BAUD_RATES.values():
         raise ValueError(f"{src}: servo.baudrate {s.baudrate} is not an XM430 baud rate")
+    validate_servo_settings(s, src)
     if not 0.0 < s.current_limit_fraction <= 1.0 or not 0.0 < s.overload_fraction <= 1.0:
         raise ValueError(f"{src}: current_limit_fraction and overload_fraction must be in (0, 1]")
     dy = g.trans_y_max_m / g.tip_travel_per_unit_m
@@ -185,6 +189,34 @@ def validate_description(desc: ModelQDescription) -> None:
     if highest > 1.0 or g.finger_contact - dy < g.finger_clear or g.finger_clear < 0.0:
         raise ValueError(f"{src}: [gait] closures leave [0, 1] or put finger_clear above finger_contact - "
                          "trans_y_max_m / tip_travel_per_unit_m")
+
+
+SERVO_BAUD_RATES = (57_600, 115_200, 1_000_000)
+"""Bus speeds the driver supports (XM430 rates from the factory default up to 1 Mbaud)."""
+SERVO_TEMPERATURE_LIMIT_MAX_C = 80.0
+"""The XM430's own Temperature Limit (31) default: a driver guard above it would never act first."""
+
+
+def validate_servo_settings(s: ServoSettings, src: str) -> None:
+    """Raise ValueError naming the file and key for a [servo] setting the driver must not run with."""
+    if s.operating_mode == "position":
+        raise ValueError(f"{src}: servo.operating_mode = \"position\" is refused: in Position mode the XM430 "
+                         "applies no Current Limit, so nothing would cap the current into a blocked finger; use "
+                         "\"current_based_position\"")
+    if s.baudrate not in SERVO_BAUD_RATES:
+        raise ValueError(f"{src}: servo.baudrate {s.baudrate} is not one of {list(SERVO_BAUD_RATES)}")
+    if not (math.isfinite(s.temperature_limit_c) and 30.0 <= s.temperature_limit_c <= SERVO_TEMPERATURE_LIMIT_MAX_C):
+        raise ValueError(f"{src}: servo.temperature_limit_c = {s.temperature_limit_c} C is implausible: it must lie "
+                         f"in 30..{SERVO_TEMPERATURE_LIMIT_MAX_C:.0f} C (the XM430 shuts itself down at 80 C)")
+    if not (math.isfinite(s.bus_watchdog_s) and 0.02 <= s.bus_watchdog_s <= 127 * xm430.BUS_WATCHDOG_UNIT_S):
+        raise ValueError(f"{src}: servo.bus_watchdog_s = {s.bus_watchdog_s} must lie in 0.02..2.54 s (units of 20 ms)")
+    if not (isinstance(s.return_delay_us, int) and 0 <= s.return_delay_us <= 508 and s.return_delay_us % 2 == 0):
+        raise ValueError(f"{src}: servo.return_delay_us = {s.return_delay_us} must be an even number of "
+                         "microseconds in 0..508")
+    if not 0.0 <= s.profile_ramp_fraction <= 0.5:
+        raise ValueError(f"{src}: servo.profile_ramp_fraction = {s.profile_ramp_fraction} must lie in 0..0.5")
+    if not (math.isfinite(s.current_limit_fraction) and math.isfinite(s.overload_fraction)):
+        raise ValueError(f"{src}: current_limit_fraction and overload_fraction must be finite")
 
 
 def load_description(path: str | Path | None = None, **servo_overrides) -> ModelQDescription:
