@@ -37,7 +37,11 @@ from hand.modelq.description import (
 )
 from hand.modelq.executor import ModelQ
 from hand.modelq.gaits import (
+    FINGER_3,
+    FINGER_4,
     HOLD,
+    PAIR,
+    ROTARY,
     GaitPlan,
     GaitState,
     check_mode,
@@ -162,17 +166,24 @@ def _mode_coordinate(mode: str, before: GaitState, after: GaitState, params) -> 
     return 0.0
 
 
+MODE_ACTUATORS = {"rot_z": (ROTARY,), "rot_x": (FINGER_3, FINGER_4), "trans_y": (FINGER_3, FINGER_4),
+                  "trans_z": (PAIR, FINGER_3, FINGER_4)}
+"""The actuators whose motion moves the object in each mode (the others only hold or clear)."""
+
+
 def measured_achievement(mode: str, start: GaitState, plan: GaitPlan, readings, params) -> float:
     """The action's achievement from readings: each waypoint's planned object motion along the mode's axis times
-    the fraction of its planned actuator motion the servos made (measured change projected on the planned one)."""
+    the fraction of its planned motion that the mode's actuators made (measured change projected on the planned
+    one, in [0, 1])."""
     total, state = 0.0, start
     targets_before = None
     for wp, (before, after) in zip(plan.waypoints, readings, strict=False):
         c = _mode_coordinate(mode, state, wp.state, params)
         if c:
+            ids = [i for i in MODE_ACTUATORS[mode] if i in wp.targets]
             planned = {i: wp.targets[i] - (targets_before or before.normalized).get(i, before.normalized[i])
-                       for i in wp.targets}
-            moved = {i: after.normalized[i] - before.normalized[i] for i in wp.targets}
+                       for i in ids}
+            moved = {i: after.normalized[i] - before.normalized[i] for i in ids}
             norm = sum(d * d for d in planned.values())
             fraction = sum(planned[i] * moved[i] for i in planned) / norm if norm > 1e-12 else 0.0
             total += c * min(max(fraction, 0.0), 1.0)
