@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 from hand.driver import xm430
 from hand.modelq.description import ActuatorSpec, FingerSpec, ModelQDescription
 from hand.modelq.gaits import PAIR, ROTARY
-from qgait.config import check_types, load_overrides
+from qgait.config import load_section
 from qgait.errors import InputError
 from synth_data.objects.mesh import ObjectModel
 
@@ -174,14 +174,8 @@ def load_physics_params(path: str | Path | None = None) -> PhysicsParams:
     """Read the physics parameter file (default: hand/worlds/physics_params.toml); unknown keys or wrong types
     are an InputError naming the file, section and key."""
     path = Path(path) if path is not None else DEFAULT_PHYSICS_PATH
-    sections = {}
-    for f in fields(PhysicsParams):
-        if f.name == "source":
-            continue
-        default = f.default
-        values = load_overrides(path, f.name, {g.name for g in fields(type(default))})
-        check_types(path, f.name, values, default)
-        sections[f.name] = type(default)(**{**{g.name: getattr(default, g.name) for g in fields(default)}, **values})
+    sections = {f.name: f.default for f in fields(PhysicsParams) if f.name != "source"}
+    sections = {name: load_section(path, name, default) for name, default in sections.items()}
     return PhysicsParams(**sections, source=str(path))
 
 
