@@ -1,6 +1,7 @@
 """The evaluator on a tiny synthetic BOP scene made here: perfect scores, known errors, bad inputs, plots."""
 
 import json
+import os
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -14,10 +15,19 @@ from scipy.spatial.transform import Rotation
 from synth_data.bop import scene as bop
 from synth_data.bop.scene import CameraInfo, GtInfo, GtPose, ModelInfo
 from tracking import evaluate
-from tracking.offline.poselog import BopEstimate, PoseRecord, read_pose_log, write_bop_results, write_pose_log
+from tracking.offline.poselog import (
+    BopEstimate,
+    PoseRecord,
+    read_bop_results,
+    read_pose_log,
+    write_bop_results,
+    write_pose_log,
+)
 
 REPO = Path(__file__).resolve().parents[1]
-LMO = REPO.parent / "shared" / "bop_samples" / "lmo_000002"
+SHARED = Path(os.environ.get("QGAIT_SHARED", REPO.parent / "shared"))
+"""The shared data (../shared beside the clone; QGAIT_SHARED names another place)."""
+LMO = SHARED / "bop_samples" / "lmo_000002"
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 N = 6
 OBJ = 5
@@ -246,7 +256,7 @@ def test_pose_log_and_bop_results_round_trip(tmp_path):
     line = (tmp_path / "r.csv").read_text().splitlines()[1].split(",")
     assert len(line) == 7 and len(line[4].split()) == 9
     assert float(line[5].split()[2]) == pytest.approx(T[2, 3] * 1000)  # mm in the file
-    (e,) = evaluate.read_bop_results(tmp_path / "r.csv")
+    (e,) = read_bop_results(tmp_path / "r.csv")
     assert (e.scene_id, e.im_id, e.obj_id, e.time_s) == (2, 7, 9, 0.03)
     np.testing.assert_allclose(e.T_cam_obj, T, atol=1e-12)
 
@@ -259,3 +269,84 @@ def test_lmo_duck_ground_truth_scores_perfectly(tmp_path):
     assert run_main(["--scene", LMO, "--poses", tmp_path / "duck.csv", "--out", tmp_path / "o", "--obj-id", 9]) == 0
     m = json.loads((tmp_path / "o" / "summary.json").read_text())["metrics"]
     assert m["n_frames"] == 188 and m["adds_auc"] == pytest.approx(100.0) and m["mspd_recall"] == 1.0
+
+
+def test_write_bop_results_refuses_two_run_times_for_one_image(tmp_path):
+    T = gt_pose(1)
+    same = [BopEstimate(2, 7, 9, 0.5, T, 0.03), BopEstimate(2, 7, 4, 0.4, T, 0.03), BopEstimate(2, 8, 9, 0.5, T, 0.1)]
+    write_bop_results(tmp_path / "ok.csv", same)  # one time per image: fine
+    assert len(read_bop_results(tmp_path / "ok.csv")) == 3
+    with pytest.raises(ValueError, match="scene 2 image 7 has two run times"):
+        write_bop_results(tmp_path / "bad.csv", [*same, BopEstimate(2, 7, 5, 0.3, T, 0.031)])
+    assert not (tmp_path / "bad.csv").exists()
+
+
+def summary_of(tmp_path: Path, scene: Path, estimates, *flags) -> dict:
+    write_bop_results(tmp_path / "r.csv", estimates)
+    out = tmp_path / "o"
+    assert run_main(["--scene", scene, "--poses", tmp_path / "r.csv", "--out", out, *flags]) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_add_runs_over_the_model_vertices_as_bop(tmp_path):
+    # the box's 8 vertices are all sqrt(20^2 + 30^2) = 36.056 mm from its z axis: 7 deg about z moves each by
+    # 2 r sin(3.5 deg) = 4.40227 mm, so ADD = 4.40227 mm exactly (2,000 surface samples would give less: many lie
+    # nearer the axis); the box's faces are not split, so ADD-S finds every vertex's own moved copy
+    scene = make_scene(tmp_path / "scene")
+    s = summary_of(tmp_path, scene, [BopEstimate(0, i, OBJ, 1.0, perturbed(i, (0, 0, 0), 7.0), -1) for i in range(N)])
+    m = s["metrics"]
+    chord_mm = 2 * np.hypot(20.0, 30.0) * np.sin(np.radians(3.5))
+    assert m["add_mean_mm"] == pytest.approx(chord_mm, abs=1e-9) and m["add_max_mm"] == pytest.approx(chord_mm)
+    assert m["adds_mean_mm"] == pytest.approx(chord_mm, abs=1e-9)
+    assert m["rot_err_max_deg"] == pytest.approx(7.0, abs=1e-9)
+    assert s["inputs"]["add_points"].startswith("vertices of models/obj_000005.ply (8; BOP)")
+    surface = summary_of(tmp_path / "s", scene, [BopEstimate(0, i, OBJ, 1.0, perturbed(i, (0, 0, 0), 7.0), -1)
+                                                 for i in range(N)], "--points", "surface")
+    assert surface["inputs"]["add_points"].startswith("2000 surface samples")
+    assert surface["metrics"]["add_mean_mm"] < chord_mm - 0.3  # the named variant, visibly not BOP's number
+
+
+def test_models_eval_is_preferred_and_a_points_file_is_the_ycbv_convention(tmp_path):
+    # a dataset folder: DATASET/{models, models_eval, camera.json}, the scene at DATASET/test/000003
+    root = tmp_path / "ds"
+    scene = make_scene(root / "test" / "000003")
+    (scene / "models").rename(root / "models")
+    (scene / "camera.json").rename(root / "camera.json")
+    (root / "models_eval").mkdir()
+    fine = trimesh.creation.box(extents=[40.0, 60.0, 80.0]).subdivide()  # more vertices, same box (mm)
+    fine.export(root / "models_eval" / "obj_000005.ply", encoding="ascii")
+    ests = [BopEstimate(3, i, OBJ, 1.0, perturbed(i), -1) for i in range(N)]  # 5 mm shift: ADD 5 mm on any set
+    s = summary_of(tmp_path, root, ests)
+    assert s["inputs"]["add_points"].startswith(f"vertices of models_eval/obj_000005.ply ({len(fine.vertices)}; BOP)")
+    assert s["inputs"]["scene"].endswith("test/000003") and s["metrics"]["add_mean_mm"] == pytest.approx(5.0)
+    # YCB-Video: its points.xyz (x y z in metres per line); two points on the z axis do not move under a z turn
+    (tmp_path / "points.xyz").write_text("0 0 0.01\n0 0 -0.02\n")
+    rot = [BopEstimate(3, i, OBJ, 1.0, perturbed(i, (0, 0, 0), 30.0), -1) for i in range(N)]
+    s = summary_of(tmp_path / "y", root, rot, "--points-file", tmp_path / "points.xyz")
+    assert s["inputs"]["add_points"].startswith(f"points of {tmp_path / 'points.xyz'} (2, m; YCB-Video")
+    assert s["metrics"]["add_max_mm"] == pytest.approx(0.0, abs=1e-9) and s["metrics"]["mssd_max_mm"] > 10
+
+
+@pytest.mark.skipif(not LMO.is_dir(), reason="shared/ LM-O sample not present")
+def test_lmo_errors_follow_bop_toolkit_on_the_stored_matrices(tmp_path):
+    # Estimates: each stored duck rotation R_gt times Rz(2 deg), translation + (3, 0, 0) mm. re uses inv(R_gt):
+    # R_est inv(R_gt) = R_gt Rz inv(R_gt) is similar to Rz, and a trace is similarity-invariant, so
+    # trace = 1 + 2 cos 2 deg and re = 2 deg exactly on every annotation, although R_gt is not orthonormal
+    # (singular values up to 1.0048). te = 3 mm.
+    scene = bop.read_scene(LMO)
+    Rz = Rotation.from_euler("z", 2.0, degrees=True).as_matrix()
+    ests = []
+    for i in scene.im_ids:
+        for g in scene.gt[i]:
+            if g.obj_id == 9:
+                T = g.T_cam_obj.copy()
+                T[:3, :3] = T[:3, :3] @ Rz
+                T[0, 3] += 0.003
+                ests.append(BopEstimate(2, i, 9, 1.0, T, -1))
+    s = summary_of(tmp_path, LMO, ests, "--obj-id", "9")
+    m = s["metrics"]
+    assert m["n_frames"] == 188
+    assert m["rot_err_max_deg"] == pytest.approx(2.0, abs=1e-6)
+    assert m["rot_err_mean_deg"] == pytest.approx(2.0, abs=1e-6)
+    assert m["trans_err_max_mm"] == pytest.approx(3.0, abs=1e-9)
+    assert s["inputs"]["add_points"].startswith("vertices of models/obj_000009.ply (7912; BOP)")

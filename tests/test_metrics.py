@@ -54,8 +54,47 @@ def test_rotation_error_is_the_geodesic_angle_in_degrees():
     assert metrics.rotation_error_deg(rot("z", -170.0), rot("z", 170.0)) == pytest.approx(20.0)
 
 
-def test_translation_error_is_euclidean_in_metres():
-    assert metrics.translation_error(pose(t=(0.003, 0.004, 1.0)), pose(t=(0, 0, 1.0))) == pytest.approx(0.005)
+def test_re_by_hand_as_bop_toolkit_defines_it():
+    # re = arccos((trace(R_est inv(R_gt)) - 1) / 2): Rz(90) against I: trace = 0 + 0 + 1 = 1 -> cos 0 -> 90 deg
+    assert metrics.re(rot("z", 90.0), np.eye(3)) == pytest.approx(90.0, abs=1e-12)
+    # Rz(60) against Rz(-60): R_est inv(R_gt) = Rz(120), trace = 1 + 2 cos 120 = 0 -> cos -1/2 -> 120 deg
+    assert metrics.re(rot("z", 60.0), rot("z", -60.0)) == pytest.approx(120.0, abs=1e-9)
+
+
+def test_re_on_a_slightly_non_orthonormal_stored_matrix():
+    # A stored annotation R_gt = diag(1, 1, 1.01) (|R R^T - I| = 0.0201, as far off as real LM-O matrices go) and
+    # the estimate R_est = I. bop_toolkit does not project R_gt: inv(R_gt) = diag(1, 1, 1/1.01), so
+    # trace = 2 + 0.990099 = 2.990099, cos = (2.990099 - 1) / 2 = 0.9950495, arccos -> 5.7035 deg.
+    # Projected onto SO(3) first, R_gt would be I and the error 0 deg.
+    R_gt = np.diag([1.0, 1.0, 1.01])
+    assert metrics.re(np.eye(3), R_gt) == pytest.approx(5.7034977, abs=1e-6)
+    assert metrics.rotation_error_deg(pose(np.eye(3)), pose(R_gt)) == pytest.approx(5.7034977, abs=1e-6)
+    # a uniform scale s = 1.005: trace(inv) = 3 / 1.005 = 2.985075, cos = 0.9925373 -> 7.0042 deg
+    assert metrics.re(np.eye(3), 1.005 * np.eye(3)) == pytest.approx(7.0041540, abs=1e-6)
+    # s = 0.99: cos = (3 / 0.99 - 1) / 2 = 1.01515 is clipped to 1 -> 0 deg (bop_toolkit clips the same way)
+    assert metrics.re(np.eye(3), 0.99 * np.eye(3)) == 0.0
+    # inv, not the transpose: with R_gt^T = diag(1, 1, 1.01) the trace would be 3.01, cos 1.005, clipped: 0 deg
+
+
+def test_te_is_euclidean():
+    # (3, 4, 0) mm apart -> 5 mm; units are the caller's (metres here)
+    assert metrics.te(np.array([0.003, 0.004, 1.0]), np.array([0.0, 0.0, 1.0])) == pytest.approx(0.005)
+    assert metrics.te(np.array([[1.0], [2.0], [2.0]]), np.zeros(3)) == pytest.approx(3.0)
+
+
+def test_add_and_adi_over_a_box_s_vertices_by_hand():
+    # BOP scores over the model's vertices: a 40 x 60 x 80 mm box has 8, all at sqrt(20^2 + 30^2) = 36.056 mm from
+    # its z axis; 7 deg about z moves each by the chord 2 r sin(3.5 deg) = 4.40227 mm, so ADD = 4.40227 mm.
+    v = np.array([[x, y, z] for x in (-0.02, 0.02) for y in (-0.03, 0.03) for z in (-0.04, 0.04)])
+    T_gt = pose(t=(0.0, 0.0, 0.5))
+    T_est = pose(rot("z", 7.0), (0.0, 0.0, 0.5))
+    assert metrics.add(T_est, T_gt, v) == pytest.approx(2 * np.sqrt(0.02**2 + 0.03**2) * np.sin(np.radians(3.5)))
+    # ADI: each true vertex's nearest estimated vertex is its own moved copy (4.4 mm; the next is 40 mm away)
+    assert metrics.adi(T_est, T_gt, v) == pytest.approx(metrics.add(T_est, T_gt, v))
+    # a half turn about z maps the vertex set onto itself: ADI 0, ADD = mean distance to the mirror 2 r = 72.1 mm
+    T_half = pose(rot("z", 180.0), (0.0, 0.0, 0.5))
+    assert metrics.adi(T_half, T_gt, v) == pytest.approx(0.0, abs=1e-12)
+    assert metrics.add(T_half, T_gt, v) == pytest.approx(2 * np.sqrt(0.02**2 + 0.03**2))
 
 
 def test_vocap_auc_of_a_hand_made_error_list():

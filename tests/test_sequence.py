@@ -1,4 +1,5 @@
-"""BOP-format tracking sequences: motion, files, ground truth against the pixels, resume, the benchmark."""
+"""BOP datasets of tracking sequences: motion, the dataset's layout and files, ground truth against the pixels,
+visibility by BOP's rule, resume, the benchmark."""
 
 import json
 import shutil
@@ -12,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from qgait.errors import InputError
 from synth_data.bop import scene as bop
 from synth_data.bop import sequence
+from synth_data.bop.visibility import distance_image
 from synth_data.objects.mesh import load_model
 from synth_data.renderer.raycast import Light
 from synth_data.scene import motion
@@ -29,10 +31,15 @@ def cube():
 
 
 @pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory, cube):
+def dataset_dir(tmp_path_factory, cube):
     out = tmp_path_factory.mktemp("seq") / "cube"
     sequence.generate_sequence(cube, out, SHORT, seed=SEED, workers=1, progress=False)
     return out
+
+
+@pytest.fixture(scope="module")
+def scene_dir(dataset_dir):
+    return dataset_dir / "test" / "000001"
 
 
 def angle_deg(R: np.ndarray) -> float:
@@ -138,13 +145,24 @@ def test_camera_sees_the_palm_from_045_m():
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_bop_layout_and_poses_read_back(scene_dir, cube):
-    for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "camera.json", "sequence_meta.json",
-                 "models/obj_000001.ply", "models/models_info.json"):
+def test_bop_dataset_layout_and_poses_read_back(dataset_dir, scene_dir, cube):
+    for name in ("camera.json", "models/obj_000001.ply", "models/models_info.json", "models_eval/obj_000001.ply",
+                 "models_eval/models_info.json", "test_targets_bop19.json"):
+        assert (dataset_dir / name).is_file(), name
+    for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "scene_gt_coco.json",
+                 "sequence_meta.json"):
         assert (scene_dir / name).is_file(), name
-    assert sorted(p.name for p in (scene_dir / "rgb").iterdir()) == [f"{k:06d}.png" for k in range(30)]
+    assert sorted(p.name for p in dataset_dir.iterdir()) == ["camera.json", "models", "models_eval", "test",
+                                                             "test_targets_bop19.json"]
+    assert sorted(p.name for p in (dataset_dir / "test").iterdir()) == ["000001"]
+    for folder, names in (("rgb", [f"{k:06d}.png" for k in range(30)]), ("depth", [f"{k:06d}.png" for k in range(30)]),
+                          ("mask", [f"{k:06d}_000000.png" for k in range(30)]),
+                          ("mask_visib", [f"{k:06d}_000000.png" for k in range(30)])):
+        assert sorted(p.name for p in (scene_dir / folder).iterdir()) == names, folder
     assert not (scene_dir / ".progress").exists()
-    scene = bop.read_scene(scene_dir)
+    assert not list(dataset_dir.rglob(".*"))  # no temporaries
+    scene = bop.read_scene(dataset_dir)  # the dataset folder names its one scene
+    assert scene.path == scene_dir and scene.scene_id == 1
     assert scene.im_ids == list(range(30)) and scene.obj_ids == [1] and (scene.width, scene.height) == (640, 480)
     setup = make_setup(cube, SHORT, SEED)
     for k in range(30):
@@ -158,12 +176,40 @@ def test_bop_layout_and_poses_read_back(scene_dir, cube):
     assert np.allclose(info.size_xyz, 0.05) and not info.is_symmetric
     verts, _ = bop.load_model_vertices(scene.model_path(1))
     assert np.allclose(verts.max(axis=0) - verts.min(axis=0), 0.05, atol=1e-6)
+    header = scene.model_path(1).read_bytes().split(b"end_header")[0].decode()
+    assert all(f"property float {n}" in header for n in ("nx", "ny", "nz"))  # bop_toolkit's Phong renderer
+    ev, _ = bop.load_model_vertices(scene.eval_model_path(1))
+    assert scene.eval_model_path(1).parent.name == "models_eval" and len(ev) > 10 * len(verts)
     meta = json.loads((scene_dir / "sequence_meta.json").read_text())
     assert meta["seed"] == SEED and meta["object"]["sha256"] == cube.sha256
     assert meta["timestamps_s"][:3] == [0.0, 1 / 60, 2 / 60]
     assert [e["kind"] for e in meta["events"]].count("perturbation") == 1
     depth = bop.read_depth(scene.depth_path(3), 1.0)
     assert depth.dtype == np.float32 and 0.3 < np.median(depth[depth > 0]) < 1.5
+    cam = json.loads((dataset_dir / "camera.json").read_text())
+    assert (cam["width"], cam["height"], cam["fx"]) == (640, 480, 615.0)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_targets_and_coco_json(dataset_dir, scene_dir):
+    scene = bop.read_scene(scene_dir)
+    targets = json.loads((dataset_dir / "test_targets_bop19.json").read_text())
+    visible = [k for k in range(30) if scene.gt_info[k][0].visib_fract >= 0.1]
+    assert targets == [{"im_id": k, "inst_count": 1, "obj_id": 1, "scene_id": 1} for k in visible]
+    c = json.loads((scene_dir / "scene_gt_coco.json").read_text())
+    assert set(c) == {"info", "licenses", "categories", "images", "annotations"}
+    assert c["categories"] == [{"id": 1, "name": "1", "supercategory": "cube"}]
+    assert [im["id"] for im in c["images"]] == visible
+    assert all((scene_dir / im["file_name"]).is_file() and (im["width"], im["height"]) == (640, 480)
+               for im in c["images"])
+    for ann in c["annotations"]:
+        k = ann["image_id"]
+        visib = bop.read_mask(scene.mask_path(k, 0, visible=True))
+        counts = ann["segmentation"]["counts"]
+        assert ann["segmentation"]["size"] == [480, 640] and sum(counts) == 480 * 640
+        assert sum(counts[1::2]) == ann["area"] == int(visib.sum()) == scene.gt_info[k][0].px_count_visib
+        assert ann["category_id"] == 1 and ann["iscrowd"] == 0 and ann["ignore"] is False
 
 
 @pytest.mark.slow
@@ -184,13 +230,22 @@ def test_depth_matches_the_object_at_its_gt_pose(scene_dir, cube):
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_gt_info_agrees_with_the_masks(scene_dir, cube):
+def test_gt_info_and_masks_follow_bop_s_depth_rule(scene_dir, cube):
     scene = bop.read_scene(scene_dir)
+    K = SHORT.intrinsics.K
     occlusion = []
     for k in range(30):
         gi = scene.gt_info[k][0]
-        _, full, pad = render_object_alone(cube, scene.gt[k][0].T_cam_obj, SHORT.intrinsics, Light())
-        assert gi.px_count_all == int(full.sum())
+        alone, full, pad = render_object_alone(cube, scene.gt[k][0].T_cam_obj, SHORT.intrinsics, Light())
+        mask, visib = (bop.read_mask(scene.mask_path(k, 0, visible=v)) for v in (False, True))
+        # the rule, recomputed from the files: distances, 15 mm, missing depth visible
+        stored = bop.read_depth(scene.depth_path(k), 1.0).astype(np.float64)
+        d_test, d_model = distance_image(stored, K), distance_image(alone.depth, K)
+        rule = (d_model > 0) & ((d_model.astype(np.float32) - d_test.astype(np.float32) <= np.float32(0.015))
+                                | (d_test == 0))
+        assert np.array_equal(visib, rule) and np.array_equal(mask, alone.depth > 0), k
+        assert gi.px_count_all == int(full.sum()) and gi.px_count_visib == int(visib.sum())
+        assert gi.px_count_valid == int(np.count_nonzero(mask & (stored > 0)))
         assert list(gi.bbox_obj) == bbox_xywh(full, pad)
         assert gi.visib_fract == pytest.approx(gi.px_count_visib / gi.px_count_all)
         assert gi.px_count_valid <= gi.px_count_all and gi.px_count_visib <= gi.px_count_all
@@ -198,28 +253,27 @@ def test_gt_info_agrees_with_the_masks(scene_dir, cube):
         bx, by, bw, bh = gi.bbox_obj
         assert bx <= x and by <= y and x + w <= bx + bw and y + h <= by + bh
         occlusion.append(1 - gi.visib_fract)
-        if k % 10 == 0:  # the depth image agrees: object pixels with a finger in front are nearer
-            clean = render_object_alone(cube, scene.gt[k][0].T_cam_obj, SHORT.intrinsics, Light())[0].depth
-            measured = bop.read_depth(scene.depth_path(k), 1.0)
-            obj = (clean > 0) & (measured > 0)
-            hidden = np.count_nonzero(obj & (measured < clean - 0.003)) / np.count_nonzero(obj)  # 2 sigma of noise
-            assert hidden == pytest.approx(1 - gi.visib_fract, abs=0.05)
-    assert max(occlusion) <= SHORT.max_occlusion + 1e-9  # never more than 40 % hidden
+    # the rule sees through fingers that touch the surface and through depth holes, so it hides less than the
+    # renderer's instance mask (at most 40 % hidden, SequenceConfig.max_occlusion)
+    assert max(occlusion) <= SHORT.max_occlusion + 1e-9
     assert max(occlusion) > 0.02  # but the fingers do hide some of it
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_resume_keeps_frames_and_remakes_the_same_bytes(scene_dir, cube, tmp_path):
-    copy = tmp_path / "copy"
-    shutil.copytree(scene_dir, copy)
-    kept = (copy / "rgb" / "000001.png").stat().st_mtime_ns
-    originals = {p: (copy / p).read_bytes() for p in ("rgb/000004.png", "depth/000004.png", "rgb/000017.png",
-                                                       "depth/000017.png", "scene_gt_info.json")}
-    for p in ("rgb/000004.png", "depth/000017.png"):
+def test_resume_keeps_frames_and_remakes_the_same_bytes(dataset_dir, cube, tmp_path):
+    copy = tmp_path / dataset_dir.name  # the dataset's name (its folder's) is in scene_gt_coco.json
+    shutil.copytree(dataset_dir, copy)
+    s = "test/000001/"
+    kept = (copy / s / "rgb" / "000001.png").stat().st_mtime_ns
+    names = [s + p for p in ("rgb/000004.png", "depth/000004.png", "rgb/000017.png", "depth/000017.png",
+                             "mask_visib/000017_000000.png", "scene_gt_info.json", "scene_gt_coco.json")]
+    names += ["test_targets_bop19.json", "models/obj_000001.ply", "models_eval/obj_000001.ply"]
+    originals = {p: (copy / p).read_bytes() for p in names}
+    for p in (s + "rgb/000004.png", s + "depth/000017.png", s + "mask_visib/000017_000000.png"):
         (copy / p).unlink()
     sequence.generate_sequence(cube, copy, SHORT, seed=SEED, workers=1, progress=False)
-    assert (copy / "rgb" / "000001.png").stat().st_mtime_ns == kept  # untouched
+    assert (copy / s / "rgb" / "000001.png").stat().st_mtime_ns == kept  # untouched
     for p, data in originals.items():
         assert (copy / p).read_bytes() == data, p  # same seed, same bytes
     assert sequence.is_complete(copy)
@@ -227,13 +281,18 @@ def test_resume_keeps_frames_and_remakes_the_same_bytes(scene_dir, cube, tmp_pat
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_other_settings_are_refused(scene_dir, cube):
+def test_other_settings_are_refused(dataset_dir, scene_dir, cube, tmp_path):
     before = (scene_dir / "sequence_meta.json").read_bytes()
     with pytest.raises(InputError, match="other settings"):
-        sequence.generate_sequence(cube, scene_dir, SHORT, seed=SEED + 1, progress=False)
+        sequence.generate_sequence(cube, dataset_dir, SHORT, seed=SEED + 1, progress=False)
     with pytest.raises(InputError, match="other settings"):
-        sequence.generate_sequence(cube, scene_dir, replace(SHORT, n_frames=31), seed=SEED, progress=False)
+        sequence.generate_sequence(cube, dataset_dir, replace(SHORT, n_frames=31), seed=SEED, progress=False)
     assert (scene_dir / "sequence_meta.json").read_bytes() == before
+    old = tmp_path / "flat"  # a sequence of format 1: scene files beside camera.json
+    old.mkdir()
+    (old / "sequence_meta.json").write_text("{}")
+    with pytest.raises(InputError, match="old flat layout"):
+        sequence.generate_sequence(cube, old, SHORT, seed=SEED, progress=False)
 
 
 def test_cli_bad_input_exit_2(tmp_path, capsys):
@@ -267,10 +326,10 @@ def test_benchmark_objects_table():
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_benchmark_scores_a_perfect_tracker(scene_dir, tmp_path):
+def test_benchmark_scores_a_perfect_tracker(dataset_dir, tmp_path):
     from tracking import benchmark
 
-    scene = bop.read_scene(scene_dir)
+    scene = bop.read_scene(dataset_dir)
 
     class Replay:
         def init(self, frame, T):
@@ -279,7 +338,7 @@ def test_benchmark_scores_a_perfect_tracker(scene_dir, tmp_path):
         def update(self, frame):
             return type("E", (), {"T_cam_obj": scene.gt[frame.index][0].T_cam_obj, "state": "tracking"})()
 
-    row = benchmark.score_scene(scene_dir, Replay(), tmp_path / "bench")
+    row = benchmark.score_scene(dataset_dir, Replay(), tmp_path / "bench")
     assert row["frames"] == 30 and row["add_auc"] > 99.9 and row["within_2deg_2mm_pct"] == 100.0
     assert row["perturbations"] == 1 and row["lost_after_perturbation_frames"] == [0]
     assert row["rate_hz"] > 0 and (tmp_path / "bench" / "per_frame.csv").is_file()

@@ -3,12 +3,13 @@
     python -m tracking.benchmark make [--cache DIR] [--frames 600] [--workers 1] [--objects cube duck]
     python -m tracking.benchmark run --models models/ [--cache DIR] [--objects ...] [--out runs/bench]
 
-``make`` writes for each object of BENCHMARK_OBJECTS a seeded sequence (synth_data.bop.sequence) into
-``CACHE/<object>/`` (default ``.cache/benchmark`` under the repository root, git-ignored), skipping the
-ones already complete, so everyone measures on the same frames. ``run`` runs each object's shipped
-tracker (``MODELS/<object>/``; an object without one is skipped with a note) frame by frame from the first
-ground-truth pose with tracking.evaluate's machinery, prints one table and writes ``OUT/tracker.json``
-(plus ``OUT/<object>/poses.csv`` and ``per_frame.csv``).
+``make`` writes for each object of BENCHMARK_OBJECTS a seeded sequence (synth_data.bop.sequence: a BOP dataset
+whose scene is ``test/000001``) into ``CACHE/<object>/`` (default ``.cache/benchmark`` under the repository root,
+git-ignored), skipping the ones already complete, so everyone measures on the same frames; a cached sequence
+in the old flat layout is made again. ``run`` runs each object's shipped tracker (``MODELS/<object>/``; an
+object without one is skipped with a note) frame by frame from the first ground-truth pose with
+tracking.evaluate's run and tracking.offline.scoring's scores, prints one table and writes
+``OUT/tracker.json`` (plus ``OUT/<object>/poses.csv`` and ``per_frame.csv``).
 
 Columns: ADD and ADD-S AUC (percent, up to 0.1 m, YCB-Video VOCap), mean rotation (deg) and translation
 (mm) errors, the percentage of frames within 2 deg and 2 mm, frames lost after perturbations (mean over
@@ -24,6 +25,7 @@ import argparse
 import dataclasses
 import json
 import platform
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -37,8 +39,10 @@ from synth_data.bop import scene as bop
 from synth_data.objects.mesh import ObjectModel, load_model
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking import evaluate
-from tracking.evaluate import EvalConfig, Frame, PoseEstimate, PoseTracker
-from tracking.runtime.frame import Frame as CameraFrame
+from tracking.evaluate import PoseTracker, TrackerEstimate
+from tracking.offline import scoring
+from tracking.offline.scoring import EvalConfig
+from tracking.runtime.frame import Frame
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -79,13 +83,13 @@ def _objects(names: list[str] | None) -> list[str]:
     return names
 
 
-def _complete_with(scene: Path, frames: int, seed: int) -> bool:
-    """Whether scene holds a finished sequence of ``frames`` frames made from ``seed``."""
-    from synth_data.bop.sequence import is_complete
+def _complete_with(dataset: Path, frames: int, seed: int) -> bool:
+    """Whether dataset holds a finished sequence of ``frames`` frames made from ``seed``."""
+    from synth_data.bop.sequence import is_complete, layout
 
-    if not is_complete(scene):
+    if not is_complete(dataset):
         return False
-    meta = json.loads((scene / "sequence_meta.json").read_text())
+    meta = json.loads((layout(dataset).scene_dir / "sequence_meta.json").read_text())
     return meta.get("n_frames") == frames and meta.get("seed") == seed
 
 
@@ -105,6 +109,9 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
             status[name] = "complete"
             print(f"{name}: complete ({scene}), skipped")
             continue
+        if (scene / "sequence_meta.json").is_file():  # the flat layout of format 1, in the project's own cache
+            shutil.rmtree(scene)
+            print(f"{name}: {scene} held a sequence in the old flat layout; making it again as a BOP dataset")
         t0 = time.perf_counter()
         generate_sequence(load_benchmark_model(name), scene, SequenceConfig(n_frames=frames), seed=seed,
                           workers=workers, progress=progress)
@@ -113,15 +120,15 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
     return status
 
 
-def camera_frame(frame: Frame) -> CameraFrame:
+def camera_frame(frame: Any) -> Frame:
     """The tracker's Frame (tracking.runtime.frame: index, t, rgb, depth, intrinsics) of an evaluator's scene frame
     (index, timestamp_s, rgb, depth_m, K); a frame that already is one is returned as it is."""
     if hasattr(frame, "intrinsics"):
         return frame  # type: ignore[return-value]
     h, w = frame.rgb.shape[:2]
     depth = frame.depth_m if frame.depth_m is not None else np.zeros((h, w), np.float32)
-    return CameraFrame(index=frame.index, t=frame.timestamp_s, rgb=frame.rgb, depth=depth,
-                       intrinsics=Intrinsics.from_K(frame.K, w, h))
+    return Frame(index=frame.index, t=frame.timestamp_s, rgb=frame.rgb, depth=depth,
+                 intrinsics=Intrinsics.from_K(frame.K, w, h))
 
 
 class TimedTracker:
@@ -137,7 +144,7 @@ class TimedTracker:
         """Start the wrapped tracker (not timed)."""
         self.tracker.init(camera_frame(frame), T_cam_obj)
 
-    def update(self, frame: Frame) -> PoseEstimate:
+    def update(self, frame: Frame) -> TrackerEstimate:
         """The wrapped tracker's estimate for one frame, timed."""
         frame = camera_frame(frame)
         t0 = time.perf_counter()
@@ -176,8 +183,9 @@ def network_inference_ms(model_dir: Path, repeats: int = 300, threads: int = 1) 
 
 
 def perturbation_starts(scene_dir: Path) -> list[int]:
-    """First frames of the perturbation events in the scene's sequence_meta.json ([] if it has none)."""
-    path = scene_dir / "sequence_meta.json"
+    """First frames of the perturbation events in the scene's sequence_meta.json ([] if it has none); scene_dir
+    may be the sequence's dataset folder."""
+    path = bop.scene_folder(scene_dir) / "sequence_meta.json"
     if not path.is_file():
         return []
     events = json.loads(path.read_text()).get("events", [])
@@ -199,15 +207,15 @@ def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalC
     per_frame.csv to out_dir)."""
     cfg = cfg or EvalConfig()
     scene = bop.read_scene(scene_dir)
-    obj_id = evaluate.choose_obj_id(scene, cfg.obj_id)
-    model = evaluate.load_object_model(scene, obj_id, cfg)
+    obj_id = scoring.choose_obj_id(scene, cfg.obj_id)
+    model = scoring.load_object_points(scene, obj_id, cfg)
     timed = TimedTracker(tracker)
     out_dir.mkdir(parents=True, exist_ok=True)
     records = evaluate.run_tracker_on_scene(timed, scene, obj_id, out_dir / "poses.csv", cfg.fps)
     estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
-    pf = evaluate.score_estimates(scene, obj_id, model, estimates, cfg)
-    m = evaluate.summarize(pf, model, scene.width or 640, cfg)
-    atomic_write_text(out_dir / "per_frame.csv", evaluate.per_frame_csv(pf))
+    pf = scoring.score_estimates(scene, obj_id, model, estimates, cfg)
+    m = scoring.summarize(pf, model, scene.width or 640, cfg)
+    atomic_write_text(out_dir / "per_frame.csv", scoring.per_frame_csv(pf))
     err = pf["adds_m"] if model.symmetric else pf["add_m"]
     failed = (pf["state"] == "lost") | ~(err <= 0.1 * model.diameter)
     lost = frames_lost_after(pf["frame"], failed, perturbation_starts(scene_dir), int(RECOVERY_WINDOW_S * cfg.fps))
@@ -229,6 +237,7 @@ def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalC
         "median_latency_ms": float(np.median(times) * 1000) if times.size else None,
         "stage_ms_mean": {k: float(np.mean(v) * 1000) for k, v in timed.stages.items()},
         "symmetric": model.symmetric,
+        "add_points": model.points_name,
         "summary": m,
     }
 

@@ -1,9 +1,15 @@
 """The BOP dataset format (thodan/bop_toolkit, docs/bop_datasets_format.md): read and write one scene.
 
 A BOP scene folder holds ``scene_camera.json``, ``scene_gt.json``, optionally ``scene_gt_info.json``,
-and image folders ``rgb/`` (or ``gray/``) and ``depth/`` named ``NNNNNN.png`` by image id. Object models
-live in ``models/obj_NNNNNN.ply`` with ``models/models_info.json``, found in the scene folder or, as in
-the BOP layout ``DATASET/test/SCENE/``, two levels up. ``camera.json`` (image size) likewise.
+image folders ``rgb/`` (or ``gray/``) and ``depth/`` named ``NNNNNN.png`` by image id, and masks
+``mask/`` and ``mask_visib/`` named ``NNNNNN_KKKKKK.png`` (image id, annotation index). Object models
+live in ``models/obj_NNNNNN.ply`` with ``models/models_info.json`` (and, for evaluation, ``models_eval/``),
+found in the scene folder or, as in the BOP layout ``DATASET/SPLIT/NNNNNN/``, two levels up;
+``camera.json`` (``camera_<sensor>.json`` in T-LESS and YCB-V) likewise.
+
+``read_scene`` takes a scene folder, a split folder or a dataset folder holding exactly one scene
+(``scene_folder``), so the shared LM-O scene folder, a downloaded dataset's ``DATASET/test/000002`` and a
+sequence written by synth_data.bop.sequence read the same way.
 
 Units: the files are in millimetres (translations, model coordinates, ``models_info``); depth images
 are uint16 in units of ``depth_scale`` mm. Everything in the dataclasses here is in METRES: the
@@ -32,8 +38,12 @@ MM = 1e-3
 """One millimetre in metres."""
 
 ORTHO_TOL = 0.02
-"""Largest |R R^T - I| entry accepted for a rotation read from a file (real LM-O annotations reach 0.0096);
-accepted rotations are projected onto the nearest rotation matrix (SVD) when read."""
+"""Largest |R R^T - I| entry accepted for a rotation read from a file (real LM-O annotations reach 0.0096).
+Accepted rotations are kept AS STORED (not projected onto the nearest rotation): bop_toolkit scores the
+matrices as stored, and so does tracking.offline.metrics."""
+
+SPLIT_PREFIXES = ("test", "val", "train")
+"""Names a BOP split folder starts with (test, test_primesense, val, train_pbr, ...)."""
 
 
 class BopFormatError(InputError):
@@ -125,6 +135,32 @@ class BopScene:
         """The depth image of an image id, or None when the scene has none for it."""
         return _find_image(self.path, ("depth",), im_id, (".png", ".tif"))
 
+    def mask_path(self, im_id: int, gt_id: int, visible: bool = False) -> Path:
+        """The mask (``mask_visib`` if visible) of annotation gt_id of an image (it may not exist)."""
+        return self.path / ("mask_visib" if visible else "mask") / mask_name(im_id, gt_id)
+
+    @property
+    def scene_id(self) -> int | None:
+        """The scene id: the folder's name when it is a number (BOP's NNNNNN), else None."""
+        name = self.path.name
+        return int(name) if name.isdigit() else None
+
+    @property
+    def eval_models_dir(self) -> Path | None:
+        """The folder of the models bop_toolkit evaluates with: ``models_eval/`` beside models/, else models/."""
+        if self.models_dir is not None and (self.models_dir.parent / "models_eval").is_dir():
+            return self.models_dir.parent / "models_eval"
+        return self.models_dir
+
+    def eval_model_path(self, obj_id: int) -> Path:
+        """The PLY model (mm) of an object id that bop_toolkit evaluates with (models_eval/, else models/)."""
+        if self.eval_models_dir is None:
+            raise BopFormatError(f"{self.path}: no models/ folder (looked in the scene and two levels up)")
+        path = model_path(self.eval_models_dir, obj_id)
+        if not path.is_file():
+            return self.model_path(obj_id)
+        return path
+
     def model_path(self, obj_id: int) -> Path:
         """The PLY model (mm) of an object id; BopFormatError when there is none."""
         if self.models_dir is None:
@@ -140,13 +176,66 @@ def model_path(models_dir: Path | str, obj_id: int) -> Path:
     return Path(models_dir) / f"obj_{int(obj_id):06d}.ply"
 
 
+def mask_name(im_id: int, gt_id: int) -> str:
+    """BOP mask file name of annotation gt_id (its index in scene_gt.json) of an image: NNNNNN_KKKKKK.png."""
+    return f"{int(im_id):06d}_{int(gt_id):06d}.png"
+
+
 def find_models_dir(scene_dir: Path | str) -> Path | None:
-    """The models folder of a scene: scene/models, else scene/../models, else scene/../../models."""
+    """The models folder of a scene: models (or T-LESS's models_cad) in the scene, its parent or grandparent."""
     scene_dir = Path(scene_dir)
-    for cand in (scene_dir / "models", scene_dir.parent / "models", scene_dir.parent.parent / "models"):
-        if cand.is_dir():
-            return cand
+    for folder in (scene_dir, scene_dir.parent, scene_dir.parent.parent):
+        for name in ("models", "models_cad"):
+            if (folder / name).is_dir():
+                return folder / name
     return None
+
+
+def find_camera_json(scene_dir: Path | str) -> Path | None:
+    """The dataset's camera file of a scene: camera.json in the scene, its parent or grandparent, else the
+    camera_<sensor>.json whose sensor ends the split's name (T-LESS test_primesense), else the only one."""
+    scene_dir = Path(scene_dir)
+    for folder in (scene_dir, scene_dir.parent, scene_dir.parent.parent):
+        if (folder / "camera.json").is_file():
+            return folder / "camera.json"
+    root = scene_dir.parent.parent
+    sensors = sorted(root.glob("camera_*.json")) if root.is_dir() else []
+    for cand in sensors:
+        if scene_dir.parent.name.endswith("_" + cand.stem[len("camera_"):]):
+            return cand
+    return sensors[0] if len(sensors) == 1 else None
+
+
+def _is_scene(folder: Path) -> bool:
+    return (folder / "scene_camera.json").is_file() or (folder / "scene_gt.json").is_file()
+
+
+def _scenes_in(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and _is_scene(p))
+
+
+def scene_folder(path: Path | str) -> Path:
+    """The scene folder a path names: a scene folder itself, or a split or dataset folder holding one scene.
+
+    A dataset folder is searched through its split folders (``test*``, ``val*``, ``train*``, each holding
+    ``NNNNNN/`` scenes). BopFormatError when there is no scene, or more than one (naming them).
+    """
+    path = Path(path)
+    if not path.is_dir():
+        raise BopFormatError(f"{path}: scene folder not found")
+    if _is_scene(path):
+        return path
+    scenes = _scenes_in(path)
+    if not scenes:
+        for split in sorted(p for p in path.iterdir() if p.is_dir() and p.name.startswith(SPLIT_PREFIXES)):
+            scenes += _scenes_in(split)
+    if len(scenes) == 1:
+        return scenes[0]
+    if not scenes:
+        raise BopFormatError(f"{path}: no BOP scene here: expected scene_camera.json and scene_gt.json, or scene "
+                             "folders DATASET/test/NNNNNN/")
+    names = ", ".join(str(p.relative_to(path)) for p in scenes[:5]) + (" ..." if len(scenes) > 5 else "")
+    raise BopFormatError(f"{path}: holds {len(scenes)} scenes ({names}); give one scene folder, e.g. {scenes[0]}")
 
 
 def _find_image(scene_dir: Path, folders: Iterable[str], im_id: int, exts: Iterable[str]) -> Path | None:
@@ -216,9 +305,8 @@ def _pose(path: Path, where: str, R_val: Any, t_val: Any) -> np.ndarray:
     reason = check_rotation(R)
     if reason:
         raise BopFormatError(f"{path}: {where}: {reason}")
-    U, _, Vt = np.linalg.svd(R)
     T = np.eye(4)
-    T[:3, :3] = U @ Vt
+    T[:3, :3] = R
     T[:3, 3] = t * MM
     return T
 
@@ -344,10 +432,9 @@ def read_camera_json(path: Path | str) -> tuple[int, int]:
 
 
 def read_scene(scene_dir: Path | str) -> BopScene:
-    """Read and validate a BOP scene folder (see the module docstring); BopFormatError on bad input."""
-    scene_dir = Path(scene_dir)
-    if not scene_dir.is_dir():
-        raise BopFormatError(f"{scene_dir}: scene folder not found")
+    """Read and validate a BOP scene (a scene folder, or a split or dataset folder holding one: scene_folder);
+    BopFormatError on bad input."""
+    scene_dir = scene_folder(scene_dir)
     cam_path, gt_path = scene_dir / "scene_camera.json", scene_dir / "scene_gt.json"
     cameras = read_scene_camera(cam_path)
     gt = read_scene_gt(gt_path)
@@ -379,11 +466,9 @@ def read_scene(scene_dir: Path | str) -> BopScene:
     if models_dir is not None and (models_dir / "models_info.json").exists():
         models_info = read_models_info(models_dir / "models_info.json")
     width = height = None
-    for folder in (scene_dir, scene_dir.parent, scene_dir.parent.parent):
-        cand = folder / "camera.json"
-        if cand.is_file():
-            width, height = read_camera_json(cand)
-            break
+    cam_json = find_camera_json(scene_dir)
+    if cam_json is not None:
+        width, height = read_camera_json(cam_json)
     return BopScene(
         path=scene_dir,
         cameras=cameras,
@@ -407,6 +492,12 @@ def bop_json_text(content: dict[int, Any]) -> str:
     """JSON text laid out as bop_toolkit's save_json: one '  "id": value' line per id in numeric order."""
     lines = [f'  "{int(k)}": {json.dumps(v, sort_keys=True)}' for k, v in sorted(content.items())]
     return "{\n" + ",\n".join(lines) + ("\n" if lines else "") + "}"
+
+
+def bop_json_list_text(items: list[Any]) -> str:
+    """A JSON list laid out as bop_toolkit's save_json writes one: one '  item' line per element, in order."""
+    lines = [f"  {json.dumps(v, sort_keys=True)}" for v in items]
+    return "[\n" + ",\n".join(lines) + ("\n" if lines else "") + "]"
 
 
 def _R_t_mm(T: np.ndarray) -> tuple[list[float], list[float]]:
@@ -514,17 +605,23 @@ def read_depth(path: Path | str, depth_scale: float) -> np.ndarray:
     return (im.astype(np.float64) * (depth_scale * MM)).astype(np.float32)
 
 
-def write_depth(path: Path | str, depth_m: np.ndarray, depth_scale: float) -> Path:
-    """Write depth (metres; NaN, inf and <= 0 mean no measurement) as a BOP uint16 PNG in depth_scale mm."""
-    import cv2
-
+def depth_units(depth_m: np.ndarray, depth_scale: float, path: Path | str = "depth") -> np.ndarray:
+    """Depth (metres; NaN, inf and <= 0 mean no measurement) as the uint16 image a BOP depth PNG stores
+    (units of depth_scale mm, 0 = none); ValueError naming path when a depth does not fit."""
     d = np.asarray(depth_m, dtype=np.float64)
     units = np.where(np.isfinite(d) & (d > 0), d / (depth_scale * MM), 0.0)
     if units.max(initial=0.0) > 65535.5:
         raise ValueError(
             f"{path}: depth {d[np.isfinite(d)].max():.3f} m does not fit uint16 at depth_scale {depth_scale} mm"
         )
-    im = np.round(units).astype(np.uint16)
+    return np.round(units).astype(np.uint16)
+
+
+def write_depth(path: Path | str, depth_m: np.ndarray, depth_scale: float) -> Path:
+    """Write depth (metres; NaN, inf and <= 0 mean no measurement) as a BOP uint16 PNG in depth_scale mm."""
+    import cv2
+
+    im = depth_units(depth_m, depth_scale, path)
 
     def _write(p: Path) -> None:
         if not cv2.imwrite(str(p), im):
@@ -555,6 +652,30 @@ def write_rgb(path: Path | str, rgb: np.ndarray) -> Path:
             raise OSError(f"{path}: cannot write image")
 
     return atomic_write(path, _write)
+
+
+def write_mask(path: Path | str, mask: np.ndarray) -> Path:
+    """Write a boolean mask (H, W) as BOP does: an 8-bit PNG, 255 inside, 0 outside, atomically."""
+    import cv2
+
+    im = np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
+
+    def _write(p: Path) -> None:
+        if not cv2.imwrite(str(p), im):
+            raise OSError(f"{path}: cannot write mask")
+
+    return atomic_write(path, _write)
+
+
+def read_mask(path: Path | str) -> np.ndarray:
+    """Read a BOP mask PNG as a boolean (H, W) array (any non-zero value is inside)."""
+    import cv2
+
+    path = Path(path)
+    im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if im is None:
+        raise BopFormatError(f"{path}: cannot read mask")
+    return (im if im.ndim == 2 else im[..., 0]) > 0
 
 
 def image_name(im_id: int, ext: str = ".png") -> str:

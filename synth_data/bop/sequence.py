@@ -1,18 +1,25 @@
-"""BOP-format tracking sequences: an object held and gaited by a Model Q-like hand before a fixed D415.
+"""BOP datasets of tracking sequences: an object held and gaited by a Model Q-like hand before a fixed D415.
 
     python synth_data/render.py --mesh cube --sequence --frames 600 --out DIR [--seed N --workers W]
 
-The motion is synth_data.scene.motion's, the scene and each frame synth_data.scene.hand_scene's. Output, the BOP
-layout (thodan/bop_toolkit docs/bop_datasets_format.md), written with synth_data.bop.scene:
-``rgb/NNNNNN.png``, ``depth/NNNNNN.png`` (uint16, ``depth_scale`` mm per unit; 1 mm as the D415's z16
-stream), ``scene_camera.json`` (world = camera: cam_R_w2c = I), ``scene_gt.json``, ``scene_gt_info.json``
-(bbox_obj, bbox_visib, pixel counts, visib_fract from the renderer's masks), ``camera.json``,
-``models/obj_000001.ply`` (mm) with ``models/models_info.json``, and ``sequence_meta.json`` (settings,
-seed, mesh sha256 and units, T_cam_hand, events, phases, timestamps at 60 Hz). Image ids are 0 .. n-1.
+The motion is synth_data.scene.motion's, the scene and each frame synth_data.scene.hand_scene's. ``DIR`` becomes a
+BOP dataset (synth_data.bop.dataset; thodan/bop_toolkit docs/bop_datasets_format.md) holding the sequence as scene
+``test/000001``::
 
-Frames already written are kept (resume: a frame is done when its two PNGs and its gt-info record in
-``.progress/`` exist; the scene JSONs are written, and ``.progress/`` removed, once every frame is there);
-a folder made with other settings is refused. Same seed, same bytes, whatever the number of workers.
+    DIR/camera.json, models/{obj_000001.ply, models_info.json}, models_eval/..., test_targets_bop19.json
+    DIR/test/000001/rgb/NNNNNN.png, depth/NNNNNN.png     (uint16, depth_scale mm per unit; 1 mm as the D415's z16)
+    DIR/test/000001/mask/NNNNNN_000000.png, mask_visib/NNNNNN_000000.png
+    DIR/test/000001/scene_camera.json (world = camera: cam_R_w2c = I), scene_gt.json, scene_gt_info.json,
+                    scene_gt_coco.json, sequence_meta.json
+
+``scene_gt_info.json`` and the masks follow BOP's visibility rule (synth_data.bop.visibility: the object rendered
+alone against the stored depth image, 15 mm tolerance, pixels without depth visible). The model PLY is in mm with
+vertex normals. ``sequence_meta.json`` (qgait's own, which BOP readers ignore) holds the settings, seed, mesh
+sha256 and units, T_cam_hand, events, phases and timestamps at 60 Hz. Image ids are 0 .. n-1.
+
+Frames already written are kept (resume: a frame is done when its images, its masks and its gt-info record in
+``.progress/`` of the scene exist; the scene and dataset JSONs are written, and ``.progress/`` removed, once every
+frame is there); a folder made with other settings is refused. Same seed, same bytes, whatever the number of workers.
 """
 
 from __future__ import annotations
@@ -25,20 +32,31 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
-import trimesh
 from tqdm import tqdm
 
 from qgait.errors import InputError
-from qgait.io import atomic_write_bytes, atomic_write_text
+from qgait.io import atomic_write_text
+from synth_data.bop import coco
 from synth_data.bop import scene as bop
+from synth_data.bop.dataset import DatasetLayout, image_targets, write_models, write_targets
+from synth_data.bop.visibility import gt_visibility
 from synth_data.objects.mesh import ObjectModel
 from synth_data.scene import motion
-from synth_data.scene.hand_scene import Setup, make_setup, render_frame
+from synth_data.scene.hand_scene import Setup, make_setup, render_frame, render_object_alone
 from synth_data.scene.motion import SequenceConfig
 
-FORMAT = "qgait-sequence/1"
+FORMAT = "qgait-sequence/2"
 OBJ_ID = 1
 """The object's BOP id in every sequence (one object per scene)."""
+SCENE_ID = 1
+"""The sequence's BOP scene id: DIR/test/000001."""
+SPLIT = "test"
+"""The split the sequence's scene is in."""
+
+
+def layout(out: str | Path, scene_id: int = SCENE_ID) -> DatasetLayout:
+    """Where a sequence written to ``out`` keeps its files."""
+    return DatasetLayout(Path(out), SPLIT, scene_id)
 
 
 # ---------------------------------------------------------------------------------------------- writing
@@ -59,13 +77,12 @@ def models_info(model: ObjectModel) -> bop.ModelInfo:
                          symmetries_continuous=cont)
 
 
-def ply_bytes(model: ObjectModel) -> bytes:
-    """The model as a binary PLY in millimetres (with its vertex colours when it has them)."""
+def model_arrays(model: ObjectModel) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The model's vertices (m), faces and uint8 vertex colours (or None), as synth_data.bop.dataset writes them."""
     colours = None
     if model.vertex_colours is not None:
         colours = np.clip(np.round(model.vertex_colours * 255), 0, 255).astype(np.uint8)
-    mesh = trimesh.Trimesh(model.vertices / bop.MM, model.faces, vertex_colors=colours, process=False)
-    return mesh.export(file_type="ply")
+    return model.vertices, model.faces, colours
 
 
 def sequence_meta(setup: Setup) -> dict:
@@ -81,6 +98,7 @@ def sequence_meta(setup: Setup) -> dict:
                    "scale_m_per_unit": m.scale, "symmetric": m.symmetric, "diameter_m": m.diameter,
                    "bounding_sphere_m": {"centre": setup.track.centre_obj.tolist(), "radius": setup.radius},
                    "ply": f"models/obj_{OBJ_ID:06d}.ply (mm)"},
+        "bop": {"split": SPLIT, "scene_id": SCENE_ID, "visibility": "bop19, delta 15 mm (synth_data.bop.visibility)"},
         "frames": {"world": "camera (cam_R_w2c = I, cam_t_w2c = 0)", "T_cam_hand_m": setup.T_cam_hand.tolist(),
                    "hand": "DESIGN.md hand frame: origin palm centre, z out of the palm, x coupled pair, "
                            "y individually actuated pair"},
@@ -121,9 +139,17 @@ def _progress_path(out: Path, k: int) -> Path:
     return out / ".progress" / f"{k:06d}.json"
 
 
-def _frame_done(out: Path, k: int, infos: dict[int, dict]) -> bool:
-    name = bop.image_name(k)
-    return (out / "rgb" / name).is_file() and (out / "depth" / name).is_file() and k in infos
+FRAME_FILES = ("rgb", "depth", "mask", "mask_visib")
+"""The per-frame image folders of a sequence's scene."""
+
+
+def _frame_paths(scene: Path, k: int) -> list[Path]:
+    name, mask = bop.image_name(k), bop.mask_name(k, 0)
+    return [scene / "rgb" / name, scene / "depth" / name, scene / "mask" / mask, scene / "mask_visib" / mask]
+
+
+def _frame_done(scene: Path, k: int, infos: dict[int, dict]) -> bool:
+    return k in infos and all(p.is_file() for p in _frame_paths(scene, k))
 
 
 _WORKER: dict = {}
@@ -136,13 +162,22 @@ def _init_worker(model: ObjectModel, cfg: SequenceConfig, seed: int, out: str) -
 
 
 def _write_frame(k: int) -> int:
-    """Render and write frame k (rgb, depth, then its gt info as the completion mark); returns k."""
+    """Render and write frame k (rgb, depth, masks, then its gt info as the completion mark); returns k.
+
+    The gt info and masks follow BOP's rule (synth_data.bop.visibility) against the depth image as stored.
+    """
     setup, out = _WORKER["setup"], _WORKER["out"]
+    cfg = setup.cfg
     f = render_frame(setup, k)
-    name = bop.image_name(k)
-    bop.write_rgb(out / "rgb" / name, f["rgb"])
-    bop.write_depth(out / "depth" / name, f["depth"], setup.cfg.depth_scale_mm)
-    info = f["info"]
+    alone, full, pad = render_object_alone(setup.model, f["T_cam_obj"], cfg.intrinsics, setup.light)
+    stored = bop.depth_units(f["depth"], cfg.depth_scale_mm).astype(np.float64) * (cfg.depth_scale_mm * bop.MM)
+    vis = gt_visibility(stored, alone.depth, cfg.intrinsics.K, full, pad)
+    rgb_path, depth_path, mask_path, visib_path = _frame_paths(out, k)
+    bop.write_rgb(rgb_path, f["rgb"])
+    bop.write_depth(depth_path, f["depth"], cfg.depth_scale_mm)
+    bop.write_mask(mask_path, vis.mask)
+    bop.write_mask(visib_path, vis.mask_visib)
+    info = vis.info
     record = {"bbox_obj": list(info.bbox_obj), "bbox_visib": list(info.bbox_visib), "px_count_all": info.px_count_all,
               "px_count_valid": info.px_count_valid, "px_count_visib": info.px_count_visib,
               "visib_fract": info.visib_fract}
@@ -170,9 +205,11 @@ def _load_infos(out: Path, n: int) -> dict[int, dict]:
     return infos
 
 
-def _clean_temporaries(out: Path) -> None:
+def _clean_temporaries(lay: DatasetLayout) -> None:
     """Remove temporary files an interrupted run left (qgait.io.atomic_write's hidden .NAME.*.tmp*)."""
-    for folder in (out, out / "rgb", out / "depth", out / "models", out / ".progress"):
+    scene = lay.scene_dir
+    folders = [lay.root, lay.models_dir, lay.models_eval_dir, scene, scene / ".progress"]
+    for folder in folders + [scene / d for d in FRAME_FILES]:
         if folder.is_dir():
             for p in folder.glob(".*.tmp*"):
                 p.unlink(missing_ok=True)
@@ -197,18 +234,26 @@ def check_config(cfg: SequenceConfig) -> None:
 
 def generate_sequence(model: ObjectModel, out: str | Path, cfg: SequenceConfig | None = None, seed: int = 0,
                       workers: int = 1, progress: bool = True) -> dict:
-    """Make (or complete) the BOP scene of one sequence in ``out``; returns its sequence_meta.
+    """Make (or complete) the BOP dataset of one sequence in ``out`` (see the module docstring); returns its
+    sequence_meta.
 
-    Frames already written are kept. InputError when ``out`` holds a sequence made with other settings.
+    Frames already written are kept. InputError when ``out`` holds a sequence made with other settings, one in
+    the flat layout of format 1 (scene files beside camera.json), or other files.
     """
     out = Path(out)
     cfg = cfg or SequenceConfig()
+    lay = layout(out)
+    scene = lay.scene_dir
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; choose another --out")
     check_config(cfg)
+    if (out / "sequence_meta.json").is_file():
+        raise InputError(f"{out}: holds a sequence in the old flat layout (sequence_meta.json beside camera.json); "
+                         "delete the folder or choose another --out: sequences are now BOP datasets "
+                         f"(DIR/{SPLIT}/{SCENE_ID:06d}/)")
     setup = make_setup(model, cfg, seed)
     meta = sequence_meta(setup)
-    meta_path = out / "sequence_meta.json"
+    meta_path = scene / "sequence_meta.json"
     if meta_path.exists():
         try:
             old = json.loads(meta_path.read_text())
@@ -218,68 +263,79 @@ def generate_sequence(model: ObjectModel, out: str | Path, cfg: SequenceConfig |
             raise InputError(f"{out}: holds a sequence made with other settings (object, seed, frames or config "
                              "differ); use a new --out folder or delete this one")
     elif out.is_dir() and any(out.iterdir()):
-        raise InputError(f"{out}: is not empty and has no sequence_meta.json; choose an empty or new --out folder")
-    out.mkdir(parents=True, exist_ok=True)
-    _clean_temporaries(out)
+        raise InputError(f"{out}: is not empty and has no {meta_path.relative_to(out)}; choose an empty or new "
+                         "--out folder")
+    scene.mkdir(parents=True, exist_ok=True)
+    _clean_temporaries(lay)
     atomic_write_text(meta_path, json.dumps(meta, indent=1, sort_keys=True, default=bop_default) + "\n")
-    ply = ply_bytes(model)
-    ply_path = bop.model_path(out / "models", OBJ_ID)
-    if not ply_path.is_file() or ply_path.read_bytes() != ply:
-        atomic_write_bytes(ply_path, ply)
-    bop.write_models_info(out / "models" / "models_info.json", {OBJ_ID: models_info(model)})
+    write_models(lay, {OBJ_ID: model_arrays(model)}, {OBJ_ID: models_info(model)})
     cam = cfg.intrinsics
-    bop.write_camera_json(out / "camera.json", cam.K, cam.width, cam.height, cfg.depth_scale_mm)
+    bop.write_camera_json(lay.camera_json, cam.K, cam.width, cam.height, cfg.depth_scale_mm)
     n = cfg.n_frames
-    infos = _load_infos(out, n)
-    todo = [k for k in range(n) if not _frame_done(out, k, infos)]
+    infos = _load_infos(scene, n)
+    todo = [k for k in range(n) if not _frame_done(scene, k, infos)]
     bar = tqdm(total=n, initial=n - len(todo), unit="frame", desc=f"sequence {model.name}", disable=not progress)
     if todo and (workers <= 1 or len(todo) < 8):
-        _WORKER.update(setup=setup, out=out)
+        _WORKER.update(setup=setup, out=scene)
         for k in todo:
             _write_frame(k)
             bar.update(1)
     elif todo:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(model, cfg, seed, str(out))) as pool:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(model, cfg, seed, str(scene))) as pool:
             for _ in pool.imap_unordered(_write_frame, todo, chunksize=4):
                 bar.update(1)
     bar.close()
-    infos = _load_infos(out, n)
-    missing = [k for k in range(n) if not _frame_done(out, k, infos)]
+    infos = _load_infos(scene, n)
+    missing = [k for k in range(n) if not _frame_done(scene, k, infos)]
     if missing:
         raise RuntimeError(f"{out}: frames {missing[:5]} were not written")
-    write_scene_files(out, setup, infos)
-    shutil.rmtree(out / ".progress", ignore_errors=True)
+    write_scene_files(lay, setup, infos)
+    shutil.rmtree(scene / ".progress", ignore_errors=True)
     return meta
 
 
-def write_scene_files(out: Path, setup: Setup, infos: dict[int, dict]) -> None:
-    """scene_camera.json, scene_gt.json and scene_gt_info.json of all frames (ids 0 .. n-1)."""
-    cfg = setup.cfg
+def write_scene_files(lay: DatasetLayout, setup: Setup, infos: dict[int, dict]) -> None:
+    """scene_camera.json, scene_gt.json, scene_gt_info.json and scene_gt_coco.json of all frames (ids 0 .. n-1),
+    and the dataset's test_targets_bop19.json."""
+    cfg, scene = setup.cfg, lay.scene_dir
     n = cfg.n_frames
     K = cfg.intrinsics.K
-    bop.write_scene_camera(out / "scene_camera.json",
+    gt = {k: [bop.GtPose(OBJ_ID, setup.T_cam_hand @ setup.T_hand_obj[k])] for k in range(n)}
+    gt_info = {k: [bop.GtInfo(tuple(infos[k]["bbox_obj"]), tuple(infos[k]["bbox_visib"]),
+                              int(infos[k]["px_count_all"]), int(infos[k]["px_count_valid"]),
+                              int(infos[k]["px_count_visib"]), float(infos[k]["visib_fract"]))] for k in range(n)}
+    bop.write_scene_camera(scene / "scene_camera.json",
                            {k: bop.CameraInfo(K, cfg.depth_scale_mm, np.eye(4)) for k in range(n)})
-    bop.write_scene_gt(out / "scene_gt.json",
-                       {k: [bop.GtPose(OBJ_ID, setup.T_cam_hand @ setup.T_hand_obj[k])] for k in range(n)})
-    bop.write_scene_gt_info(out / "scene_gt_info.json", {
-        k: [bop.GtInfo(tuple(infos[k]["bbox_obj"]), tuple(infos[k]["bbox_visib"]), int(infos[k]["px_count_all"]),
-                       int(infos[k]["px_count_valid"]), int(infos[k]["px_count_visib"]),
-                       float(infos[k]["visib_fract"]))] for k in range(n)})
+    bop.write_scene_gt(scene / "scene_gt.json", gt)
+    bop.write_scene_gt_info(scene / "scene_gt_info.json", gt_info)
+    targets = image_targets(lay.scene_id, gt, gt_info)
+    target_ims = sorted({t["im_id"] for t in targets})
+    images = [{"im_id": k, "file_name": f"rgb/{bop.image_name(k)}", "width": cfg.intrinsics.width,
+               "height": cfg.intrinsics.height,
+               "instances": [{"obj_id": OBJ_ID, "visib_fract": gt_info[k][0].visib_fract,
+                              "mask": bop.read_mask(scene / "mask" / bop.mask_name(k, 0)),
+                              "mask_visib": bop.read_mask(scene / "mask_visib" / bop.mask_name(k, 0))}]}
+              for k in target_ims]
+    coco.write_scene_gt_coco(scene / "scene_gt_coco.json", coco.scene_gt_coco(lay.name, SPLIT, [OBJ_ID], images))
+    write_targets(lay.targets_json, targets)
 
 
 def is_complete(out: str | Path) -> bool:
-    """Whether ``out`` holds a finished sequence (meta, scene files, every frame's images)."""
-    out = Path(out)
+    """Whether ``out`` holds a finished sequence dataset (meta, dataset and scene files, every frame's images)."""
+    lay = layout(out)
+    scene = lay.scene_dir
     try:
-        meta = json.loads((out / "sequence_meta.json").read_text())
+        meta = json.loads((scene / "sequence_meta.json").read_text())
         n = int(meta["n_frames"])
     except (OSError, ValueError, KeyError, TypeError):
         return False
-    if (out / ".progress").exists() or not all((out / f).is_file() for f in (
-            "scene_camera.json", "scene_gt.json", "scene_gt_info.json", "models/models_info.json")):
+    files = [lay.camera_json, lay.targets_json, bop.model_path(lay.models_dir, OBJ_ID),
+             lay.models_dir / "models_info.json", lay.models_eval_dir / "models_info.json"]
+    files += [scene / f for f in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "scene_gt_coco.json")]
+    if (scene / ".progress").exists() or not all(p.is_file() for p in files):
         return False
-    return all((out / d / bop.image_name(k)).is_file() for d in ("rgb", "depth") for k in range(n))
+    return all(p.is_file() for k in range(n) for p in _frame_paths(scene, k))
 
 
 def sequence_config(args: argparse.Namespace) -> SequenceConfig:
@@ -300,5 +356,6 @@ def sequence_from_args(model: ObjectModel, args: argparse.Namespace) -> dict:
     cfg = sequence_config(args)
     meta = generate_sequence(model, args.out, cfg, seed=args.seed, workers=args.workers, progress=not args.quiet)
     if not args.quiet:
-        print(f"wrote {cfg.n_frames} frames of {model.name} to {args.out} (BOP scene, obj_id {OBJ_ID})")
+        print(f"wrote {cfg.n_frames} frames of {model.name} to {args.out} (a BOP dataset: scene "
+              f"{layout(args.out).scene_dir}, obj_id {OBJ_ID})")
     return meta

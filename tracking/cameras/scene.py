@@ -1,4 +1,8 @@
-"""A BOP scene folder (rgb/, depth/, scene_camera.json) played as a camera (a FrameSource)."""
+"""A BOP scene (rgb/, depth/, scene_camera.json) played as a camera (a FrameSource).
+
+The scene is named by its folder, or by a dataset folder holding one scene (synth_data.bop.scene.scene_folder):
+a sequence written by ``synth_data/render.py --sequence`` plays from the folder it was written to.
+"""
 
 from __future__ import annotations
 
@@ -12,7 +16,7 @@ from tracking.runtime.frame import Frame
 
 
 class SceneCamera(_Closing):
-    """A BOP scene folder (rgb/, depth/, scene_camera.json) played as a camera.
+    """A BOP scene (rgb/, depth/, scene_camera.json; its folder or a dataset folder holding it) played as a camera.
 
     Frame ``index`` is the BOP image id and ``t = index / rate_hz`` seconds; depth is converted from
     ``depth_scale`` millimetres to metres. With ``realtime`` the frames are paced at ``rate_hz`` in wall
@@ -22,12 +26,15 @@ class SceneCamera(_Closing):
     def __init__(self, scene_dir: str | Path, rate_hz: float = 60.0, realtime: bool = False) -> None:
         from synth_data.bop import scene as bop
 
-        self.scene_dir = Path(scene_dir)
         if rate_hz <= 0:
             raise CameraError(f"rate {rate_hz} Hz: the frame rate must be positive")
-        if not self.scene_dir.is_dir():
-            raise CameraError(f"{self.scene_dir}: scene folder not found; give a BOP scene folder (rgb/, depth/, "
-                              "scene_camera.json), e.g. one written by synth_data/render.py")
+        if not Path(scene_dir).is_dir():
+            raise CameraError(f"{scene_dir}: scene folder not found; give a BOP scene folder (rgb/, depth/, "
+                              "scene_camera.json) or a dataset holding one, e.g. one written by synth_data/render.py")
+        try:
+            self.scene_dir = bop.scene_folder(scene_dir)
+        except bop.BopFormatError as e:
+            raise CameraError(f"{e}; a BOP scene folder needs scene_camera.json") from None
         try:
             self.cameras = bop.read_scene_camera(self.scene_dir / "scene_camera.json")
         except bop.BopFormatError as e:

@@ -5,9 +5,14 @@ K a 3x3 camera matrix in pixels. Outputs: distances in metres, rotation errors i
 errors in pixels, accuracies and recalls as fractions in [0, 1], AUC in percent (0..100, as the YCB-Video
 toolbox prints it).
 
-References: ADD/ADI -- Hinterstoisser et al., ACCV'12; MSSD/MSPD and their recall thresholds -- the BOP
-Challenge 2019 (bop_toolkit scripts/eval_bop19_pose.py, eval_calc_scores.py); AUC -- the YCB-Video
-toolbox's VOCap (evaluate_poses_keyframe.m / plot_accuracy_keyframe.m), as PoseCNN and se(3)-TrackNet report.
+References: ADD/ADI -- Hinterstoisser et al., ACCV'12; ``add``, ``adi``, ``mssd``, ``mspd``, ``re`` and ``te``
+are bop_toolkit's pose_error definitions (read at commit cea62d65; bop_toolkit is not a dependency) on poses in
+metres: they give bop_toolkit's numbers on the same matrices, AS STORED (a slightly non-orthonormal annotated
+rotation is not projected onto SO(3) first). Which points they run over is the caller's choice and decides
+which published table a number compares with: BOP scores over the vertices of ``models_eval/``, the YCB-Video
+toolbox over each model's ``points.xyz``. MSSD/MSPD recall thresholds -- the BOP Challenge 2019
+(scripts/eval_bop19_pose.py, eval_calc_scores.py); AUC -- the YCB-Video toolbox's VOCap
+(evaluate_poses_keyframe.m / plot_accuracy_keyframe.m), as PoseCNN and se(3)-TrackNet report.
 """
 
 from __future__ import annotations
@@ -64,22 +69,36 @@ def adi(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray) -> float:
     return float(np.mean(nn_dists))
 
 
+def re(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    """Rotation error (degrees) as bop_toolkit's pose_error.re: arccos((trace(R_est inv(R_gt)) - 1) / 2), the
+    cosine clipped to [-1, 1], on the matrices as given (no projection onto SO(3)).
+
+    :param R_est: 3x3 estimated rotation. :param R_gt: 3x3 true rotation.
+    """
+    R_est, R_gt = np.asarray(R_est, dtype=float), np.asarray(R_gt, dtype=float)
+    if R_est.shape != (3, 3) or R_gt.shape != (3, 3):
+        raise ValueError(f"re takes two 3x3 matrices, got {R_est.shape} and {R_gt.shape}")
+    cos = 0.5 * (np.trace(R_est @ np.linalg.inv(R_gt)) - 1.0)
+    return float(np.degrees(np.arccos(min(1.0, max(-1.0, float(cos))))))
+
+
+def te(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Translation error as bop_toolkit's pose_error.te: |t_gt - t_est| (in the vectors' units).
+
+    :param t_est: 3-vector. :param t_gt: 3-vector.
+    """
+    t_est, t_gt = np.asarray(t_est, dtype=float).reshape(-1), np.asarray(t_gt, dtype=float).reshape(-1)
+    if t_est.size != 3 or t_gt.size != 3:
+        raise ValueError(f"te takes two 3-vectors, got sizes {t_est.size} and {t_gt.size}")
+    return float(np.linalg.norm(t_gt - t_est))
+
+
 def rotation_error_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
-    """Geodesic angle (degrees, 0..180) of R_est R_gt^T; accepts 4x4 poses or 3x3 rotations.
+    """``re`` (degrees) of the rotation blocks of two 4x4 poses (or of two 3x3 rotations), as stored.
 
     :param T_est: estimated pose or rotation. :param T_gt: true pose or rotation.
     """
-    R_e = np.asarray(T_est, dtype=float)[:3, :3]
-    R_g = np.asarray(T_gt, dtype=float)[:3, :3]
-    return float(np.degrees(Rotation.from_matrix(R_e @ R_g.T).magnitude()))
-
-
-def translation_error(T_est: np.ndarray, T_gt: np.ndarray) -> float:
-    """Euclidean distance (m) between the estimated and true translations of 4x4 poses.
-
-    :param T_est: 4x4 estimated T_cam_obj (m). :param T_gt: 4x4 true T_cam_obj (m).
-    """
-    return float(np.linalg.norm(np.asarray(T_est, float)[:3, 3] - np.asarray(T_gt, float)[:3, 3]))
+    return re(np.asarray(T_est, dtype=float)[:3, :3], np.asarray(T_gt, dtype=float)[:3, :3])
 
 
 def accuracy_curve(errors: Sequence[float], max_threshold: float = 0.1) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,8 @@ BOP results CSV (bop_toolkit docs/bop_challenge_2019.md, inout.save_bop_results)
     scene_id,im_id,obj_id,score,R,t,time
 
 with R the 9 rotation entries row-major and t the translation in MILLIMETRES, each space-separated,
-and time the per-image run time in seconds (-1 if unknown). Converted to/from metres here.
+and time the per-image run time in seconds (-1 if unknown), the same on every row of an image.
+Converted to/from metres here.
 """
 
 from __future__ import annotations
@@ -183,7 +184,18 @@ def read_pose_log(path: Path | str) -> list[PoseRecord]:
 
 
 def write_bop_results(path: Path | str, estimates: list[BopEstimate]) -> Path:
-    """Write a BOP results CSV (R row-major, t in mm), atomically."""
+    """Write a BOP results CSV (R row-major, t in mm), atomically.
+
+    ValueError, and nothing written, when two estimates of one image (scene_id, im_id) carry different run
+    times: the time is the image's, and bop_toolkit's check_bop_results rejects such a file.
+    """
+    times: dict[tuple[int, int], float] = {}
+    for e in estimates:
+        key = (int(e.scene_id), int(e.im_id))
+        if key in times and float(e.time_s) != times[key]:
+            raise ValueError(f"{path}: scene {key[0]} image {key[1]} has two run times, {times[key]!r} s and "
+                             f"{float(e.time_s)!r} s; a BOP results file gives one time per image")
+        times.setdefault(key, float(e.time_s))
     lines = [BOP_RESULTS_HEADER]
     for e in estimates:
         T = np.asarray(e.T_cam_obj, dtype=float)
