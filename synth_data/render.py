@@ -5,8 +5,8 @@
     python synth_data/render.py --mesh cube --sequence --frames 600 --out data/cube_seq
 
 Pairs go to DIR/shard_NNNNN.npz with DIR/metadata.json (the configuration used); ``--preview N`` writes
-DIR/preview.png, a contact sheet of N pairs; ``--sequence`` writes a BOP-format scene (see
-synth_data.bop.sequence). Exit code 2 on bad input, with one message saying what to fix.
+DIR/preview.png, a contact sheet of N pairs; ``--sequence`` makes DIR a BOP dataset holding the sequence as
+scene DIR/test/000001 (see synth_data.bop.sequence). Exit code 2 on bad input, with one message saying what to fix.
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--pairs", type=int, default=0, help="number of training pairs to make")
     p.add_argument("--preview", type=int, default=0, help="write a contact sheet of this many pairs")
-    p.add_argument("--sequence", action="store_true", help="write a BOP-format tracking sequence instead")
+    p.add_argument("--sequence", action="store_true", help="write a tracking sequence instead: --out becomes a BOP "
+                   "dataset (scene test/000001)")
     p.add_argument("--frames", type=int, default=600, help="frames of the sequence (60 Hz)")
     p.add_argument("--crop", type=int, help="crop size in pixels (default 128)")
     p.add_argument("--shard-size", type=int, default=2000, help="pairs per shard")
