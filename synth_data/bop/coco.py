@@ -83,5 +83,5 @@ def scene_gt_coco(dataset: str, split: str, obj_ids: list[int], images: list[dic
 
 
 def write_scene_gt_coco(path: Path | str, content: dict[str, Any]) -> Path:
-    """Write scene_gt_coco.json (one line, as calc_gt_coco.py's json.dump), atomically."""
-    return atomic_write_text(path, json.dumps(content, sort_keys=True))
+    """Write scene_gt_coco.json (one line, keys in calc_gt_coco.py's order, as its json.dump), atomically."""
+    return atomic_write_text(path, json.dumps(content))
