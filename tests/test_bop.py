@@ -2,7 +2,6 @@
 rule, COCO annotations and test targets on hand-worked cases, and the real LM-O sample."""
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -13,9 +12,7 @@ from synth_data.bop import coco, dataset, visibility
 from synth_data.bop import scene as bop
 from synth_data.bop.scene import BopFormatError, CameraInfo, GtInfo, GtPose, ModelInfo
 
-SHARED = Path(os.environ.get("QGAIT_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
-"""The shared data (../shared beside the clone; QGAIT_SHARED names another place)."""
-LMO = SHARED / "bop_samples" / "lmo_000002"
+LMO = Path(__file__).resolve().parents[1].parent / "shared" / "bop_samples" / "lmo_000002"
 K = np.array([[600.0, 0.0, 319.5], [0.0, 601.0, 239.5], [0.0, 0.0, 1.0]])
 
 

@@ -1,7 +1,6 @@
 """The evaluator on a tiny synthetic BOP scene made here: perfect scores, known errors, bad inputs, plots."""
 
 import json
-import os
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -25,9 +24,7 @@ from tracking.offline.poselog import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("QGAIT_SHARED", REPO.parent / "shared"))
-"""The shared data (../shared beside the clone; QGAIT_SHARED names another place)."""
-LMO = SHARED / "bop_samples" / "lmo_000002"
+LMO = REPO.parent / "shared" / "bop_samples" / "lmo_000002"
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 N = 6
 OBJ = 5
