@@ -4,12 +4,12 @@
                            [--seed N] [--tracker model|gt] [--max-actions N] [--config demo.toml]
                            [--set section.key=value ...]
 
-A simulated Model Q (hand.worlds.kinematic) holds the object; a simulated D415 (tracking.cameras.sim) renders it
-at 60 Hz;
-the trained tracker (``--tracker model``, models/<object>) or the ground truth with 1.5 mm / 2 deg noise
-(``--tracker gt``, no rendering) gives poses; ObjectControl reorients the object to the goal orientation
-(hand frame, extrinsic roll-pitch-yaw in degrees from ``--goal-rpy-deg``; the default, 45 0 80, is 90 degrees
-from the start and needs both rotation modes) and then moves it to the goal position (``goal_offset_mm``
+A simulated Model Q (hand.worlds.kinematic, driven by the gait library through ModelQ as the servos are) holds the
+object; a simulated D415 (tracking.cameras.sim) renders it at 60 Hz; all on one simulated clock
+(control.loop.runner); the trained tracker (``--tracker model``, models/<object>) or the ground truth with
+1.5 mm / 2 deg noise (``--tracker gt``, no rendering) gives poses; ObjectControl reorients the object to the goal
+orientation (hand frame, extrinsic roll-pitch-yaw in degrees from ``--goal-rpy-deg``; the default, 45 0 80, is 90
+degrees from the start and needs both rotation modes) and then moves it to the goal position (``goal_offset_mm``
 from the start, over y and z, the axes the hand can translate along).
 
 Writes into ``--out``: actions.csv, trajectory.csv (every tracked frame: true and tracked pose, errors,
@@ -32,6 +32,7 @@ import json
 import math
 import sys
 from dataclasses import dataclass
+from itertools import zip_longest
 from pathlib import Path
 
 if sys.version_info >= (3, 11):
@@ -48,7 +49,8 @@ from control.core.so3plan import PlannerCosts
 from control.loop import plots as demo_plots
 from control.loop.runner import ClosedLoop, LoopResult, RunnerConfig, costs_from_hand, final_errors, tracker_accuracy
 from control.plots import plot_action_log
-from hand.worlds.kinematic import SimConfig, SimHand
+from hand.worlds.kinematic import KinematicConfig, KinematicWorld
+from qgait.clock import SimClock
 from qgait.errors import InputError, run_cli
 from qgait.io import atomic_write_text
 
@@ -100,7 +102,7 @@ class DemoConfig:
         return self.object or "cube"
 
 
-SECTIONS = {"demo": DemoConfig, "sim": SimConfig, "runner": RunnerConfig, "object_control": ObjectControlConfig,
+SECTIONS = {"demo": DemoConfig, "sim": KinematicConfig, "runner": RunnerConfig, "object_control": ObjectControlConfig,
             "planner_costs": PlannerCosts}
 
 
@@ -191,9 +193,10 @@ def build_loop(cfgs: dict):
     T0[:3, 3] -= T0[:3, :3] @ centre_obj  # the object's centre at the nominal point
     goal_xyz = T0[:3, 3] + np.array(demo.goal_offset_mm) * 1e-3 * np.array([0.0, 1.0, 1.0])
     T_goal = pose(demo.goal_rpy_deg, goal_xyz)
-    world = SimHand(T0, np.random.default_rng([demo.seed, 11]), cfgs["sim"], centre_obj=centre_obj)
-    camera = SimCamera(world, model, seed=demo.seed)
-    loop = ClosedLoop(world, runner, camera=camera, tracker=tracker)
+    clock = SimClock()
+    world = KinematicWorld(T0, np.random.default_rng([demo.seed, 11]), clock, cfgs["sim"], centre_obj=centre_obj)
+    camera = SimCamera(world, model, clock, seed=demo.seed)
+    loop = ClosedLoop(world, clock, runner, camera=camera, tracker=tracker)
     if not cfgs.pop("_T_center_given", False):  # recovery returns the object to where it started
         cfgs["object_control"] = dataclasses.replace(cfgs["object_control"], T_center=tuple(T0[:3, 3].tolist()))
     return loop, T0, T_goal, model
@@ -217,15 +220,16 @@ def _pose_cols(prefix: str, T: np.ndarray | None) -> dict:
             f"{prefix}_pitch_deg": f"{rpy[1]:.3f}", f"{prefix}_yaw_deg": f"{rpy[2]:.3f}"}
 
 
-def action_rows(res: LoopResult, world: SimHand) -> list[dict]:
+def action_rows(res: LoopResult, world: KinematicWorld) -> list[dict]:
     """One row per action: the hand's record, the controller's, and the true distance to goal after it."""
     rows = []
-    for i, (c, s) in enumerate(res.action_rows()):
+    for i, (c, s) in enumerate(zip_longest(res.control.log, res.actions)):
         row = {"index": i}
         if s is not None:
             err = final_errors(world.pose_at(s.t_start + s.duration_s), res.T_goal)
             row.update(t_start_s=f"{s.t_start:.4f}", duration_s=f"{s.duration_s:.4f}", mode=s.mode,
-                       step=f"{s.step:.6f}", achieved_by_gait=f"{s.achieved:.6f}", gain=f"{s.gain:.4f}",
+                       step=f"{s.step:.6f}", planned_by_gait=f"{s.planned:.6f}",
+                       achieved_by_hand=f"{s.achieved:.6f}", gain=f"{s.gain:.4f}",
                        slip=int(s.slip), switches=";".join(s.switches), regrasp_jumps=s.jumps,
                        waypoints=s.waypoints, true_dist_R_deg=f"{err['rotation_deg']:.3f}",
                        true_dist_T_mm=f"{err['translation_yz_mm']:.3f}")
@@ -263,7 +267,7 @@ def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
     n_frames = len(res.frames)
     rendered = sum(1 for f in res.frames if f.render_s > 0)
     modes: dict[str, int] = {}
-    for a in res.sim_actions:
+    for a in res.actions:
         modes[a.mode] = modes.get(a.mode, 0) + 1
     tm = res.timings
     return {
@@ -273,8 +277,8 @@ def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
                                         and true_err["translation_yz_mm"] <= oc.tau_T * 1e3),
         "actions": res.control.n_actions,
         "actions_by_mode": modes,
-        "slips": sum(a.slip for a in res.sim_actions),
-        "regrasp_jumps": sum(a.jumps for a in res.sim_actions),
+        "slips": sum(a.slip for a in res.actions),
+        "regrasp_jumps": sum(a.jumps for a in res.actions),
         "start": {"rpy_deg": list(cfgs["demo"].start_rpy_deg), "position_mm": (T0[:3, 3] * 1e3).tolist()},
         "goal": {"rpy_deg": list(cfgs["demo"].goal_rpy_deg), "position_mm": (res.T_goal[:3, 3] * 1e3).tolist(),
                  "start_to_goal_deg": final_errors(T0, res.T_goal)["rotation_deg"]},
@@ -296,7 +300,7 @@ def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
 def write_plots(res: LoopResult, loop: ClosedLoop, model, cfgs: dict, out: Path, title: str) -> list[Path]:
     """distance.png, rpy.png, action_log.png and contact_sheet.png."""
     world, oc = loop.world, cfgs["object_control"]
-    by_time = {round(t, 9): T for t, T in world.samples}
+    by_time = {round(t, 9): T for t, T in res.trajectory}
     by_time.update({round(f.t, 9): f.T_true for f in res.frames})
     dense = sorted(by_time.items(), key=lambda item: item[0])
     t_true = np.array([t for t, _ in dense])
@@ -304,7 +308,7 @@ def write_plots(res: LoopResult, loop: ClosedLoop, model, cfgs: dict, out: Path,
     with_pose = [f for f in res.frames if f.T_track is not None]
     t_track = np.array([f.t for f in with_pose])
     T_track = np.stack([f.T_track for f in with_pose]) if with_pose else np.zeros((0, 4, 4))
-    spans = [(a.t_start, a.t_start + a.duration_s, a.mode) for a in res.sim_actions]
+    spans = [(a.t_start, a.t_start + a.duration_s, a.mode) for a in res.actions]
     paths = [demo_plots.plot_distance(t_true, T_true, t_track, T_track, res.T_goal, spans, oc.tau_R, oc.tau_T,
                                       out / "distance.png", title),
              demo_plots.plot_rpy(t_true, T_true, t_track, T_track, res.T_goal, spans, out / "rpy.png", title),
@@ -315,17 +319,17 @@ def write_plots(res: LoopResult, loop: ClosedLoop, model, cfgs: dict, out: Path,
     tiles, labels = [], []
     for i in picks:
         f = res.frames[i]
-        frame = cam.render(f.index)
+        frame, truth = cam.render_state(f.index, world.pose_at(f.t), world.posture_at(f.t))
         T_draw = f.T_track if f.T_track is not None else None
         rgb = frame.rgb
         if T_draw is not None:
             rgb = demo_plots.draw_pose(rgb, model, loop.T_cam_hand @ T_draw, cam.intrinsics)
-        c_cam = frame.T_cam_obj[:3, :3] @ model.bounding_sphere[0] + frame.T_cam_obj[:3, 3]
+        c_cam = truth.T_cam_obj[:3, :3] @ model.bounding_sphere[0] + truth.T_cam_obj[:3, 3]
         tiles.append(demo_plots.crop_around(rgb, cam.intrinsics.project(c_cam[None])[0], 200, 280))
         err = final_errors(f.T_track, f.T_true) if f.T_track is not None else None
         acc = f"err {err['rotation_deg']:.1f} deg {np.linalg.norm(f.T_track[:3, 3] - f.T_true[:3, 3]) * 1e3:.1f} mm" \
             if err else "no pose"
-        doing = f"action {f.action} {res.sim_actions[f.action].mode}" if f.action >= 0 else "still"
+        doing = f"action {f.action} {res.actions[f.action].mode}" if 0 <= f.action < len(res.actions) else "still"
         labels.append(f"t {f.t:.2f} s  frame {f.index}  {f.state}\n{doing}  {acc}")
     if tiles:
         paths.append(demo_plots.contact_sheet(tiles, labels, out / "contact_sheet.png"))
@@ -378,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
             bar.update(1)
             if frame is not None:
                 err = final_errors(frame.T_true, T_goal)
-                bar.set_postfix_str(f"{rec.mode} | to goal {err['rotation_deg']:.1f} deg "
+                bar.set_postfix_str(f"{rec.action.mode} | to goal {err['rotation_deg']:.1f} deg "
                                     f"{err['translation_yz_mm']:.1f} mm | tracker {frame.state}")
 
         loop.on_action = progress

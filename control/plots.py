@@ -61,7 +61,8 @@ def _demo_run(seed: int, config: ObjectControlConfig) -> ControlResult:
     """One run of ObjectControl against the fake hand and tracker from a seeded random start and goal."""
     from control.core.object_control import ObjectControl
     from control.core.rotations import random_rotations
-    from control.loop.fakes import FakeClock, FakeHand, FakeTracker, FakeWorld
+    from control.loop.fakes import FakeHand, FakeTracker, FakeWorld
+    from qgait.clock import SimClock
 
     rng = np.random.default_rng(seed)
     Rs, Rg = random_rotations(2, rng)
@@ -69,10 +70,10 @@ def _demo_run(seed: int, config: ObjectControlConfig) -> ControlResult:
     T0, Tg = np.eye(4), np.eye(4)
     T0[:3, :3], T0[:3, 3] = Rs, c + rng.uniform(-0.003, 0.003, 3)
     Tg[:3, :3], Tg[:3, 3] = Rg, c + np.r_[0.0, rng.uniform(-0.004, 0.004, 2)]
-    clock, world = FakeClock(), FakeWorld(T0)
+    clock, world = SimClock(), FakeWorld(T0)
     hand = FakeHand(world, clock, np.random.default_rng([seed, 1]))
     tracker = FakeTracker(world, clock, np.random.default_rng([seed, 2]))
-    return ObjectControl(tracker, hand, config, clock=clock, sleep=clock.sleep).run(Tg)
+    return ObjectControl(tracker, hand, clock, config).run(Tg)
 
 
 def main(argv: list[str] | None = None) -> int:

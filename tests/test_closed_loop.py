@@ -1,4 +1,4 @@
-"""The closed loop on a simulated hand and camera: the kinematic world, the simulated camera, the runner, the demo."""
+"""The closed loop on simulated time: the simulated camera (a FrameSource on the world), the runner, the demo."""
 
 from __future__ import annotations
 
@@ -14,17 +14,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from control.core.object_control import ObjectControlConfig
+from control.core.ports import PoseSample
 from control.core.rotations import geodesic_angle
 from control.demo import main as demo_main
 from control.loop.runner import ClosedLoop, RunnerConfig, TrackedPoseSource, final_errors, tracker_accuracy
-from hand.faults import UnsupportedModeError
-from hand.modelq.gaits import plan_action
-from hand.worlds.kinematic import SimConfig, SimHand
+from hand.modelq.executor import ModelQ
+from hand.worlds.kinematic import KinematicWorld
+from qgait.clock import SimClock
 from qgait.errors import run_cli
 
 REPO = Path(__file__).resolve().parents[1]
-QUIET = SimConfig(slip_prob=0.0, switch_rot=0.0, switch_trans=0.0, drift_rot_abs=0.0, drift_rot_frac=0.0,
-                  drift_trans=0.0)
 
 
 def start_pose(z: float = 0.07) -> np.ndarray:
@@ -37,157 +36,60 @@ def act(mode: str, step: float) -> SimpleNamespace:
     return SimpleNamespace(mode=mode, step=step)
 
 
-def rotvec_of(world: SimHand, action) -> tuple[np.ndarray, np.ndarray, float]:
-    """Hand-frame rotation vector and centre displacement an action caused, and its duration."""
-    before = world.T_hand_obj
-    d = world.mode_action(action)
-    after = world.T_hand_obj
-    rv = Rotation.from_matrix(after[:3, :3] @ before[:3, :3].T).as_rotvec()
-    return rv, after[:3, 3] - before[:3, 3], d
-
-
-# ------------------------------------------------------------------------------------------ SimHand
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_rot_z_turns_about_hand_z_with_gain_in_range(seed):
-    world = SimHand(start_pose(), np.random.default_rng(seed), QUIET)
-    rv, dt, _ = rotvec_of(world, act("rot_z", 0.2))
-    assert 0.8 * 0.2 - 1e-9 <= rv[2] <= 1.2 * 0.2 + 1e-9
-    assert abs(rv[0]) < 1e-9 and abs(rv[1]) < 1e-9
-    assert np.allclose(dt, 0.0, atol=1e-12)  # about the object's own centre
-
-
-@pytest.mark.parametrize("seed", range(5))
-def test_rot_x_rolls_about_hand_x_with_gain_in_range(seed):
-    world = SimHand(start_pose(), np.random.default_rng(seed), QUIET)
-    rv, _, _ = rotvec_of(world, act("rot_x", -0.25))
-    assert -1.2 * 0.25 - 1e-9 <= rv[0] <= -0.8 * 0.25 + 1e-9
-    assert abs(rv[1]) < 1e-9 and abs(rv[2]) < 1e-9
-
-
-def test_gain_is_one_per_action_and_recorded():
-    world = SimHand(start_pose(), np.random.default_rng(3), QUIET)
-    rv, _, _ = rotvec_of(world, act("rot_z", 0.3))
-    assert rv[2] == pytest.approx(world.log[-1].gain * 0.3, abs=1e-9)
-    _, dt, _ = rotvec_of(world, act("trans_y", 0.004))
-    assert dt[1] == pytest.approx(world.log[-1].gain * 0.004, abs=1e-12)
-    assert 0.8 <= world.log[-1].gain <= 1.2
-
-
-def test_translations_move_along_y_and_z():
-    world = SimHand(start_pose(), np.random.default_rng(0), QUIET)
-    _, dy, _ = rotvec_of(world, act("trans_y", 0.005))
-    assert 0.8 * 0.005 <= dy[1] <= 1.2 * 0.005 and abs(dy[0]) < 1e-12 and abs(dy[2]) < 1e-12
-    _, dz, _ = rotvec_of(world, act("trans_z", -0.004))
-    assert -1.2 * 0.004 <= dz[2] <= -0.8 * 0.004 and abs(dz[1]) < 1e-12
-
-
-def test_trans_x_is_refused_and_nothing_moves():
-    world = SimHand(start_pose(), np.random.default_rng(0))
-    T, t = world.T_hand_obj, world.t
-    with pytest.raises(UnsupportedModeError, match="trans_x"):
-        world.mode_action(act("trans_x", 0.01))
-    assert world.t == t and np.array_equal(world.T_hand_obj, T) and world.log == []
-
-
-def test_durations_are_the_gait_plans():
-    world = SimHand(start_pose(), np.random.default_rng(0))
-    for a in (act("rot_z", 0.3), act("rot_x", 0.4), act("trans_y", 0.003), act("trans_z", -0.003),
-              act("rot_z", -1.2)):
-        planned = plan_action(a, world.gait_state, world.params).duration_s
-        t0 = world.t
-        d = world.mode_action(a)
-        assert d > 0 and d == pytest.approx(planned) and world.t == pytest.approx(t0 + d)
-
-
-def test_rot_z_from_rest_takes_step_over_rotation_speed_and_interpolates():
-    # pair holds, rotary at 0: one waypoint; 0.3 rad at rot_speed 0.6 rad/s = 0.5 s (the rotary servo itself
-    # needs 0.3 / 1.92 rad of travel at 0.78 of its range per s = 0.2 s, less)
-    world = SimHand(start_pose(), np.random.default_rng(1), QUIET)
-    d = world.mode_action(act("rot_z", 0.3))
-    assert d == pytest.approx(0.5)
-    turned = world.log[-1].gain * 0.3
-    half = Rotation.from_matrix(world.pose_at(0.25)[:3, :3]).as_rotvec()
-    assert half == pytest.approx([0.0, 0.0, turned / 2], abs=1e-9)
-    assert world.posture_at(0.25).rotary_rad == pytest.approx(0.15)
-    assert [s[0] for s in world.samples[:3]] == pytest.approx([0.0, 1 / 60, 2 / 60])
-    assert world.samples[-1][0] == pytest.approx(0.5)
-
-
-def test_regrasp_at_the_rotary_limit_jumps_and_rewinds():
-    world = SimHand(start_pose(), np.random.default_rng(2), SimConfig(slip_prob=0.0))
-    world.mode_action(act("rot_z", math.radians(70.0)))  # past the +55 deg limit: one regrasp
-    rec = world.log[-1]
-    assert "rot_z_regrasp" in rec.switches and rec.jumps >= 1
-    assert world.gait_state.rotary_rad == pytest.approx(math.radians(-55.0 + 15.0))
-
-
-def test_pushing_finger_touches_and_rolls_with_the_object():
-    world = SimHand(start_pose(), np.random.default_rng(0), QUIET)
-    assert world.posture_at(0.0).reach[2] > 1.0  # finger 3 clear at the start
-    world.mode_action(act("rot_x", 0.3))
-    p = world.posture_at(world.t)
-    assert p.reach[2] == 1.0 and p.push_rad[0] == pytest.approx(0.3)  # 0.3 rad of push so far
-
-
-def test_same_seed_same_world_other_seed_other_world():
-    actions = [act("rot_z", 0.2), act("rot_x", 0.3), act("trans_y", 0.002), act("rot_z", -0.4)]
-
-    def run(seed):
-        w = SimHand(start_pose(), np.random.default_rng(seed))
-        for a in actions:
-            w.mode_action(a)
-        return w.T_hand_obj, w.t
-
-    (Ta, ta), (Tb, tb), (Tc, _) = run(5), run(5), run(6)
-    assert np.array_equal(Ta, Tb) and ta == tb
-    assert not np.allclose(Ta, Tc)
-
-
-def test_slips_happen_with_low_gain():
-    world = SimHand(start_pose(), np.random.default_rng(0), SimConfig(slip_prob=1.0))
-    rv, _, _ = rotvec_of(world, act("rot_z", 0.3))
-    assert world.log[-1].slip and abs(rv[2]) <= 0.3 * 0.3 + 0.05
+def world_on_clock(seed: int = 0) -> tuple[KinematicWorld, SimClock]:
+    clock = SimClock()
+    return KinematicWorld(start_pose(), np.random.default_rng(seed), clock), clock
 
 
 # ------------------------------------------------------------------------------------------- camera
 
 
-def test_camera_sees_the_object_where_the_world_puts_it():
-    from synth_data.objects.mesh import load_model
+def test_camera_is_a_frame_source_on_the_worlds_clock(cube):
+    from tracking.cameras.base import FrameSource
     from tracking.cameras.sim import SimCamera
+    from tracking.runtime.frame import Frame
 
-    world = SimHand(start_pose(), np.random.default_rng(0))
-    world.mode_action(act("rot_z", 0.2))
-    cam = SimCamera(world, load_model("cube"), seed=0)
-    k = int(world.t * 60)
-    f = cam.render(k)
-    assert f.rgb.shape == (480, 640, 3) and f.depth.shape == (480, 640)
-    assert f.t == pytest.approx(k / 60) and f.visib_fract > 0.5
-    assert np.allclose(f.T_cam_obj, cam.T_cam_hand @ world.pose_at(k / 60))
-    c = f.T_cam_obj[:3, 3]
-    u, v = np.round(cam.intrinsics.project(c[None])[0]).astype(int)
-    patch = f.depth[v - 2:v + 3, u - 2:u + 3]
-    near = patch[patch > 0]
-    assert near.size and c[2] - 0.045 < np.median(near) < c[2]  # the cube's near surface, before its centre
-    with pytest.raises(ValueError, match="after the world's time"):
-        cam.render(k + 10)
+    world, clock = world_on_clock()
+    hand = ModelQ(world, world.description, settle=False, clock=clock)
+    with SimCamera(world, cube, clock, seed=0) as cam:
+        assert isinstance(cam, FrameSource)
+        frames = cam.frames()
+        first = next(frames)
+        assert isinstance(first, Frame) and (first.index, first.t) == (0, 0.0) and clock.now() == 0.0
+        hand.mode_action(act("rot_z", 0.2))  # the world moves on the clock; the camera sees it as it is now
+        f = next(frames)
+        k = math.floor(clock.now() * 60 + 1e-9)
+        assert (f.index, f.t) == (k, pytest.approx(k / 60)) and f.t <= clock.now()
+        assert cam.stats.dropped == k - 1 and cam.stats.delivered == 2  # frames the consumer was too busy for
+        assert f.rgb.shape == (480, 640, 3) and f.depth.shape == (480, 640) and f.intrinsics == cam.intrinsics
+        truth = cam.last_truth
+        assert truth.index == k and truth.visib_fract > 0.5
+        assert np.allclose(truth.T_cam_obj, cam.T_cam_hand @ world.object_pose())
+        c = truth.T_cam_obj[:3, 3]
+        u, v = np.round(cam.intrinsics.project(c[None])[0]).astype(int)
+        patch = f.depth[v - 2:v + 3, u - 2:u + 3]
+        near = patch[patch > 0]
+        assert near.size and c[2] - 0.045 < np.median(near) < c[2]  # the cube's near surface, before its centre
+        g = next(frames)  # the next frame waits (on simulated time: advances the clock) to its grid time
+        assert g.index == k + 1 and clock.now() == pytest.approx((k + 1) / 60)
+        again, _ = cam.render_state(k, truth.T_hand_obj, world.posture_at(k / 60))
+        assert np.array_equal(again.rgb, f.rgb) and np.array_equal(again.depth, f.depth)  # a frame is its state
+    with pytest.raises(RuntimeError, match="closed"):
+        cam.capture()
 
 
 # ------------------------------------------------------------------------------------------- runner
 
 
-def test_pose_source_reports_no_pose_while_lost():
+def test_pose_source_gives_the_latest_estimate_with_its_state():
     src = TrackedPoseSource()
     assert src.latest() is None
-    src.set(0.5, np.eye(4), "tracking")
-    t, T = src.latest()
-    assert t == 0.5 and np.array_equal(T, np.eye(4))
-    src.set(0.6, np.eye(4), "lost")
-    assert src.latest() is None
-    src.set(0.7, np.eye(4), "recovered")
-    assert src.latest()[0] == 0.7
+    src.publish(PoseSample(0.5, np.eye(4), "tracking"))
+    s = src.latest()
+    assert (s.t, s.state) == (0.5, "tracking") and np.array_equal(s.T_hand_obj, np.eye(4))
+    s.T_hand_obj[0, 3] = 1.0  # a copy: the reader cannot change the loop's estimate
+    src.publish(PoseSample(0.6, np.eye(4), "lost"))
+    assert src.latest().state == "lost" and src.latest().T_hand_obj[0, 3] == 0.0
 
 
 def goal_60deg() -> np.ndarray:
@@ -198,8 +100,8 @@ def goal_60deg() -> np.ndarray:
 
 
 def run_gt(seed: int):
-    world = SimHand(start_pose(), np.random.default_rng(seed))
-    loop = ClosedLoop(world, RunnerConfig(tracker="gt", seed=seed))
+    world, clock = world_on_clock(seed)
+    loop = ClosedLoop(world, clock, RunnerConfig(tracker="gt", seed=seed))
     cfg = ObjectControlConfig(T_center=(0.0, 0.0, 0.07), max_actions=150)
     return loop.run(goal_60deg(), cfg), cfg
 
@@ -213,8 +115,11 @@ def test_gt_runner_reaches_a_goal_60_degrees_away(seed):
     err = final_errors(res.T_final_true, res.T_goal)
     assert err["rotation_deg"] <= math.degrees(cfg.tau_R)
     assert err["translation_yz_mm"] <= cfg.tau_T * 1e3
-    assert res.control.n_actions == len(res.sim_actions) >= 4
-    assert {a.mode for a in res.sim_actions} >= {"rot_x", "rot_z"}
+    assert res.control.n_actions == len(res.actions) >= 4
+    assert {a.mode for a in res.actions} >= {"rot_x", "rot_z"}
+    # each action's achieved motion is the hand's measurement, which the controller logged beside its observation
+    assert [r.achieved for r in res.control.log] == [a.achieved for a in res.actions]
+    assert all(r.hand_state == "ok" for r in res.control.log)
 
 
 @pytest.mark.timeout(60)
@@ -223,7 +128,7 @@ def test_gt_runner_frames_are_on_the_camera_grid_and_cover_each_action_end():
     idx = [f.index for f in res.frames]
     assert idx == sorted(set(idx)) and idx[0] == 0
     assert all(f.t == pytest.approx(f.index / 60) for f in res.frames)
-    for i, a in enumerate(res.sim_actions):
+    for i, a in enumerate(res.actions):
         in_action = [f for f in res.frames if f.action == i]
         assert in_action, f"action {i} has no frame"
         assert 0 <= a.t_start + a.duration_s - in_action[-1].t < 1 / 60 + 1e-9
@@ -240,9 +145,12 @@ def test_gt_runner_is_deterministic():
     assert np.array_equal(a.T_final_true, b.T_final_true)
 
 
-def test_model_tracker_needs_camera_and_tracker():
+def test_model_tracker_needs_camera_and_tracker_and_one_clock():
+    world, clock = world_on_clock()
     with pytest.raises(ValueError, match="needs a camera"):
-        ClosedLoop(SimHand(start_pose(), np.random.default_rng(0)), RunnerConfig(tracker="model"))
+        ClosedLoop(world, clock, RunnerConfig(tracker="model"))
+    with pytest.raises(ValueError, match="clock"):
+        ClosedLoop(world, SimClock(), RunnerConfig(tracker="gt"))
 
 
 # --------------------------------------------------------------------------------------------- demo
@@ -328,33 +236,27 @@ def test_demo_with_the_trained_tracker_reaches_a_short_goal(tmp_path, capsys):
     assert s["tracker"]["accuracy_vs_ground_truth"]["rotation_deg"]["median"] < 5.0
 
 
-def test_translation_past_the_gait_range_does_nothing():
-    world = SimHand(start_pose(), np.random.default_rng(0), QUIET)
-    world.mode_action(act("trans_y", 0.02))  # clipped to trans_y_max_m = 12 mm by the gait library
-    assert world.log[-1].achieved == pytest.approx(0.012)
-    T, t = world.T_hand_obj, world.t
-    assert world.mode_action(act("trans_y", 0.003)) == 0.0
-    assert world.t == t and np.array_equal(world.T_hand_obj, T) and world.log[-1].achieved == 0.0
-
-
 class FakeCamera:
-    """Stands in for SimCamera: no pixels, counts the frames asked for."""
+    """Stands in for SimCamera: no pixels, records the frames captured and the world's time at each."""
 
-    def __init__(self, world):
+    def __init__(self, world, clock):
         from synth_data.sensor.intrinsics import D415_640x480
 
-        self.world, self.intrinsics, self.rendered = world, D415_640x480, []
+        self.world, self.clock, self.intrinsics, self.rendered = world, clock, D415_640x480, []
         self.T_cam_hand = np.eye(4)
         self.T_cam_hand[2, 3] = 0.45
 
-    def render(self, k):
+    def capture(self):
+        from tracking.runtime.frame import Frame
+
+        k = math.floor(self.clock.now() * 60 + 1e-9)
         self.rendered.append(k)
         z = np.zeros((2, 2), np.float32)
-        return SimpleNamespace(rgb=np.zeros((2, 2, 3), np.uint8), depth=z)
+        return Frame(k, k / 60, np.zeros((2, 2, 3), np.uint8), z, self.intrinsics)
 
 
 class FakeTracker:
-    """Returns the camera-frame true pose until frame ``lose_at``, then 'lost'."""
+    """Returns the camera-frame true pose at the frame's time until frame ``lose_at``, then 'lost'."""
 
     def __init__(self, world, T_cam_hand, lose_at=10**9):
         self.world, self.T_cam_hand, self.lose_at = world, T_cam_hand, lose_at
@@ -364,14 +266,15 @@ class FakeTracker:
 
     def update(self, frame):
         state = "lost" if frame.index >= self.lose_at else "tracking"
-        T = self.T_cam_hand @ self.world.pose_at(frame.t)
+        T = self.T_cam_hand @ self.world.object_pose()  # what the camera saw: the world now
+        assert np.allclose(T, self.T_cam_hand @ self.world.pose_at(frame.t))  # ... is the world at the frame's time
         return SimpleNamespace(T_cam_obj=T, state=state, score=1.0, flags=())
 
 
 def fake_loop(seed=0, lose_at=10**9, policy="adaptive"):
-    world = SimHand(start_pose(), np.random.default_rng(seed))
-    cam = FakeCamera(world)
-    loop = ClosedLoop(world, RunnerConfig(tracker="model", frame_policy=policy), camera=cam,
+    world, clock = world_on_clock(seed)
+    cam = FakeCamera(world, clock)
+    loop = ClosedLoop(world, clock, RunnerConfig(tracker="model", frame_policy=policy), camera=cam,
                       tracker=FakeTracker(world, cam.T_cam_hand, lose_at))
     return loop, cam
 

@@ -223,15 +223,21 @@ def test_shipped_description_and_its_validation(tmp_path):
 
 
 class FakeBackend:
-    """Records every command; reports positions equal to the last command."""
+    """Records every command and its duration; the actuators make ``reach`` of each commanded motion (1: all of it;
+    ``stuck``: ids that never move)."""
 
-    def __init__(self):
+    def __init__(self, reach: float = 1.0, stuck: tuple[int, ...] = ()):
         self.sent: list[dict[int, float]] = []
+        self.durations: list[float | None] = []
         self.current = {1: 0.0, 2: 0.5, 3: 0.0, 4: 0.0}
+        self.reach, self.stuck = reach, stuck
 
-    def send(self, targets):
+    def send(self, targets, duration_s=None):
         self.sent.append(dict(targets))
-        self.current.update(targets)
+        self.durations.append(duration_s)
+        for i, u in targets.items():
+            if i not in self.stuck:
+                self.current[i] += self.reach * (u - self.current[i])
 
     def wait_until_reached(self, timeout_s):
         assert timeout_s > 0
@@ -259,6 +265,34 @@ def test_modelq_drives_a_backend_and_carries_state():
     backend.current[2] = 0.25
     hand.sync_rotary_from_backend()
     assert math.degrees(hand.state.rotary_rad) == pytest.approx(-27.5)
+
+
+def test_achieved_is_measured_from_the_readings_not_copied_from_the_plan():
+    desc = replace(load_description(), gait=P)
+    full = ModelQ(FakeBackend(), desc, settle=False)
+    r = full.mode_action(Action("rot_z", math.radians(30.0)))
+    assert r.planned == pytest.approx(math.radians(30.0)) and r.achieved == pytest.approx(math.radians(30.0))
+    assert full.backend.durations == [pytest.approx(w) for w in [math.radians(30.0) / 0.6]]  # planned duration sent
+    # the rotary makes 80 % of the 30 deg turn it was sent (from 0 deg, at the middle of its range): 24 deg
+    short = ModelQ(FakeBackend(reach=0.8), desc, settle=False)
+    short.backend.current = posture(GaitState(), P)
+    r = short.mode_action(Action("rot_z", math.radians(30.0)))
+    assert r.achieved == pytest.approx(math.radians(24.0)) and r.readings.normalized[2] < posture(r.state, P)[2]
+    # a push finger that never moves: the plan says 10 deg, the readings say nothing happened
+    stuck = ModelQ(FakeBackend(stuck=(3,)), desc, settle=False)
+    stuck.backend.current = posture(GaitState(), P)
+    r = stuck.mode_action(Action("rot_x", math.radians(10.0)))
+    assert r.planned == pytest.approx(math.radians(10.0)) and r.achieved == pytest.approx(0.0)
+
+
+def test_a_backend_whose_send_takes_targets_alone_is_driven_too():
+    class Untimed(FakeBackend):
+        def send(self, targets):  # noqa: D401 - a send without the waypoint's duration
+            super().send(targets)
+
+    hand = ModelQ(Untimed(), replace(load_description(), gait=P), settle=False)
+    assert hand.mode_action(Action("rot_z", 0.2)).achieved == pytest.approx(0.2)
+    assert hand.backend.durations == [None]
 
 
 def test_control_mode_actions_are_accepted():

@@ -75,4 +75,10 @@ def test_gait_rot_z_30_degrees_turns_the_rotary(capsys):
         assert abs(emu.servos[2].get(xm430.PRESENT_POSITION) - 2389.5) <= desc.servo.position_tolerance_ticks + 1
         assert emu.servos[2].get(xm430.TORQUE_ENABLE) == 1  # default safe state: hold
     out = capsys.readouterr().out
-    assert out.startswith("rot_z: ") and "achieved +0.5236 of +0.5236" in out
+    assert out.startswith("rot_z: ") and "of +0.5236" in out
+    # achieved is measured from the rotary's Present Position: within the position tolerance of the 30 deg asked
+    rot = desc.actuators[2]
+    tol_rad = (desc.servo.position_tolerance_ticks + 1) / (rot.encoder_max - rot.encoder_min) * (
+        desc.gait.rotary_max_rad - desc.gait.rotary_min_rad)
+    achieved = float(out.split("achieved ")[1].split()[0])
+    assert abs(achieved - 0.5236) <= tol_rad + 1e-4

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from control.core.object_control import ObjectControl, ObjectControlConfig
+from control.core.ports import HandOutcome, PoseSample
 from control.core.rotations import R_x, geodesic_angle, random_rotations
-from control.core.translation import translation_error
-from control.loop.fakes import FakeClock, FakeHand, FakeHandConfig, FakeTracker, FakeWorld
+from control.core.translation import yz_translation_error
+from control.loop.fakes import FakeHand, FakeHandConfig, FakeTracker, FakeWorld
 from hand.modelq.modes import MODES
+from qgait.clock import SimClock
 
 CFG = ObjectControlConfig()
 
@@ -21,19 +23,19 @@ def _scenario(seed, cfg=CFG, hand_cfg=None, gain_override=None, R_pair=None, **t
     T0, Tg = np.eye(4), np.eye(4)
     T0[:3, :3], T0[:3, 3] = Rs, c + rng.uniform(-0.003, 0.003, 3)
     Tg[:3, :3], Tg[:3, 3] = Rg, c + np.r_[0.0, rng.uniform(-0.004, 0.004, 2)]
-    clock = FakeClock()
+    clock = SimClock()
     world = FakeWorld(T0)
     hand = FakeHand(world, clock, np.random.default_rng([seed, 1]), hand_cfg or FakeHandConfig(),
                     gain_override=gain_override)
     tracker = FakeTracker(world, clock, np.random.default_rng([seed, 2]), **tracker_kw)
-    ctrl = ObjectControl(tracker, hand, cfg, clock=clock, sleep=clock.sleep)
+    ctrl = ObjectControl(tracker, hand, clock, cfg)
     return ctrl, world, hand, tracker, Tg
 
 
 def _true_ok(world, Tg, cfg=CFG):
     T = world.T_hand_obj
     return (geodesic_angle(T[:3, :3], Tg[:3, :3]) <= cfg.tau_R
-            and translation_error(T[:3, 3], Tg[:3, 3]) <= cfg.tau_T)
+            and yz_translation_error(T[:3, 3], Tg[:3, 3]) <= cfg.tau_T)
 
 
 def _success_rate(n, seed0, cfg=CFG):
@@ -146,26 +148,56 @@ class _NoPoseSource:
 
 class _OldPoseSource:
     def latest(self):
-        return (-10.0, np.eye(4))
+        return PoseSample(-10.0, np.eye(4))
+
+
+class _LostPoseSource:
+    def __init__(self, clock):
+        self.clock = clock
+
+    def latest(self):
+        return PoseSample(self.clock.now(), np.eye(4), "lost")
 
 
 class _RecordingHand:
-    def __init__(self):
-        self.actions = []
+    def __init__(self, clock, fault_at=None):
+        self.actions, self.clock, self.fault_at = [], clock, fault_at
 
     def mode_action(self, action):
         self.actions.append(action)
-        return 0.1
+        self.clock.wait(0.1)
+        if self.fault_at is not None and len(self.actions) >= self.fault_at:
+            return HandOutcome(action.mode, action.step, 0.0, 0.1, "fault", "servo 3 (finger_3) overheated")
+        return HandOutcome(action.mode, action.step, 0.5 * action.step, 0.1)
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize("source,why", [(_NoPoseSource(), "no pose"), (_OldPoseSource(), "stale")])
-def test_no_action_without_a_usable_pose(source, why):
-    clock, hand = FakeClock(), _RecordingHand()
-    res = ObjectControl(source, hand, CFG, clock=clock, sleep=clock.sleep).run(np.eye(4))
+@pytest.mark.parametrize("make_source,why", [(lambda c: _NoPoseSource(), "no pose"),
+                                             (lambda c: _OldPoseSource(), "stale"),
+                                             (lambda c: _LostPoseSource(c), "no pose: the tracker is 'lost'")])
+def test_no_action_without_a_usable_pose(make_source, why):
+    clock = SimClock()
+    hand = _RecordingHand(clock)
+    res = ObjectControl(make_source(clock), hand, clock, CFG).run(np.eye(4))
     assert res.status == "lost_tracking" and why in res.reason
     assert hand.actions == [] and res.T_final is None
-    assert clock() <= CFG.max_pose_age_s + 2 * CFG.poll_s  # the wait for a pose is bounded
+    assert clock.now() <= CFG.max_pose_age_s + 2 * CFG.poll_s  # the wait for a pose is bounded
+
+
+@pytest.mark.timeout(60)
+def test_a_hand_fault_ends_the_run_and_the_log_keeps_what_the_hand_measured():
+    clock = SimClock()
+    world = FakeWorld(np.eye(4))
+    tracker = FakeTracker(world, clock, np.random.default_rng(0), noise_t=0.0, noise_R=0.0)
+    hand = _RecordingHand(clock, fault_at=3)
+    Tg = np.eye(4)
+    Tg[:3, :3] = R_x(1.5)
+    res = ObjectControl(tracker, hand, clock, CFG).run(Tg)
+    assert res.status == "hand_fault" and "overheated" in res.reason
+    assert len(hand.actions) == res.n_actions == 3  # nothing was commanded after the fault
+    assert [r.hand_state for r in res.log] == ["ok", "ok", "fault"]
+    assert res.log[0].achieved == pytest.approx(0.5 * res.log[0].step)  # the hand's measurement, not the step
+    assert math.isnan(res.log[-1].observed)
 
 
 def test_config_validation():
@@ -181,6 +213,7 @@ def test_config_validation():
 
 def test_config_from_toml_and_overrides(tmp_path):
     from control.core.config import ConfigError, load_configs
+    from control.core.so3plan import PlannerCosts
 
     p = tmp_path / "control.toml"
     p.write_text("[object_control]\ntau_R = 0.12\nT_center = [0.0, 0.01, 0.09]\n\n"
@@ -189,7 +222,8 @@ def test_config_from_toml_and_overrides(tmp_path):
     oc, pc = cfgs["object_control"], cfgs["planner_costs"]
     assert (oc.tau_R, oc.T_center, oc.max_actions) == (0.12, (0.0, 0.01, 0.09), 77)
     assert (pc.omega_z, pc.t_regrasp_z) == (0.7, 1.5)
-    assert cfgs["fake_hand"].gain_range == (0.7, 1.3)  # defaults where the file is silent
+    assert cfgs["planner_costs"].omega_x == PlannerCosts().omega_x  # defaults where the file is silent
+    assert set(cfgs) == {"object_control", "planner_costs"}
     p.write_text("[object_control]\ntau_r = 0.1\n")
     with pytest.raises(ConfigError, match="tau_r"):
         load_configs(p)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from control.core.translation import translation_error, translation_step, uncontrollable_offset
+from control.core.translation import translation_step, uncontrollable_offset, yz_translation_error
 
 
 def test_largest_controllable_axis_capped_at_sigma():
@@ -25,7 +25,7 @@ def test_within_tolerance_or_x_only_gives_none():
 
 
 def test_error_measures():
-    assert translation_error(np.zeros(3), np.array([9.0, 0.003, 0.004])) == pytest.approx(0.005)
+    assert yz_translation_error(np.zeros(3), np.array([9.0, 0.003, 0.004])) == pytest.approx(0.005)
     assert uncontrollable_offset(np.array([0.001, 0, 0]), np.array([0.004, 1, 1])) == pytest.approx(0.003)
 
 

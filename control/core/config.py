@@ -1,4 +1,4 @@
-"""Load the control dataclass configs (ObjectControlConfig, PlannerCosts, FakeHandConfig) from TOML.
+"""Load the control core's dataclass configs (ObjectControlConfig, PlannerCosts) from TOML.
 
 A file holds one table per config, named by :data:`SECTIONS` (values in SI units: rad, m, s), e.g.::
 
@@ -27,12 +27,10 @@ else:  # pragma: no cover
 
 from control.core.object_control import ObjectControlConfig
 from control.core.so3plan import PlannerCosts
-from control.loop.fakes import FakeHandConfig
 
 SECTIONS: dict[str, type] = {
     "object_control": ObjectControlConfig,
     "planner_costs": PlannerCosts,
-    "fake_hand": FakeHandConfig,
 }
 
 

@@ -33,41 +33,32 @@ cross-axis drift, 2 % slips) the defaults reach the goal in 1,000 of 1,000 seede
 
 Guard rails (not in the paper): at most ``max_actions`` actions and ``max_seconds`` of clock time
 (``timeout``); no new best in any progress measure for ``stall_window`` consecutive actions (``stalled``);
-no pose, or only poses older than ``max_pose_age_s`` or not newer than the end of the last action
-(``lost_tracking``). Every wait for a pose is bounded, so ``run`` always returns.
+no pose, or only poses that are lost, older than ``max_pose_age_s`` or not newer than the end of the last action
+(``lost_tracking``); the hand reporting a fault (``hand_fault``). Every wait for a pose is bounded, so ``run``
+always returns.
 
-Timestamps of the pose source must be on the same clock as the injected ``clock``.
+Ports (control.core.ports): the pose source's sample times are on the same ``clock`` (qgait.clock.Clock) that
+ObjectControl reads and waits on; the hand blocks until its action is done and reports what it measured, which
+each ActionRecord keeps beside what the tracker observed. ObjectControl never moves time itself other than by
+waiting on the clock for a fresh pose.
 """
 
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from control.core.ports import UNUSABLE_POSE_STATES, Hand, PoseSource
 from control.core.rotations import geodesic_angle, rotvec_between
 from control.core.so3plan import DEFAULT_COSTS, PlannerCosts, PlanningError, RotationPlan, so3_plan, zxz_solutions
-from control.core.translation import translation_error, translation_step
+from control.core.translation import translation_step, yz_translation_error
 from hand.modelq.modes import ModeAction
+from qgait.clock import Clock
 
-STATUSES = ("reached", "stalled", "timeout", "lost_tracking")
-
-
-class PoseSource(Protocol):
-    """Anything that gives the latest tracked pose: ``(t_seconds, T_hand_obj 4x4)`` or None if none yet."""
-
-    def latest(self) -> tuple[float, np.ndarray] | None: ...
-
-
-class Hand(Protocol):
-    """Anything that executes a mode action, blocking until done, and returns its duration (s)."""
-
-    def mode_action(self, action: ModeAction) -> float: ...
+STATUSES = ("reached", "stalled", "timeout", "lost_tracking", "hand_fault")
 
 
 @dataclass(frozen=True)
@@ -140,7 +131,9 @@ class ObjectControlConfig:
 class ActionRecord:
     """One executed action: ``t`` (s since start), the action, observed displacement along its axis in its
     direction (rad or m), ``sigma`` the step limit it ran under (rad or m), distances to goal after it
-    (``dist_R`` rad geodesic, ``dist_T`` m over y, z), ``phase`` ('rotate', 'recover' or 'translate')."""
+    (``dist_R`` rad geodesic, ``dist_T`` m over y, z), ``phase`` ('rotate', 'recover' or 'translate');
+    ``achieved`` the motion the hand measured along the mode's axis (signed, rad or m), ``hand_state`` its
+    state afterwards (control.core.ports.HAND_STATES)."""
 
     t: float
     mode: str
@@ -150,6 +143,8 @@ class ActionRecord:
     dist_R: float
     dist_T: float
     phase: str
+    achieved: float = math.nan
+    hand_state: str = "ok"
 
 
 @dataclass(frozen=True)
@@ -195,30 +190,28 @@ class _NoPoseError(Exception):
 
 
 class ObjectControl:
-    """Closed-loop object control (Alg. 3) between a :class:`PoseSource` and a :class:`Hand`.
+    """Closed-loop object control (Alg. 3) between a :class:`PoseSource` and a :class:`Hand` on a ``clock``
+    (qgait.clock: a WallClock on hardware, a SimClock in simulation and tests, so nothing sleeps there)."""
 
-    ``clock`` returns seconds and ``sleep`` waits (both injectable: tests pass a fake clock so nothing sleeps).
-    """
-
-    def __init__(self, pose_source: PoseSource, hand: Hand, config: ObjectControlConfig = ObjectControlConfig(),
-                 costs: PlannerCosts = DEFAULT_COSTS, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
-        self.source, self.hand, self.cfg, self.costs = pose_source, hand, config, costs
-        self.clock, self.sleep = clock, sleep
+    def __init__(self, pose_source: PoseSource, hand: Hand, clock: Clock,
+                 config: ObjectControlConfig = ObjectControlConfig(), costs: PlannerCosts = DEFAULT_COSTS) -> None:
+        self.source, self.hand, self.clock, self.cfg, self.costs = pose_source, hand, clock, config, costs
 
     # -------------------------------------------------------------------------------------------- poses
     def _pose(self, newer_than: float) -> tuple[float, np.ndarray]:
-        """Wait (bounded) for a valid pose with timestamp > ``newer_than`` and age <= max_pose_age_s."""
+        """Wait (bounded) for a usable pose with timestamp > ``newer_than`` and age <= max_pose_age_s."""
         cfg = self.cfg
-        t0 = self.clock()
+        t0 = self.clock.now()
         max_polls = int(math.ceil(cfg.max_pose_age_s / cfg.poll_s)) + 2
         why = "the pose source returned no pose"
         for i in range(max_polls):
             r = self.source.latest()
-            now = self.clock()
+            now = self.clock.now()
             if r is not None:
-                t_pose, T = float(r[0]), np.asarray(r[1], dtype=float)
-                if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                t_pose, T = float(r.t), np.asarray(r.T_hand_obj, dtype=float)
+                if r.state in UNUSABLE_POSE_STATES:
+                    why = f"no pose: the tracker is {r.state!r}"
+                elif T.shape != (4, 4) or not np.all(np.isfinite(T)):
                     why = f"the pose source returned an invalid pose (shape {T.shape} or non-finite values)"
                 elif now - t_pose > cfg.max_pose_age_s:
                     why = f"stale pose: {now - t_pose:.3f} s old, limit max_pose_age_s={cfg.max_pose_age_s} s"
@@ -227,7 +220,7 @@ class ObjectControl:
                 else:
                     return t_pose, T
             if i + 1 < max_polls and now - t0 < cfg.max_pose_age_s:
-                self.sleep(cfg.poll_s)
+                self.clock.wait(cfg.poll_s)
             else:
                 break
         raise _NoPoseError(why)
@@ -296,7 +289,7 @@ class ObjectControl:
         R_g, t_g = T_goal[:3, :3], T_goal[:3, 3]
         center = np.asarray(cfg.T_center)
         tol_R, tol_T = cfg.goal_margin * cfg.tau_R, cfg.goal_margin * cfg.tau_T
-        start = self.clock()
+        start = self.clock.now()
         log: list[ActionRecord] = []
         sigma = cfg.sigma_R
         recovering = False
@@ -307,8 +300,8 @@ class ObjectControl:
 
         def result(status: str, reason: str) -> ControlResult:
             dR = float(geodesic_angle(T[:3, :3], R_g)) if T is not None else math.nan
-            dT = translation_error(T[:3, 3], t_g) if T is not None else math.nan
-            return ControlResult(status, reason, tuple(log), self.clock() - start,
+            dT = yz_translation_error(T[:3, 3], t_g) if T is not None else math.nan
+            return ControlResult(status, reason, tuple(log), self.clock.now() - start,
                                  None if T is None else T.copy(), dR, dT, sigma, fallbacks)
 
         try:
@@ -316,20 +309,20 @@ class ObjectControl:
             while True:
                 R, p = T[:3, :3], T[:3, 3]
                 e_R = float(geodesic_angle(R, R_g))
-                e_T = translation_error(p, t_g)
+                e_T = yz_translation_error(p, t_g)
                 if e_R <= tol_R and e_T <= tol_T:
                     t_pose, T = self._observe(t_pose, cfg.n_confirm)
                     R, p = T[:3, :3], T[:3, 3]
                     e_R = float(geodesic_angle(R, R_g))
-                    e_T = translation_error(p, t_g)
+                    e_T = yz_translation_error(p, t_g)
                     if e_R <= tol_R and e_T <= tol_T:
                         return result("reached", f"within {e_R:.4f} rad and {e_T * 1e3:.2f} mm of the goal "
                                                  f"(mean of {cfg.n_confirm} frames)")
                 if len(log) >= cfg.max_actions:
                     return result("timeout", f"max_actions={cfg.max_actions} actions executed")
-                if self.clock() - start >= cfg.max_seconds:
+                if self.clock.now() - start >= cfg.max_seconds:
                     return result("timeout", f"max_seconds={cfg.max_seconds} s elapsed")
-                e_C = translation_error(p, center)
+                e_C = yz_translation_error(p, center)
                 plan = None
                 if e_R > tol_R:
                     plan, fb = self._plan(R, R_g, sigma, prefer)
@@ -360,9 +353,13 @@ class ObjectControl:
                     phase, lim = "translate", cfg.sigma_T
                 if action is None:  # the search connected without moving: nothing useful to do
                     return result("stalled", "the planner returned an empty plan outside the tolerance")
-                t_act = self.clock()
-                self.hand.mode_action(action)
-                t_end = max(self.clock(), t_act) + cfg.settle_s
+                t_act = self.clock.now()
+                outcome = self.hand.mode_action(action)
+                t_end = max(self.clock.now(), t_act) + cfg.settle_s
+                if outcome.state == "fault":  # the hand stopped: nothing more to observe or command
+                    log.append(ActionRecord(t_act - start, action.mode, action.step, math.nan, lim, e_R, e_T, phase,
+                                            float(outcome.achieved), outcome.state))
+                    return result("hand_fault", f"the hand faulted during {action.mode}: {outcome.detail}")
                 R_before, p_before = R, p
                 t_pose, T = self._observe(t_end - 1e-12, cfg.n_obs)
                 if action.is_rotation:
@@ -373,7 +370,7 @@ class ObjectControl:
                 else:
                     observed = float(T[action.axis, 3] - p_before[action.axis]) * math.copysign(1.0, action.step)
                 log.append(ActionRecord(t_act - start, action.mode, action.step, observed, lim,
-                                        float(geodesic_angle(T[:3, :3], R_g)), translation_error(T[:3, 3], t_g),
-                                        phase))
+                                        float(geodesic_angle(T[:3, :3], R_g)), yz_translation_error(T[:3, 3], t_g),
+                                        phase, float(outcome.achieved), outcome.state))
         except _NoPoseError as e:
             return result("lost_tracking", str(e))

@@ -2,7 +2,7 @@
 
 The Model Q translates the object along the hand y axis (antagonistic finger motion) and z axis (squeeze and
 regrasp) only; x translation is impossible and is never commanded. Positions are hand-frame metres.
-The x component of the error is therefore ignored here: :func:`translation_error` measures the error on the
+The x component of the error is therefore ignored here: :func:`yz_translation_error` measures the error on the
 controllable axes (y, z) and :func:`uncontrollable_offset` reports the part that no action can remove.
 """
 
@@ -18,7 +18,7 @@ from hand.modelq.modes import ModeAction
 CONTROLLABLE_AXES: tuple[tuple[int, str], ...] = ((1, "trans_y"), (2, "trans_z"))
 
 
-def translation_error(t: np.ndarray, t_goal: np.ndarray) -> float:
+def yz_translation_error(t: np.ndarray, t_goal: np.ndarray) -> float:
     """Euclidean distance (m) from ``t`` to ``t_goal`` over the controllable axes y and z."""
     d = np.asarray(t_goal, float) - np.asarray(t, float)
     return math.hypot(float(d[1]), float(d[2]))
@@ -38,7 +38,7 @@ def translation_step(t: np.ndarray, t_goal: np.ndarray, sigma_T: float, tau_T: f
     """
     if not sigma_T > 0.0:
         raise ValueError(f"sigma_T must be > 0 m, got {sigma_T!r}")
-    if translation_error(t, t_goal) <= tau_T:
+    if yz_translation_error(t, t_goal) <= tau_T:
         return None
     d = np.asarray(t_goal, float) - np.asarray(t, float)
     axis, mode = max(CONTROLLABLE_AXES, key=lambda am: abs(float(d[am[0]])))

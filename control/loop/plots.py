@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from control.core.rotations import geodesic_angle, wrap_angle  # noqa: E402
-from control.core.translation import translation_error  # noqa: E402
+from control.core.translation import yz_translation_error  # noqa: E402
 from qgait.io import save_figure  # noqa: E402
 from synth_data.training.preview import write_png  # noqa: E402
 
@@ -53,8 +53,8 @@ def plot_distance(t_true: np.ndarray, T_true: np.ndarray, t_track: np.ndarray, T
     """Distance to the goal over time (s): rotation in deg, translation over y, z in mm; true and tracked."""
     dR_true = np.degrees(np.atleast_1d(geodesic_angle(T_true[:, :3, :3], T_goal[:3, :3])))
     dR_track = np.degrees(np.atleast_1d(geodesic_angle(T_track[:, :3, :3], T_goal[:3, :3]))) if len(T_track) else []
-    dT_true = [translation_error(T[:3, 3], T_goal[:3, 3]) * 1e3 for T in T_true]
-    dT_track = [translation_error(T[:3, 3], T_goal[:3, 3]) * 1e3 for T in T_track]
+    dT_true = [yz_translation_error(T[:3, 3], T_goal[:3, 3]) * 1e3 for T in T_true]
+    dT_track = [yz_translation_error(T[:3, 3], T_goal[:3, 3]) * 1e3 for T in T_track]
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     for ax in (ax1, ax2):
         _shade_actions(ax, spans)

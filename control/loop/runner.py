@@ -1,24 +1,25 @@
-"""The closed loop on a simulated hand and camera: the one place that wires every package together.
+"""The closed loop on simulated time: the kinematic world, the simulated camera, the tracker and ObjectControl.
 
-    world -> camera (60 Hz) -> tracking.Tracker -> pose source (T_hand_obj) -> ObjectControl -> world
+    world (HandBackend) -> SimCamera (60 Hz) -> tracking.Tracker -> pose source (T_hand_obj) -> ObjectControl
+        ^                                                                                          |
+        +---------------- ModelQ (gait library) <- ModelQHand (control's Hand port) <- ModeAction --+
 
-``ClosedLoop`` runs deterministically and synchronously on the simulated clock of a ``hand.worlds.kinematic.SimHand``:
+Everything runs on one qgait.clock.SimClock, deterministically and as fast as the machine allows. Time moves only
+on that clock: ObjectControl waits on it for fresh poses, ModelQ's backend (the world) lets it run while its
+actuators travel. The clock calls :meth:`ClosedLoop.tick` at every camera grid time it passes (frame k at
+k / 60 s), with the world standing at that instant:
 
-- ObjectControl's ``clock`` is the world's time and its ``sleep(dt)`` lets the world's time pass (the hand
-  still) while the frames falling in that time are rendered and tracked;
-- its hand is an adapter that runs the action in the world and then renders and tracks the frames that
-  cover the action, so the controller acts on the tracker's pose at the end of the action. Frames are on the
-  60 Hz grid (index k at k / 60 s); during an action, with ``frame_policy = "adaptive"`` only those where the
-  object has moved more than ``max_frame_rot`` / ``max_frame_trans``, or a finger or the rotary more than
-  ``max_frame_posture`` (rad, or bounding radii of pad travel), since the last tracked frame are rendered,
-  plus the last frame of the action (every grid frame with ``"all"``); frames while the hand is still (the
-  controller's observations) are all rendered;
-- the pose source gives ``T_hand_obj = inv(T_cam_hand) @ T_cam_obj`` with the estimate's time, or None while
-  the tracker is ``lost`` (ObjectControl then waits, bounded, and ends ``lost_tracking``).
+- while the hand is still (the controller's observations) every frame is rendered and tracked;
+- while it moves, with ``frame_policy = "adaptive"`` only the frames where the object has moved more than
+  ``max_frame_rot`` / ``max_frame_trans``, or a finger or the rotary more than ``max_frame_posture`` (rad, or
+  bounding radii of pad travel), since the last tracked frame, plus the last frame before each motion of the
+  actuators ends; every frame with ``"all"``;
+- the pose source publishes ``T_hand_obj = inv(T_cam_hand) @ T_cam_obj`` with the frame's time and the tracker's
+  state (ObjectControl refuses "lost" ones, waits, bounded, and ends ``lost_tracking``).
 
-``tracker = "model"`` runs the trained tracker on rendered frames (initialized at the true first pose);
-``tracker = "gt"`` skips rendering and reports the true pose with ``gt_noise_t`` (m) / ``gt_noise_R`` (rad)
-RMS noise, seeded per frame. Every frame's true and tracked pose, state, score and timings are recorded.
+``tracker = "model"`` runs the trained tracker on the camera's frames (initialized at the true first pose);
+``tracker = "gt"`` renders nothing and reports the true pose with ``gt_noise_t`` (m) / ``gt_noise_R`` (rad) RMS
+noise, seeded per frame. Every tracked frame's true and tracked pose, state, score and timings are recorded.
 """
 
 from __future__ import annotations
@@ -27,18 +28,20 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from itertools import zip_longest
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from control.core.object_control import ActionRecord, ControlResult, ObjectControl, ObjectControlConfig
+from control.core.object_control import ControlResult, ObjectControl, ObjectControlConfig
+from control.core.ports import PoseSample
 from control.core.rotations import geodesic_angle
 from control.core.so3plan import PlannerCosts
-from control.core.translation import translation_error
+from control.core.translation import yz_translation_error
+from control.loop.hand import HandActionRecord, ModelQHand
 from hand.modelq.description import ModelQDescription
-from hand.modelq.modes import ModeAction
-from hand.worlds.kinematic import SimActionRecord, SimHand
+from hand.modelq.executor import ModelQ
+from hand.worlds.kinematic import KinematicWorld
+from qgait.clock import GRID_TOLERANCE, SimClock
 from tracking.cameras.sim import SimCamera
 
 TRACKERS = ("model", "gt")
@@ -47,7 +50,7 @@ FRAME_POLICIES = ("adaptive", "all")
 
 @dataclass(frozen=True)
 class RunnerConfig:
-    """How the loop runs (SI units): tracker kind, camera rate, which in-action frames are tracked, gt noise."""
+    """How the loop runs (SI units): tracker kind, camera rate, which in-motion frames are tracked, gt noise."""
 
     tracker: str = "model"
     fps_hz: float = 60.0
@@ -86,22 +89,39 @@ class FrameRecord:
     track_s: float = 0.0
 
 
+@dataclass(frozen=True)
+class ActionRow:
+    """One action as the hand and the world saw it (SI units): start and duration (s), mode and step, the motion
+    the gait planned and the one ModelQ measured (rad or m), the world's gain (mean over the motions that moved the
+    object; 1 when none did), whether it slipped, its contact-switch kinds and jumps, and its waypoint count."""
+
+    index: int
+    t_start: float
+    duration_s: float
+    mode: str
+    step: float
+    planned: float
+    achieved: float
+    gain: float
+    slip: bool
+    switches: tuple[str, ...]
+    jumps: int
+    waypoints: int
+
+
 @dataclass
 class LoopResult:
-    """A finished run: the controller's result, the goal, per-frame records, the hand's actions and the
-    world's final true pose, with wall-clock timings (s)."""
+    """A finished run: the controller's result, the goal, per-frame records, each action as the hand and world saw
+    it, the world's final true pose and dense true trajectory, simulated time (s) and wall-clock timings (s)."""
 
     control: ControlResult
     T_goal: np.ndarray
     frames: list[FrameRecord]
-    sim_actions: list[SimActionRecord]
+    actions: list[ActionRow]
     T_final_true: np.ndarray
     sim_time_s: float
+    trajectory: list[tuple[float, np.ndarray]] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
-
-    def action_rows(self) -> list[tuple[ActionRecord | None, SimActionRecord | None]]:
-        """The controller's and the hand's record of each action, side by side."""
-        return list(zip_longest(self.control.log, self.sim_actions))
 
 
 def costs_from_hand(desc: ModelQDescription) -> PlannerCosts:
@@ -122,94 +142,67 @@ def noisy_pose(T: np.ndarray, rng: np.random.Generator, noise_t: float, noise_R:
 
 
 class TrackedPoseSource:
-    """ObjectControl's PoseSource: the loop's latest estimate as ``(t, T_hand_obj)``, None while lost."""
+    """ObjectControl's PoseSource in the simulated loop: the latest published estimate."""
 
     def __init__(self) -> None:
-        self.latest_estimate: tuple[float, np.ndarray, str] | None = None
+        self.sample: PoseSample | None = None
 
-    def set(self, t: float, T_hand_obj: np.ndarray | None, state: str) -> None:
-        """Publish an estimate (time s, pose or None, tracker state)."""
-        self.latest_estimate = None if T_hand_obj is None else (float(t), T_hand_obj, state)
+    def publish(self, sample: PoseSample) -> None:
+        """Make ``sample`` the latest estimate."""
+        self.sample = sample
 
-    def latest(self) -> tuple[float, np.ndarray] | None:
-        """The latest (time s, T_hand_obj) or None when the tracker has none or is lost."""
-        e = self.latest_estimate
-        if e is None or e[2] == "lost":
-            return None
-        return e[0], e[1].copy()
-
-
-class _LoopHand:
-    """ObjectControl's Hand: runs the action in the world, then tracks the frames that cover it."""
-
-    def __init__(self, loop: ClosedLoop) -> None:
-        self.loop = loop
-
-    def mode_action(self, action: ModeAction) -> float:
-        t0 = self.loop.world.t
-        duration = self.loop.world.mode_action(action)
-        self.loop._track_action(t0, len(self.loop.world.log) - 1)
-        if self.loop.on_action is not None:
-            self.loop.on_action(self.loop.world.log[-1], self.loop.frames[-1] if self.loop.frames else None)
-        return duration
+    def latest(self) -> PoseSample | None:
+        """The latest estimate (its pose a copy), or None before the first one."""
+        s = self.sample
+        return None if s is None else PoseSample(s.t, s.T_hand_obj.copy(), s.state)
 
 
 class ClosedLoop:
-    """SimHand + SimCamera + tracker + ObjectControl on the simulated clock (see the module docstring).
+    """World + ModelQ + SimCamera + tracker + ObjectControl on one SimClock (see the module docstring).
 
-    ``tracker`` is a ``tracking.runtime.tracker.Tracker`` (needed for ``tracker = "model"``), ``camera`` a SimCamera
-    (needed then; with ``"gt"`` it is used only for its calibration ``T_cam_hand``, if given). ``on_action``
-    is called after each action with the hand's record of it and the last tracked frame (for progress).
+    ``world`` must run on ``clock``. ``tracker`` is a ``tracking.runtime.tracker.Tracker`` and ``camera`` a
+    SimCamera on the world (both needed for ``tracker = "model"``; with ``"gt"`` the camera, if given, is used only
+    for its calibration ``T_cam_hand``). ``on_action(record, frame)`` is called after each action with the hand's
+    record of it and the last tracked frame (for progress).
     """
 
-    def __init__(self, world: SimHand, cfg: RunnerConfig = RunnerConfig(), camera: SimCamera | None = None,
-                 tracker=None,
-                 on_action: Callable[[SimActionRecord, FrameRecord | None], None] | None = None) -> None:
+    def __init__(self, world: KinematicWorld, clock: SimClock, cfg: RunnerConfig = RunnerConfig(),
+                 camera: SimCamera | None = None, tracker=None,
+                 on_action: Callable[[HandActionRecord, FrameRecord | None], None] | None = None) -> None:
         if cfg.tracker == "model" and (camera is None or tracker is None):
             raise ValueError("ClosedLoop: tracker='model' needs a camera and a tracker")
-        self.world, self.cfg, self.camera, self.tracker = world, cfg, camera, tracker
+        if world.clock is not clock:
+            raise ValueError("ClosedLoop: the world must run on the loop's clock")
+        self.world, self.clock, self.cfg, self.camera, self.tracker = world, clock, cfg, camera, tracker
         self.on_action = on_action
+        self.modelq = ModelQ(world, world.description, settle=False, clock=clock)
+        self.hand = ModelQHand(self.modelq, on_action=self._after_action)
         self.T_cam_hand = camera.T_cam_hand if camera is not None else np.eye(4)
         self.T_hand_cam = np.linalg.inv(self.T_cam_hand)
         self.source = TrackedPoseSource()
-        self.hand = _LoopHand(self)
         self.frames: list[FrameRecord] = []
-        self.next_index = 0
         self._last_tracked_T: np.ndarray | None = None
         self._last_posture = np.zeros(7)
         self._started = False
         self.timings = {"render_s": 0.0, "track_s": 0.0}
 
-    # ---------------------------------------------------------------------------------------- clock
-    def clock(self) -> float:
-        """The simulated time (s)."""
-        return self.world.t
-
-    def sleep(self, dt: float) -> None:
-        """Let ``dt`` s of simulated time pass with the hand still, tracking every frame in that time."""
-        self.world.wait(dt)
-        last = math.floor(self.world.t * self.cfg.fps_hz + 1e-9)
-        for k in range(self.next_index, last + 1):
-            self._process(k, -1)
-
     # --------------------------------------------------------------------------------------- frames
-    def _track_action(self, t0: float, action_index: int) -> None:
-        """Track the frames in (t0, now] of the action just run (adaptively chosen, always the last)."""
+    def tick(self, k: int) -> None:
+        """Camera frame k (the clock stands at k / rate): tracked, or skipped by the frame policy."""
         fps = self.cfg.fps_hz
-        last = math.floor(self.world.t * fps + 1e-9)
-        for k in range(self.next_index, last + 1):
-            if self.cfg.frame_policy == "adaptive" and k < last and self._last_tracked_T is not None:
-                T = self.world.pose_at(k / fps)
-                moved_R = geodesic_angle(self._last_tracked_T[:3, :3], T[:3, :3])
-                moved_t = float(np.linalg.norm(T[:3, 3] - self._last_tracked_T[:3, 3]))
-                moved_p = float(np.abs(self.world.posture_at(k / fps).as_vector() - self._last_posture).max())
-                if (moved_R <= self.cfg.max_frame_rot and moved_t <= self.cfg.max_frame_trans
-                        and moved_p <= self.cfg.max_frame_posture):
-                    continue
-            self._process(k, action_index)
-        self.next_index = max(self.next_index, last + 1)
+        t = k / fps
+        if (self.cfg.frame_policy == "adaptive" and self._last_tracked_T is not None
+                and self.world.moving_at(t) and self.world.moving_at((k + 1) / fps)):
+            T = self.world.pose_at(t)
+            moved_R = geodesic_angle(self._last_tracked_T[:3, :3], T[:3, :3])
+            moved_t = float(np.linalg.norm(T[:3, 3] - self._last_tracked_T[:3, 3]))
+            moved_p = float(np.abs(self.world.posture_at(t).as_vector() - self._last_posture).max())
+            if (moved_R <= self.cfg.max_frame_rot and moved_t <= self.cfg.max_frame_trans
+                    and moved_p <= self.cfg.max_frame_posture):
+                return
+        self._process(k)
 
-    def _process(self, k: int, action_index: int) -> None:
+    def _process(self, k: int) -> None:
         """Render (unless gt) and track frame k; publish and record the estimate."""
         t = k / self.cfg.fps_hz
         T_true = self.world.pose_at(t)
@@ -219,11 +212,8 @@ class ClosedLoop:
             rng = np.random.default_rng([self.cfg.seed, 7, k])
             T_track, state, score = noisy_pose(T_true, rng, self.cfg.gt_noise_t, self.cfg.gt_noise_R), "tracking", 1.0
         else:
-            from tracking.runtime.frame import Frame
-
             t0 = time.perf_counter()
-            cf = self.camera.render(k)
-            frame = Frame(k, t, cf.rgb, cf.depth, self.camera.intrinsics)
+            frame = self.camera.capture()
             t1 = time.perf_counter()
             if not self._started:
                 est = self.tracker.init(frame, self.T_cam_hand @ T_true)
@@ -235,19 +225,40 @@ class ClosedLoop:
             state, score, flags = est.state, float(est.score), tuple(est.flags)
         self.timings["render_s"] += render_s
         self.timings["track_s"] += track_s
-        self.source.set(t, T_track, state)
+        self.source.publish(PoseSample(t, T_track, state))
         self._last_tracked_T = T_true
         self._last_posture = self.world.posture_at(t).as_vector()
-        self.frames.append(FrameRecord(k, t, action_index, T_true, None if state == "lost" else T_track, state,
+        self.frames.append(FrameRecord(k, t, self.hand.active, T_true, None if state == "lost" else T_track, state,
                                        score, flags, render_s, track_s))
-        self.next_index = k + 1
+
+    def _after_action(self, record: HandActionRecord) -> None:
+        if self.on_action is not None:
+            self.on_action(record, self.frames[-1] if self.frames else None)
 
     # ------------------------------------------------------------------------------------------ run
     def start(self) -> None:
-        """Track the frame at the world's present time (initializing the tracker there)."""
+        """Track the frame of the clock's present grid time (initializing the tracker there) and from then on every
+        frame time the clock passes."""
         if not self.frames:
-            self.next_index = math.floor(self.world.t * self.cfg.fps_hz + 1e-9)
-            self._process(self.next_index, -1)
+            k = math.floor(self.clock.now() * self.cfg.fps_hz + GRID_TOLERANCE)
+            self._process(k)
+            self.clock.every(self.cfg.fps_hz, self.tick, first_index=k + 1)
+
+    def action_rows(self) -> list[ActionRow]:
+        """Each action so far as the hand and the world saw it."""
+        rows = []
+        log = self.world.log
+        for rec in self.hand.records:
+            r = rec.result
+            t_end = rec.t_start + rec.outcome.duration_s
+            motions = [m for m in log if rec.t_start - 1e-12 <= m.t_start < t_end - 1e-12]
+            moving = [m for m in motions if any(abs(x) > 1e-12 for x in m.motion)]
+            gain = float(np.mean([m.gain for m in moving])) if moving else 1.0
+            rows.append(ActionRow(rec.index, rec.t_start, rec.outcome.duration_s, rec.action.mode, rec.action.step,
+                                  r.planned if r is not None else math.nan, rec.outcome.achieved, gain,
+                                  any(m.slip for m in moving), tuple(s.kind for s in r.contact_switches) if r else (),
+                                  sum(m.jump for m in motions), r.waypoints_sent if r else 0))
+        return rows
 
     def run(self, T_goal: np.ndarray, control_cfg: ObjectControlConfig | None = None,
             costs: PlannerCosts | None = None) -> LoopResult:
@@ -257,20 +268,20 @@ class ClosedLoop:
         wall0 = time.perf_counter()
         self.start()
         costs = costs if costs is not None else costs_from_hand(self.world.description)
-        oc = ObjectControl(self.source, self.hand, control_cfg, costs=costs, clock=self.clock, sleep=self.sleep)
+        oc = ObjectControl(self.source, self.hand, self.clock, control_cfg, costs=costs)
         result = oc.run(np.asarray(T_goal, float))
         wall = time.perf_counter() - wall0
         timings = dict(self.timings, wall_s=wall,
                        control_s=max(0.0, wall - self.timings["render_s"] - self.timings["track_s"]))
-        return LoopResult(result, np.asarray(T_goal, float), self.frames, list(self.world.log),
-                          self.world.T_hand_obj, self.world.t, timings)
+        return LoopResult(result, np.asarray(T_goal, float), self.frames, self.action_rows(), self.world.T_hand_obj,
+                          self.clock.now(), self.world.trajectory(self.cfg.fps_hz), timings)
 
 
 def final_errors(T: np.ndarray, T_goal: np.ndarray) -> dict[str, float]:
     """Rotation (deg, geodesic) and translation (mm, over y and z) distance of pose T to the goal, and the
     x offset (mm) no mode can correct."""
     return {"rotation_deg": math.degrees(geodesic_angle(T[:3, :3], T_goal[:3, :3])),
-            "translation_yz_mm": translation_error(T[:3, 3], T_goal[:3, 3]) * 1e3,
+            "translation_yz_mm": yz_translation_error(T[:3, 3], T_goal[:3, 3]) * 1e3,
             "offset_x_mm": float(T[0, 3] - T_goal[0, 3]) * 1e3}
 
 

@@ -1,5 +1,6 @@
 """The hand-backend port: actuator targets in, actuator readings out (the Dynamixel bus, the emulator through
-the driver, a simulated world)."""
+the driver, the kinematic world, a physics world). ModelQ's executor and the gait library drive every one of them
+through this port alone."""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ class ActuatorReading:
 
 @dataclass(frozen=True)
 class HandState:
-    """Feedback of all actuators at one time (``stamp_s``, time.monotonic)."""
+    """Feedback of all actuators at one time (``stamp_s``, s, on the backend's clock: time.monotonic on hardware,
+    the simulated time in a simulated world)."""
 
     actuators: dict[int, ActuatorReading]
     stamp_s: float
@@ -33,10 +35,11 @@ class HandState:
 
 
 class HandBackend(Protocol):
-    """What ModelQ drives: the Dynamixel bus (hand.driver.dynamixel) or a simulated hand."""
+    """What ModelQ drives: the Dynamixel bus (hand.driver.dynamixel) or a simulated world (hand.worlds)."""
 
-    def send(self, targets: dict[int, float]) -> None:
-        """Command normalized targets (0 = open) for some or all actuator ids."""
+    def send(self, targets: dict[int, float], duration_s: float | None = None) -> None:
+        """Command normalized targets (0 = open) for some or all actuator ids, to be reached in ``duration_s``
+        (s, the waypoint's planned duration; None: as fast as the actuators' own speed allows)."""
         ...
 
     def wait_until_reached(self, timeout_s: float) -> bool:

@@ -353,6 +353,28 @@ def plan_trans_z(step_m: float, state: GaitState, params: GaitParams) -> GaitPla
     return b.plan(achieved)
 
 
+#: index of each mode's component in :func:`waypoint_motion`
+MOTION_INDEX: dict[str, int] = {"rot_x": 0, "rot_z": 1, "trans_y": 2, "trans_z": 3}
+
+
+def waypoint_motion(prev: GaitState, new: GaitState, params: GaitParams) -> tuple[float, float, float, float]:
+    """The object's planned motion over one waypoint, hand frame: (rot x rad, rot z rad, trans y m, trans z m).
+
+    The rotary moves the object only while the pair holds it before and after; a push only while the same
+    finger touches before and after (components in the order of MOTION_INDEX).
+    """
+    rot_z = new.rotary_rad - prev.rotary_rad if prev.pair == HOLD and new.pair == HOLD else 0.0
+    rot_x = 0.0
+    p = new.push_finger
+    if p is not None and prev.push_finger == p:
+        before = prev.finger_3 if p == FINGER_3 else prev.finger_4
+        after = new.finger_3 if p == FINGER_3 else new.finger_4
+        if before == TOUCH and after == TOUCH:
+            sign = 1.0 if p == params.rot_x_positive_finger else -1.0
+            rot_x = sign * (new.push_used_m - prev.push_used_m) / params.push_lever_arm_m
+    return rot_x, rot_z, new.y_offset_m - prev.y_offset_m, new.z_offset_m - prev.z_offset_m
+
+
 _PLANNERS = {"rot_x": plan_rot_x, "rot_z": plan_rot_z, "trans_y": plan_trans_y, "trans_z": plan_trans_z}
 
 

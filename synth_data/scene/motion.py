@@ -5,7 +5,8 @@ z out of the palm, x along the coupled pair's contacts, y along the individually
 trajectory is a series of gaits, alternately about the hand's x axis (roll, finger pushing) and z axis
 (yaw, palm rotary), each of 1-4 strokes in one sense: a stroke is an extrinsic rotation about that axis
 through the object's centre with a smooth (raised-cosine) speed profile, followed by a regrasp (the
-fingers switch contacts: the object jumps a few degrees within a few frames) and a pause. On top: a
+fingers switch contacts: the object jumps a few degrees within a few frames, drawn as
+synth_data.scene.grasp_noise draws every regrasp jump) and a pause. On top: a
 slow drift of the rotation about the uncontrolled y axis, small smooth translations, and a few sudden
 perturbations, alternately a push of 1-2 cm that the compliant grasp then slowly absorbs and a twist of
 10-20 degrees that stays. Every draw comes from the Generator passed in.
@@ -21,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from synth_data.scene.grasp_noise import regrasp_jump
 from synth_data.sensor.d415 import D415Model
 from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 
@@ -168,9 +170,7 @@ def _gait_schedule(cfg: SequenceConfig, rng: np.random.Generator, inc: np.ndarra
                            "angle_deg": float(np.degrees(done))})
             # regrasp: the fingers return to their rest positions and the object slips a little
             m = cfg.regrasp_frames
-            jump_axis = rng.standard_normal(3)
-            jump_axis /= np.linalg.norm(jump_axis)
-            jump = np.radians(rng.uniform(*cfg.regrasp_deg))
+            jump_axis, jump = regrasp_jump(rng, cfg.regrasp_deg)
             first = k
             for j, s in enumerate(raised_cosine_steps(jump, m)):
                 if k >= n:

@@ -1,52 +1,93 @@
-"""The simulated D415 watching a :class:`hand.worlds.kinematic.SimHand` world: RGB-D frames at 60 Hz.
+"""The simulated D415: a FrameSource rendering a simulated world's current state at the camera's rate.
 
-    camera = SimCamera(world, load_model("cube"), seed=0)
-    frame = camera.render(k)        # frame k at t = k / 60 s: rgb uint8, depth float32 m, true poses
+    camera = SimCamera(world, load_model("cube"), clock, seed=0)
+    for frame in camera.frames():   # frame k at t = k / 60 s of the clock, the world as it is then
+        ...
+    frame = camera.capture()         # the frame of the clock's present grid time (a simulated-time loop's tick)
+
+The world is anything with the small :class:`WorldView` port (hand.worlds.kinematic.KinematicWorld is one):
+``object_pose()`` (true ``T_hand_obj`` now) and ``finger_posture()`` (palm rotary angle, the object rotation
+carried by each push, each finger's reach). :meth:`SimCamera.frames` paces itself on the clock (on wall-clock
+time a frame it could not render in time is dropped and counted in ``stats``; on simulated time it waits by
+advancing the clock); :meth:`SimCamera.capture` renders the present grid frame without waiting.
 
 The scene is synth_data.scene.hand_scene's (the one the tracking sequences use, so the tracker sees what it was
 evaluated on): a fixed calibrated camera (``T_cam_hand``), the palm plate and hand body on a textured table
 before a textured wall, the object at ``T_cam_obj = T_cam_hand @ T_hand_obj`` and the four two-link fingers
-whose pads touch the object where the gait state puts them (holding fingers touching it, released ones
-``release_factor`` bounding radii out), the D415 sensor model with the scene's light, white balance, blur
-and exposure drift, per-frame noise seeded from (seed, frame index). Here the finger contacts come from the
-world's :class:`hand.worlds.kinematic.FingerPosture`: the coupled pair's contact directions turn with the palm rotary, a
-pushing finger's contact rolls about hand x with the object it pushes.
-
-``hand_scene.render_frame`` reads frame k's object pose and finger contacts from per-frame arrays of its
-``Setup``; this module gives it a Setup whose arrays are read-only broadcast views of the one frame it renders
-(no copies), so nothing of hand_scene is duplicated here.
+whose pads touch the object where the posture puts them (the coupled pair's contact directions turned with the
+palm rotary, a pushing finger's contact rolled about hand x with the object it pushes), the D415 sensor model
+with the scene's light, white balance, blur and exposure drift, per-frame noise seeded from (seed, frame index).
+``hand_scene.render_frame(setup, k)`` reads frame k's pose and finger contacts as ``setup.<field>[k]``; this
+module hands it a one-frame Setup whose per-frame fields answer for frame k alone.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from hand.worlds.kinematic import FingerPosture, SimHand
+from qgait.clock import GRID_TOLERANCE, Clock
 from synth_data.objects.mesh import ObjectModel
 from synth_data.scene.hand_scene import Setup, make_setup, render_frame
 from synth_data.scene.motion import SequenceConfig
 from synth_data.sensor.intrinsics import Intrinsics
+from tracking.cameras.base import FrameStats, _Closing
+from tracking.runtime.frame import Frame
 
 
-@dataclass
-class CameraFrame:
-    """One simulated frame: index, time (s), rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = no
-    return), and the true poses it was rendered at (4x4, m); ``visib_fract`` of the object."""
+class HandPosture(Protocol):
+    """Where the fingers are: palm rotary angle (rad), object rotation about hand x carried by the push of finger
+    3 and of finger 4 (rad), reach of pair a, pair b, finger 3, finger 4 in bounding radii (1 = touching)."""
+
+    rotary_rad: float
+    push_rad: tuple[float, float]
+    reach: tuple[float, float, float, float]
+
+
+class WorldView(Protocol):
+    """What the simulated camera reads of a world: its state now."""
+
+    def object_pose(self) -> np.ndarray:
+        """The true T_hand_obj now (4x4, m)."""
+        ...
+
+    def finger_posture(self) -> HandPosture:
+        """The finger posture now."""
+        ...
+
+
+@dataclass(frozen=True)
+class SimTruth:
+    """What a simulated frame showed: its index and time (s), the true poses (4x4, m), the object's visible
+    fraction."""
 
     index: int
     t: float
-    rgb: np.ndarray
-    depth: np.ndarray
     T_cam_obj: np.ndarray
     T_hand_obj: np.ndarray
     visib_fract: float
 
 
-def contact_directions(rest: np.ndarray, posture: FingerPosture) -> np.ndarray:
+class _FrameField:
+    """Frame k's value of a per-frame Setup field, answering ``field[k]`` and ``field[k, ...]`` for that k only."""
+
+    def __init__(self, k: int, value) -> None:
+        self.k, self.value = k, value
+
+    def __getitem__(self, key):
+        first, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
+        if first != self.k:
+            raise IndexError(f"this one-frame Setup holds frame {self.k}, not {first}")
+        return self.value[rest] if rest else self.value
+
+
+def contact_directions(rest: np.ndarray, posture: HandPosture) -> np.ndarray:
     """Unit contact directions (4, 3), hand frame, of the fingers in a posture, from their rest directions
     (pair a, pair b, finger 3, finger 4): the pair turned about z by the rotary, 3 and 4 about x by their push."""
     rest = np.asarray(rest, float)
@@ -59,17 +100,19 @@ def contact_directions(rest: np.ndarray, posture: FingerPosture) -> np.ndarray:
     return dirs
 
 
-class SimCamera:
-    """Renders the world at ``cfg.fps_hz`` through synth_data.scene.hand_scene (see the module docstring)."""
+class SimCamera(_Closing):
+    """A FrameSource on a simulated world (see the module docstring); frames at ``cfg.fps_hz`` on ``clock``."""
 
-    def __init__(self, world: SimHand, model: ObjectModel, cfg: SequenceConfig | None = None, seed: int = 0) -> None:
+    def __init__(self, world: WorldView, model: ObjectModel, clock: Clock, cfg: SequenceConfig | None = None,
+                 seed: int = 0) -> None:
         cfg = dataclasses.replace(cfg or SequenceConfig(), n_frames=1)
-        self.world, self.model, self.cfg, self.seed = world, model, cfg, int(seed)
+        self.world, self.model, self.clock, self.cfg, self.seed = world, model, clock, cfg, int(seed)
         self.setup: Setup = make_setup(model, cfg, self.seed)
         self.centre_obj = np.asarray(model.bounding_sphere[0], float)
-        rest = np.asarray(self.setup.rest, float)  # (4, 3), or (n, 4, 3) where hand_scene keeps it per frame
-        self.rest = rest[0] if rest.ndim == 3 else rest
-        self._rest_per_frame = rest.ndim == 3
+        self.rest = np.asarray(self.setup.rest, float)[0]
+        self.stats = FrameStats()
+        self.last_truth: SimTruth | None = None
+        self._closed = False
 
     @property
     def T_cam_hand(self) -> np.ndarray:
@@ -90,28 +133,52 @@ class SimCamera:
         """Capture time (s) of frame ``index``."""
         return index / self.cfg.fps_hz
 
-    def frame_setup(self, index: int, T_hand_obj: np.ndarray, posture: FingerPosture) -> Setup:
-        """A hand_scene Setup whose frame ``index`` shows the object at T_hand_obj with the given posture."""
-        n = index + 1
-        s = self.setup
-        centre = T_hand_obj[:3, :3] @ self.centre_obj + T_hand_obj[:3, 3]
-        track = dataclasses.replace(s.track, centre_hand=np.broadcast_to(centre, (n, 3)))
-        rest = np.broadcast_to(self.rest, (n, 4, 3)) if self._rest_per_frame else self.rest
-        return dataclasses.replace(
-            s, track=track, T_hand_obj=np.broadcast_to(T_hand_obj, (n, 4, 4)), rest=rest,
-            contact_dirs=np.broadcast_to(contact_directions(self.rest, posture), (n, 4, 3)),
-            contact_reach=np.broadcast_to(np.asarray(posture.reach, float), (n, 4)),
-            rotary=np.broadcast_to(np.float64(posture.rotary_rad), (n,)))
+    def index_now(self) -> int:
+        """The frame of the clock's present grid time: the last k with k / rate at or before now."""
+        return math.floor(self.clock.now() * self.cfg.fps_hz + GRID_TOLERANCE)
 
-    def render(self, index: int) -> CameraFrame:
-        """Frame ``index`` (time index / fps) of the world as the D415 sees it; the time must not be in the
-        world's future."""
+    def render_state(self, index: int, T_hand_obj: np.ndarray, posture: HandPosture) -> tuple[Frame, SimTruth]:
+        """Frame ``index`` (time index / rate) showing the object at ``T_hand_obj`` (4x4, m) with the fingers in
+        ``posture``, and what it showed."""
         if index < 0:
             raise ValueError(f"SimCamera: frame index must be >= 0, got {index}")
-        t = self.time_of(index)
-        if t > self.world.t + 1e-9:
-            raise ValueError(f"SimCamera: frame {index} at {t:.4f} s is after the world's time {self.world.t:.4f} s")
-        T_hand_obj = self.world.pose_at(t)
-        f = render_frame(self.frame_setup(index, T_hand_obj, self.world.posture_at(t)), index)
-        return CameraFrame(index, t, f["rgb"], f["depth"], f["T_cam_obj"].copy(), T_hand_obj,
-                           float(f["info"].visib_fract))
+        T_hand_obj = np.asarray(T_hand_obj, float)
+        s, k = self.setup, int(index)
+        centre = T_hand_obj[:3, :3] @ self.centre_obj + T_hand_obj[:3, 3]
+        one = dataclasses.replace(
+            s, track=dataclasses.replace(s.track, centre_hand=_FrameField(k, centre)),
+            T_hand_obj=_FrameField(k, T_hand_obj), rest=_FrameField(k, self.rest),
+            contact_dirs=_FrameField(k, contact_directions(self.rest, posture)),
+            contact_reach=_FrameField(k, np.asarray(posture.reach, float)),
+            rotary=_FrameField(k, np.float64(posture.rotary_rad)))
+        f = render_frame(one, k)
+        t = self.time_of(k)
+        truth = SimTruth(k, t, np.asarray(f["T_cam_obj"], float).copy(), T_hand_obj.copy(),
+                         float(f["info"].visib_fract))
+        return Frame(k, t, f["rgb"], f["depth"], self.intrinsics), truth
+
+    def capture(self) -> Frame:
+        """The frame of the clock's present grid time, showing the world's current state (no waiting)."""
+        if self._closed:
+            raise RuntimeError("SimCamera: closed")
+        k = self.index_now()
+        frame, truth = self.render_state(k, self.world.object_pose(), self.world.finger_posture())
+        self.last_truth = truth
+        self.stats.note(k)
+        return frame
+
+    def frames(self) -> Iterator[Frame]:
+        """Frames at the camera's rate on the clock, each the world's state at its grid time; a grid time the
+        clock has passed before the frame could be taken is dropped (counted in ``stats``)."""
+        k = self.index_now()
+        while not self._closed:
+            wait = self.time_of(k) - self.clock.now()
+            if wait > 0:
+                self.clock.wait(wait)
+            k = max(k, self.index_now())
+            yield self.capture()
+            k += 1
+
+    def close(self) -> None:
+        """Stop the frames; safe to call twice."""
+        self._closed = True
