@@ -285,7 +285,8 @@ def test_adaptive_frames_keep_motion_between_tracked_frames_small():
     res = loop.run(goal_60deg(), ObjectControlConfig(T_center=(0.0, 0.0, 0.07), max_actions=150))
     assert res.control.status == "reached" and cam.rendered == [f.index for f in res.frames]
     cfg = loop.cfg
-    step_R = 0.6 / 60 * 1.2 + 1e-6  # the most one 60 Hz frame can add: rot speed x gain (+ small drift)
+    # the most one 60 Hz frame can add: the gait's rotation speed x the largest gain (+ small drift)
+    step_R = loop.world.params.rot_speed_rad_s / 60 * loop.world.cfg.gain_range[1] + 1e-6
     for a, b in zip(res.frames[:-1], res.frames[1:], strict=True):
         if b.action >= 0 and b.index != max(f.index for f in res.frames if f.action == b.action):
             assert geodesic_angle(a.T_true[:3, :3], b.T_true[:3, :3]) <= cfg.max_frame_rot + 2 * step_R

@@ -16,14 +16,16 @@ whenever a finger (re)takes it. Rotations turn the object about hand axes throug
 
 The true pose is kept as keyframes at the start and end of every motion and interpolated between them (rotation by
 scipy Slerp, so a one-axis motion is exact). Time moves only on the clock: the world lets it pass in
-:meth:`KinematicWorld.wait_until_reached`, as a servo takes its time. All randomness comes from the Generator
-passed in.
+:meth:`KinematicWorld.wait_until_reached`, as a servo takes its time. On a wall clock a camera thread may read the
+world while the hand's thread drives it: every read and change holds one lock. All randomness comes from the
+Generator passed in.
 """
 
 from __future__ import annotations
 
 import bisect
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,6 +98,7 @@ class KinematicWorld:
         self._postures: list[np.ndarray] = [self._posture(u0, 0.0).as_vector()]
         self.motion_end_s = t0
         self.log: list[MotionRecord] = []
+        self._lock = threading.RLock()
 
     # ------------------------------------------------------------------------------------------ helpers
     @staticmethod
@@ -144,10 +147,11 @@ class KinematicWorld:
 
     def pose_at(self, t: float) -> np.ndarray:
         """The true T_hand_obj (4x4, m) at time ``t`` (s), interpolated; the last pose after the last keyframe."""
-        i, s = self._segment(t)
-        if s <= 0.0:
-            return self._poses[i].copy()
-        A, B = self._poses[i], self._poses[i + 1]
+        with self._lock:
+            i, s = self._segment(t)
+            if s <= 0.0:
+                return self._poses[i].copy()
+            A, B = self._poses[i], self._poses[i + 1]
         R = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A[:3, :3], B[:3, :3]])))([s]).as_matrix()[0]
         cA, cB = A[:3, :3] @ self.centre_obj + A[:3, 3], B[:3, :3] @ self.centre_obj + B[:3, 3]
         out = np.eye(4)
@@ -156,27 +160,34 @@ class KinematicWorld:
 
     def posture_at(self, t: float) -> FingerPosture:
         """The finger posture at time ``t`` (s), linearly interpolated over each motion."""
-        i, s = self._segment(t)
-        v = self._postures[i] if s <= 0.0 else (1 - s) * self._postures[i] + s * self._postures[i + 1]
+        with self._lock:
+            i, s = self._segment(t)
+            v = self._postures[i] if s <= 0.0 else (1 - s) * self._postures[i] + s * self._postures[i + 1]
         return FingerPosture.from_vector(v)
 
     def actuators_at(self, t: float) -> dict[int, float]:
         """The actuators' normalized positions at time ``t`` (s), moving linearly to each target."""
-        i, s = self._segment(t)
-        v = self._actuators[i] if s <= 0.0 else (1 - s) * self._actuators[i] + s * self._actuators[i + 1]
+        with self._lock:
+            i, s = self._segment(t)
+            v = self._actuators[i] if s <= 0.0 else (1 - s) * self._actuators[i] + s * self._actuators[i + 1]
         return self._dict(v)
 
     def trajectory(self, rate_hz: float) -> list[tuple[float, np.ndarray]]:
         """The true pose (t s, T_hand_obj) every 1 / ``rate_hz`` s from the start to now, and at every keyframe."""
-        t0, t1 = self._times[0], self.clock.now()
-        grid = {round(t0 + k / rate_hz, 9) for k in range(int(math.floor((t1 - t0) * rate_hz + 1e-9)) + 1)}
-        grid |= {round(t, 9) for t in self._times if t <= t1}
+        with self._lock:
+            t0, t1 = self._times[0], self.clock.now()
+            grid = {round(t0 + k / rate_hz, 9) for k in range(int(math.floor((t1 - t0) * rate_hz + 1e-9)) + 1)}
+            grid |= {round(t, 9) for t in self._times if t <= t1}
         return [(t, self.pose_at(t)) for t in sorted(grid)]
 
     # ------------------------------------------------------------------------------------- HandBackend
     def send(self, targets: dict[int, float], duration_s: float | None = None) -> None:
         """Move the actuators from where they are now to ``targets`` (normalized, clipped to [0, 1]) over
         ``duration_s`` (s; None: at the actuators' speeds of the description), and the object with them."""
+        with self._lock:
+            self._send(targets, duration_s)
+
+    def _send(self, targets: dict[int, float], duration_s: float | None) -> None:
         now = self.clock.now()
         self._cut(now)
         u_a = self._dict(self._actuators[-1])
