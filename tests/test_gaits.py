@@ -286,16 +286,6 @@ def test_achieved_is_measured_from_the_readings_not_copied_from_the_plan():
     assert r.planned == pytest.approx(math.radians(10.0)) and r.achieved == pytest.approx(0.0)
 
 
-def test_a_backend_whose_send_takes_targets_alone_is_driven_too():
-    class Untimed(FakeBackend):
-        def send(self, targets):  # noqa: D401 - a send without the waypoint's duration
-            super().send(targets)
-
-    hand = ModelQ(Untimed(), replace(load_description(), gait=P), settle=False)
-    assert hand.mode_action(Action("rot_z", 0.2)).achieved == pytest.approx(0.2)
-    assert hand.backend.durations == [None]
-
-
 def test_control_mode_actions_are_accepted():
     plan = plan_action(ModeAction("rot_z", math.radians(80.0)), GaitState(), P)
     assert len(kinds(plan, "rot_z_regrasp")) == 1

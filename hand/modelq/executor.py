@@ -12,7 +12,6 @@ blocked half-way, an overload hold or a servo that never moved shows as less, wh
 from __future__ import annotations
 
 import dataclasses
-import inspect
 from dataclasses import dataclass
 
 from hand.modelq.backend import HandBackend, HandState
@@ -70,15 +69,6 @@ def reached_fraction(planned: dict[int, float], measured: dict[int, float]) -> f
     return sum(measured.get(i, 0.0) * d for i, d in planned.items()) / norm
 
 
-def _accepts_duration(backend: HandBackend) -> bool:
-    """Whether the backend's ``send`` takes the waypoint's duration (a send of targets alone gets only those)."""
-    try:
-        params = inspect.signature(backend.send).parameters
-    except (TypeError, ValueError):
-        return True
-    return "duration_s" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-
-
 class ModelQ:
     """The gait library's front end: turns mode actions into waypoints, drives a HandBackend with them and measures
     the result (module docstring). ``clock`` times the actions and the dwell after each contact switch (``settle``:
@@ -92,7 +82,6 @@ class ModelQ:
         self.clock = clock if clock is not None else WallClock()
         self.description = description if description is not None else load_description()
         self._state = state if state is not None else GaitState()
-        self._timed_send = _accepts_duration(backend)
 
     @property
     def state(self) -> GaitState:
@@ -121,12 +110,6 @@ class ModelQ:
         """Close the coupled pair on the object (the start of every gait)."""
         return self.execute(plan_grasp(self._state, self.description.gait), "grasp", 0.0)
 
-    def _send(self, targets: dict[int, float], duration_s: float) -> None:
-        if self._timed_send:
-            self.backend.send(targets, duration_s=duration_s)
-        else:
-            self.backend.send(targets)
-
     def execute(self, plan: GaitPlan, mode: str, requested: float) -> ActionResult:
         """Send each waypoint, wait for it, read the actuators back, and advance the mode state waypoint by
         waypoint; the achieved motion is measured (module docstring)."""
@@ -138,7 +121,7 @@ class ModelQ:
         readings = self.backend.read_state() if plan.waypoints else None
         prev_state, prev_targets = self._state, posture(self._state, params)
         for wp in plan.waypoints:
-            self._send(wp.targets, wp.duration_s)
+            self.backend.send(wp.targets, wp.duration_s)
             if not self.backend.wait_until_reached(wp.duration_s * ex.wait_timeout_factor + ex.wait_timeout_margin_s):
                 unreached.append(wp.label)
             if wp.switch and self.settle:
