@@ -397,7 +397,7 @@ def test_wire_timing_at_the_servos_baud_rate(bus):
     assert ph.ping(port, 1)[1] == sdk.COMM_SUCCESS
     elapsed = time.monotonic() - t0
     expected = 24 * 10 / 57600 + 250 * 2e-6  # 4.67 ms
-    assert emu._reply_wire_s == pytest.approx(14 * 10 / 57600 + 250 * 2e-6)
+    assert emu.last_reply_wire_s == pytest.approx(14 * 10 / 57600 + 250 * 2e-6)  # set before the reply is sent
     assert elapsed >= expected * 0.95  # a lower bound: the reply cannot come earlier, however idle the machine
 
 

@@ -106,6 +106,8 @@ class BusEmulator:
         self._loops = 0
         self._line_free = 0.0
         self._reply_wire_s = 0.0
+        self.last_reply_wire_s = 0.0
+        """Wire time (s) of the last reply sent: its Return Delay Time plus its bytes at the host's baud rate."""
         self._host_baud: int | None = None
         self.emulated_time = 0.0
         """Emulated seconds since start()."""
@@ -269,6 +271,8 @@ class BusEmulator:
                 self._reply_wire_s = 0.0
                 out = b"".join(self._handle(pkt) for pkt in packets)
                 reply_s = self._reply_wire_s
+                if out:
+                    self.last_reply_wire_s = reply_s
             if self.model.wire_timing and received:
                 bit_s = 10.0 / (self._host_baud or self.baudrate)
                 start = max(now, self._line_free)
