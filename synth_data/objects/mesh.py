@@ -4,18 +4,20 @@ The model itself (synth_data.objects.model.ObjectModel) is imported here too, so
 
 A model is kept in the user's own model frame (never recentred or reoriented) in metres. Units are
 fixed here, once, at the boundary: ``--units m|cm|mm``, ``--scale`` (a factor) or ``--size`` (target
-largest extent in metres). A mesh whose largest extent falls outside 1 cm - 50 cm with none of those
-given is refused with a message that prints the extent and suggests a flag.
+largest extent in metres; not together with ``--units`` or ``--scale``). A mesh whose largest extent falls
+outside 1 cm - 50 cm with none of those given is refused with a message that prints the extent and suggests a
+flag; whatever the flags, an object whose largest extent after them falls outside
+``qgait.validate.OBJECT_EXTENT_M`` (2 mm - 1 m) is refused too (a mesh in millimetres read as metres).
 """
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
+from qgait import validate
 from qgait.errors import InputError
 from synth_data.objects import procedural
 from synth_data.objects.model import ObjectModel
@@ -32,13 +34,8 @@ DEFAULT_COLOUR = (0.7, 0.7, 0.7)
 """Plain colour (linear RGB in [0, 1]) of a mesh that carries none."""
 
 
-def file_sha256(path: Path) -> str:
-    """SHA-256 hex digest of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+file_sha256 = validate.sha256_file
+"""SHA-256 hex digest of a file's bytes (qgait.validate's)."""
 
 
 def _colour_arrays(geom: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
@@ -128,16 +125,23 @@ def resolve_scale(extent: float, units: str | None, scale: float | None, size: f
                   source: str) -> tuple[float, str]:
     """Metres per source unit and the units label, from the flags and the raw largest extent.
 
-    ``size`` (metres, the target largest extent) wins; else ``units`` times ``scale``; else ``scale``
-    alone; else the mesh must already be in metres and 1 cm - 50 cm large.
+    ``size`` (metres, the target largest extent) alone; else ``units`` times ``scale``; else ``scale``
+    alone; else the mesh must already be in metres and 1 cm - 50 cm large. ``size`` with ``units`` or
+    ``scale`` is refused (they would disagree), and so is a result outside ``validate.OBJECT_EXTENT_M``.
     """
     if units is not None and units not in UNIT_FACTORS:
         raise InputError(f"--units {units!r} is not one of m, cm, mm")
     if scale is not None and not (np.isfinite(scale) and scale > 0):
         raise InputError(f"--scale {scale} must be a positive number")
+    flags = {"--units": units, "--scale": scale, "--size": size}
     if size is not None:
         if not (np.isfinite(size) and size > 0):
             raise InputError(f"--size {size} must be a positive length in metres")
+        if units is not None or scale is not None:
+            other = f"--units {units}" if units is not None else f"--scale {scale:g}"
+            raise InputError(f"{source}: {other} and --size {size:g} both set the object's size; give only one "
+                             "(--size METRES alone scales the largest extent to that length)")
+        validate.object_extent(size, source, flags)
         return size / extent, "size"
     factor = UNIT_FACTORS[units] if units else 1.0
     if scale is not None:
@@ -153,6 +157,7 @@ def resolve_scale(extent: float, units: str | None, scale: float | None, size: f
                 f"large it is, e.g. {units_hint}--size 0.1 (largest extent in metres) "
                 f"or --scale {0.1 / extent:.3g}")
         return 1.0, "m"
+    validate.object_extent(extent * factor, source, flags)
     return factor, (units or "m") if scale is None else f"{units or 'm'}*{scale:g}"
 
 
@@ -160,8 +165,8 @@ def load_mesh(path: str | Path, units: str | None = None, scale: float | None = 
               size: float | None = None, symmetric: bool = False) -> ObjectModel:
     """Load a mesh file (OBJ, PLY, STL, OFF, glTF/GLB; multi-part scenes merged) into metres.
 
-    Raises InputError for a missing or unreadable file, no faces, NaN vertices, a degenerate size, or
-    an implausible size with no units/scale/size flag.
+    Raises InputError for a missing or unreadable file, no faces, NaN vertices, a degenerate size, an
+    implausible size with no units/scale/size flag, or one outside 2 mm - 1 m after the flags.
     """
     path = Path(path)
     if not path.exists():
@@ -186,9 +191,6 @@ def load_mesh(path: str | Path, units: str | None = None, scale: float | None = 
     model.vertices = model.vertices * factor
     model.scale, model.units = factor, label
     model.source, model.sha256, model.symmetric = str(path), file_sha256(path), symmetric
-    if model.extents.max() < 1e-4:
-        raise InputError(f"{path}: after scaling, the object is only {model.extents.max() * 1000:.3g} mm "
-                         "large; check --units/--scale/--size")
     return model
 
 
