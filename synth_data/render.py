@@ -22,7 +22,8 @@ if __package__ in (None, ""):  # run as a script: make the project importable
 import numpy as np  # noqa: E402
 
 from qgait.config import load_section  # noqa: E402
-from qgait.errors import InputError, run_cli  # noqa: E402
+from qgait import validate  # noqa: E402
+from qgait.errors import InputError, Interrupted, run_cli  # noqa: E402
 from synth_data.objects.mesh import load_model  # noqa: E402
 from synth_data.training.pairs import PairConfig, PairMaker  # noqa: E402
 
@@ -78,13 +79,16 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--{flag.replace('_', '-')} {getattr(args, flag)} must not be negative")
     if args.crop is not None and not 16 <= args.crop <= 512:
         raise InputError(f"--crop {args.crop} must be between 16 and 512 pixels")
-    if args.out.exists() and not args.out.is_dir():
-        raise InputError(f"--out {args.out} exists and is not a folder")
+    validate.output_folder(args.out)
     model = model_from_args(args)
     if args.sequence:
         from synth_data.bop.sequence import sequence_from_args
 
-        sequence_from_args(model, args)
+        try:
+            sequence_from_args(model, args)
+        except KeyboardInterrupt:
+            raise Interrupted(f"the frames already written to {args.out} are kept; run the same command again "
+                              "to finish the sequence") from None
         return 0
     if not args.pairs and not args.preview:
         raise InputError("nothing to do: give --pairs N, --preview N or --sequence")
@@ -107,7 +111,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.shard_size < 1:
             raise InputError("--shard-size must be at least 1")
         spec = DatasetSpec(n_pairs=args.pairs, seed=args.seed, shard_size=args.shard_size, cfg=cfg)
-        generate(model, args.out, spec, workers=args.workers, progress=not args.quiet)
+        try:
+            generate(model, args.out, spec, workers=args.workers, progress=not args.quiet)
+        except KeyboardInterrupt:
+            raise Interrupted(f"the finished shards in {args.out} are kept; run the same command again to make "
+                              "the rest") from None
         print(f"wrote {args.pairs} pairs to {args.out}")
     return 0
 

@@ -10,7 +10,7 @@ import torch
 from qgait.io import write_json
 from synth_data.objects.mesh import load_model
 from synth_data.training.pairs import PairConfig
-from tracking.runtime.model_card import CARD_NAME, WEIGHTS_NAME
+from tracking.runtime.model_card import CARD_NAME, WEIGHTS_NAME, tie_weights
 from tracking.runtime.network import NetConfig, TrackNet, count_parameters
 
 
@@ -32,7 +32,7 @@ def write_zero_motion_model(folder: Path) -> Path:
     card = model_card(cube, {"units_flag": None, "scale_flag": None, "size_flag": None}, net_cfg, pair_cfg,
                       TrainConfig(epochs=0), {"note": "untrained, zero output layers (tests)"},
                       count_parameters(net))
-    write_json(folder / CARD_NAME, card)
+    write_json(folder / CARD_NAME, tie_weights(card, folder / WEIGHTS_NAME))
     return folder
 
 

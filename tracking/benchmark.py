@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from qgait import validate
 from qgait.errors import InputError, run_cli
 from qgait.io import atomic_write_text, write_json
 from synth_data.bop import scene as bop
@@ -101,6 +102,7 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
 
     if frames < 1:
         raise InputError(f"--frames {frames} must be at least 1")
+    validate.output_folder(cache, "--cache")
     status = {}
     for name in _objects(objects):
         seed = BENCHMARK_OBJECTS[name]["seed"]
@@ -314,6 +316,7 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
     rows, skipped, ablation_rows = {}, {}, {}
     if not models.is_dir():
         raise InputError(f"--models {models}: folder not found (expected models/<object>/ folders)")
+    validate.output_folder(out)
     for name in _objects(objects):
         scene, model_dir = cache / name, models / name
         if not is_complete(scene):
@@ -338,6 +341,9 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
         except bop.BopFormatError as e:
             raise InputError(str(e)) from None
         print(f"{name}: scored", file=sys.stderr)
+    if not rows:
+        why = "; ".join(f"{name}: {reason}" for name, reason in skipped.items())
+        raise InputError(f"nothing to score, every object was skipped ({why}); nothing written to {out}")
     report = {
         "objects": rows,
         "ablation": ablation_rows,

@@ -25,9 +25,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from qgait import validate
+from qgait.errors import InputError, one_line
 from qgait.io import atomic_write_text, write_json
 from synth_data.bop import scene as bop
-from synth_data.bop.scene import BopFormatError, BopScene
+from synth_data.bop.scene import BopScene
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.offline import plots
 from tracking.offline.poselog import PoseLogWriter, PoseRecord
@@ -36,6 +38,7 @@ from tracking.offline.scoring import (
     EvalConfig,
     EvalInputError,
     check_config,
+    check_image_sizes,
     choose_obj_id,
     first_gt_pose,
     frames_of_object,
@@ -68,7 +71,8 @@ class PoseTracker(Protocol):
 
 
 def scene_frames(scene: BopScene, im_ids: list[int], fps: float) -> Iterator[Frame]:
-    """The scene's frames (RGB, depth if present) in im_ids order; EvalInputError for a missing image."""
+    """The scene's frames (RGB, depth if present) in im_ids order; EvalInputError for a missing image or a depth
+    image of another size than its colour image."""
     for im_id in im_ids:
         rgb_path = scene.rgb_path(im_id)
         if rgb_path is None:
@@ -81,6 +85,9 @@ def scene_frames(scene: BopScene, im_ids: list[int], fps: float) -> Iterator[Fra
         h, w = rgb.shape[:2]
         depth_path = scene.depth_path(im_id)
         depth = bop.read_depth(depth_path, cam.depth_scale) if depth_path else np.zeros((h, w), np.float32)
+        if depth.shape != (h, w):
+            raise EvalInputError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]} but the colour image "
+                                 f"{rgb_path.parent.name}/{rgb_path.name} is {w}x{h}; depth must be aligned to colour")
         yield Frame(index=im_id, t=im_id / fps, rgb=rgb, depth=depth, intrinsics=Intrinsics.from_K(cam.K, w, h))
 
 
@@ -128,8 +135,7 @@ def evaluate(
     scene_dir: Path, out_dir: Path, cfg: EvalConfig, poses: Path | None = None, model_dir: Path | None = None
 ) -> dict[str, Any]:
     """Score poses (file, or a tracker run from model_dir) on a scene; write outputs; return the summary."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise EvalInputError(f"{out_dir}: exists and is not a folder; choose another --out")
+    validate.output_folder(out_dir)
     check_config(cfg)
     scene = bop.read_scene(scene_dir)
     obj_id = choose_obj_id(scene, cfg.obj_id)
@@ -139,13 +145,13 @@ def evaluate(
     else:
         if not model_dir.is_dir():
             raise EvalInputError(f"{model_dir}: model folder not found (expected models/<object>/)")
-        for im_id in frames_of_object(scene, obj_id):
-            if scene.rgb_path(im_id) is None:
-                raise EvalInputError(
-                    f"{scene.path / 'rgb' / bop.image_name(im_id)}: image {im_id} not found "
-                    "(a tracker run needs every annotated frame's image)"
-                )
+        check_image_sizes(scene, frames_of_object(scene, obj_id))
         tracker = make_tracker(model_dir)
+        card = getattr(getattr(tracker, "tm", None), "card", None)
+        if card is not None:
+            from tracking.runtime.model_card import check_scene_object
+
+            check_scene_object(card, model_dir, scene_dir)
         poses, kind = out_dir / "poses.csv", "poselog (tracker run)"
         records = run_tracker_on_scene(tracker, scene, obj_id, poses, cfg.fps)
         estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
@@ -224,8 +230,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.points_file is not None and args.points is None:
             cfg.points = "file"
         summary = evaluate(args.scene, args.out, cfg, poses=args.poses, model_dir=args.model)
-    except BopFormatError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except InputError as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
         return 2
     print(summary_table(summary["metrics"]))
     print(f"wrote {args.out}/per_frame.csv, summary.json, plots/")

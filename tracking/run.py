@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qgait.errors import InputError, run_cli
+from qgait import validate
+from qgait.errors import InputError, Interrupted, run_cli
 from qgait.io import write_json
 from tracking.runtime.stream import PoseStream
 from tracking.runtime.tracker import Tracker, TrackerConfig
@@ -50,11 +51,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_pose_text(text: str, where: str) -> np.ndarray:
+    """A 4x4 pose T_cam_obj (metres) from 16 numbers separated by blanks or commas (a text matrix), checked by
+    qgait.validate.rigid_pose; InputError naming ``where`` when it is anything else."""
+    try:
+        values = [float(x) for x in text.replace(",", " ").split()]
+    except ValueError:
+        values = []
+    if len(values) != 16:
+        raise InputError(f"{where}: expected 16 numbers (a 4x4 T_cam_obj in metres) or a pose log")
+    return validate.rigid_pose(np.array(values).reshape(4, 4), where)
+
+
 def read_pose_file(path: Path) -> np.ndarray:
-    """A 4x4 pose (metres) from a text matrix or the first row of a pose log (InputError when malformed)."""
+    """A 4x4 pose (metres) from a text matrix or the first row of a pose log (InputError when malformed, not
+    rigid, or implausibly far: a translation in millimetres is caught here)."""
     if not path.is_file():
         raise InputError(f"--init {path}: pose file not found")
-    text = path.read_text().strip()
+    try:
+        text = path.read_text().strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"--init {path}: cannot read the pose file ({type(exc).__name__}); give a text file of "
+                         "16 numbers or a pose log") from None
     if text.startswith("frame,"):
         from tracking.offline.poselog import read_pose_log
 
@@ -64,16 +82,8 @@ def read_pose_file(path: Path) -> np.ndarray:
         if not np.all(np.isfinite(records[0].T_cam_obj)):
             raise InputError(f"--init {path}: the log's first row (frame {records[0].frame}, {records[0].state}) "
                              "has no pose; give a pose file or --init registration")
-        return records[0].T_cam_obj
-    try:
-        T = np.array([float(x) for x in text.split()]).reshape(4, 4)
-    except ValueError:
-        raise InputError(f"--init {path}: expected 16 numbers (a 4x4 T_cam_obj in metres) or a pose log") from None
-    if not np.all(np.isfinite(T)):
-        raise InputError(f"--init {path}: the matrix has NaN or infinite values")
-    if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4) or not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputError(f"--init {path}: the matrix is not a rigid transform")
-    return T
+        return validate.rigid_pose(records[0].T_cam_obj, f"--init {path} (first row)")
+    return parse_pose_text(text, f"--init {path}")
 
 
 def open_camera(args: argparse.Namespace):
@@ -106,11 +116,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.frames is not None and args.frames < 1:
         raise InputError(f"--frames {args.frames}: give at least 1 frame (or leave it out for all)")
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise InputError(f"--out {args.out} exists and is not a folder; give an output folder")
+    out = validate.output_folder(args.out or Path("runs/track") / time.strftime("%Y%m%d-%H%M%S"))
     cfg = TrackerConfig(use_icp=not args.no_icp, use_kalman=not args.no_kalman,
                         use_photometric=not args.no_photometric)
+    if args.init not in (None, "gt", "registration"):
+        read_pose_file(Path(args.init))  # a bad pose file is named before the model and the camera are loaded
     tracker = Tracker(args.model, cfg=cfg, mesh=args.mesh)
+    if args.camera[0] == "sim" and args.scene is not None:
+        from tracking.runtime.model_card import check_scene_object
+
+        check_scene_object(tracker.tm.card, args.model, args.scene)
     source, gt_pose = open_camera(args)
     init = args.init or ("gt" if gt_pose is not None else "registration")
     if init == "gt":
@@ -121,7 +136,6 @@ def main(argv: list[str] | None = None) -> int:
         first_pose = None
     else:
         first_pose = read_pose_file(Path(init))
-    out = args.out or Path("runs/track") / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "run_config.json", {"argv": sys.argv[1:] if argv is None else argv, "init": init,
                                          "tracker": asdict(cfg), "model_card": tracker.tm.card})
@@ -141,24 +155,44 @@ def main(argv: list[str] | None = None) -> int:
                   f"(p99 {np.percentile(lat, 99) if lat.size else 0:5.1f})  {est.state:9s} score {est.score:4.2f}",
                   end="", flush=True)
 
-    frames = source.frames()
+    failure: list[InputError] = []
+    frames = _noting_input_errors(source.frames(), failure)
     if args.frames is not None:
         frames = _take(frames, args.frames)
     stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", on_estimate=show)
+    interrupted = False
     try:
         stats = stream.run()
+    except KeyboardInterrupt:  # the stream's own finally closed the pose log; the summary says how far it got
+        stats, interrupted = stream.stats, True
     finally:
         source.close()
     stats.wall_s = time.perf_counter() - t0
-    summary = stats.summary()
+    summary = {**stats.summary(), "interrupted": interrupted}
     write_json(out / "stream_summary.json", summary)
     print(f"\n{summary['frames']} frames, {summary['rate_hz']:.1f} Hz, latency median "
           f"{summary['latency_ms_median'] or 0:.1f} ms p99 {summary['latency_ms_p99'] or 0:.1f} ms, states "
           f"{summary['states']}; wrote {out}")
+    if interrupted:
+        raise Interrupted(f"stopped after {summary['frames']} frames; the pose log and stream_summary.json of "
+                          f"those frames are in {out}")
+    if failure:
+        raise InputError(f"{failure[0]} (the stream stopped after {summary['frames']} frames; their poses are in "
+                         f"{out / 'poses.csv'})")
     if stats.error:
         print(f"error: the stream stopped: {stats.error}", file=sys.stderr)
         return 1
     return 0
+
+
+def _noting_input_errors(frames, failure: list):
+    """The frames of a source; an InputError it raises (a bad image, a truncated recording) is noted in
+    ``failure`` before it ends the stream, so the CLI can report it as the user's input (exit code 2)."""
+    try:
+        yield from frames
+    except InputError as exc:
+        failure.append(exc)
+        raise
 
 
 def _take(frames, n: int):

@@ -10,12 +10,20 @@ each chunk of pairs seeded from (seed, chunk index) so a run is reproducible and
 trains from shards made by synth_data/render.py. Adam with a cosine learning-rate schedule, a held-out
 validation set drawn from a separate seed stream, a checkpoint every epoch, a log of train and
 validation loss (train_log.csv), the configuration used (train_config.json), and the model card.
+
+Checksums: every checkpoint is recorded in checkpoint.json with its sha256 (and the one before it, written
+before the new checkpoint takes its name, so a stop between the two writes leaves a checkpoint that still
+matches); ``--resume`` and ``--export`` refuse a checkpoint whose bytes match neither, or that torch cannot
+read, naming it. The weights' sha256 is recorded in the model card (model_card.tie_weights). Ctrl-C or SIGTERM
+keeps the last checkpoint and says how to continue (``--resume``) or export it.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
+import json
 import math
 import multiprocessing as mp
 import os
@@ -31,16 +39,20 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from qgait.errors import InputError, run_cli
-from qgait.io import write_json
+from qgait import validate
+from qgait.errors import InputError, Interrupted, run_cli
+from qgait.io import atomic_write, atomic_write_text, write_json
 from synth_data.objects.model import ObjectModel
 from synth_data.render import add_mesh_arguments, model_from_args
 from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
-from tracking.runtime.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME
+from tracking.runtime.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME, tie_weights
 from tracking.runtime.network import NetConfig, TrackNet, count_parameters, encode_rgbd
 
 VAL_STREAM = 1_000_000
 """Chunk indices from here on are the validation stream (never used for training)."""
+CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_RECORD = "checkpoint.json"
+"""The checkpoint's record: its sha256, the previous checkpoint's, and the epoch it holds."""
 
 
 @dataclass(frozen=True)
@@ -66,8 +78,12 @@ class TrainConfig:
 _GEN: dict = {}
 
 
-def _init_generator(model: ObjectModel, pair_cfg: PairConfig, seed: int) -> None:
-    """Per-process pair maker (render caches live in the process)."""
+def _init_generator(model: ObjectModel, pair_cfg: PairConfig, seed: int, pool: bool = False) -> None:
+    """Per-process pair maker (render caches live in the process); a pool's worker leaves Ctrl-C to the parent."""
+    if pool:
+        from qgait.errors import worker_ignores_interrupt
+
+        worker_ignores_interrupt()
     torch.set_num_threads(1)
     _GEN["maker"] = PairMaker(model, pair_cfg, seed)
 
@@ -98,20 +114,14 @@ def prepare_batch(chunk: dict[str, np.ndarray], idx: np.ndarray, model_centre: n
 
 
 def load_shards(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
-    """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm)."""
-    import json
+    """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm), each shard
+    checked against the sha256 the metadata records (synth_data.training.dataset.read_shard)."""
+    from synth_data.training.dataset import read_meta, read_shard
 
-    from synth_data.training.shards import read_npz
-
-    meta_path = folder / "metadata.json"
-    if not meta_path.is_file():
-        raise InputError(f"{folder}: no metadata.json; make pairs with synth_data/render.py --pairs N --out DIR")
-    meta = json.loads(meta_path.read_text())
-    chunks = []
-    for name in meta["shards"]:
-        if not (folder / name).is_file():
-            raise InputError(f"{folder / name}: shard missing; rerun the render command to finish the data set")
-        chunks.append(read_npz(folder / name))
+    meta = read_meta(folder)
+    chunks = [read_shard(folder, name, meta) for name in meta["shards"]]
+    if not chunks:
+        raise InputError(f"{folder / 'metadata.json'}: the data set lists no shards; render pairs into it")
     return meta, {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
 
 
@@ -156,7 +166,8 @@ class PairFeed:
         self.pool = self.results = None
         if fixed is None:
             ctx = mp.get_context("spawn")
-            self.pool = ctx.Pool(cfg.workers, initializer=_init_generator, initargs=(model, pair_cfg, cfg.seed))
+            self.pool = ctx.Pool(cfg.workers, initializer=_init_generator, initargs=(model, pair_cfg, cfg.seed,
+                                                                                     True))
             jobs = ((k, cfg.chunk_pairs, cfg.seed) for k in range(first_chunk, VAL_STREAM))
             self.results = self.pool.imap(_make_chunk, jobs)
 
@@ -238,12 +249,51 @@ def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:
     return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
+def save_checkpoint(out: Path, state: dict) -> None:
+    """Write ``state`` to out/checkpoint.pt atomically, recording its sha256 in out/checkpoint.json first (with
+    the previous checkpoint's, which the file under the name still is until the rename)."""
+    ckpt_path, record_path = out / CHECKPOINT_NAME, out / CHECKPOINT_RECORD
+    previous = validate.sha256_file(ckpt_path) if ckpt_path.is_file() else None
+
+    def write(tmp: Path) -> None:
+        torch.save(state, tmp)
+        write_json(record_path, {"file": CHECKPOINT_NAME, "sha256": validate.sha256_file(tmp),
+                                 "previous_sha256": previous, "epoch": state["epoch"]})
+
+    atomic_write(ckpt_path, write)
+
+
+def load_checkpoint(out: Path) -> dict:
+    """The folder's checkpoint, its bytes checked against checkpoint.json (InputError naming it when it is
+    missing, does not match its record, or cannot be read)."""
+    ckpt_path, record_path = out / CHECKPOINT_NAME, out / CHECKPOINT_RECORD
+    fix = (f"delete {ckpt_path} and {record_path.name} to train again from the start (without --resume), or "
+           "restore the file")
+    validate.input_file(ckpt_path, "checkpoint", "run without --resume to train from the start")
+    if record_path.is_file():
+        try:
+            record = json.loads(record_path.read_text())
+            hashes = [h for h in (record["sha256"], record.get("previous_sha256")) if isinstance(h, str)]
+        except (ValueError, KeyError, TypeError):
+            raise InputError(f"{record_path}: not a checkpoint record; {fix}") from None
+        validate.check_sha256(ckpt_path, hashes, record_path, fix)
+    try:
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a truncated zip, a foreign pickle: torch raises many types
+        raise InputError(f"{ckpt_path}: cannot read the checkpoint ({type(exc).__name__}; truncated or "
+                         f"corrupt); {fix}") from None
+    needed = {"net", "opt", "sched", "epoch", "next_chunk", "elapsed", "log", "run_config"}
+    if not isinstance(ckpt, dict) or not needed <= set(ckpt):
+        raise InputError(f"{ckpt_path}: not a tracking.train checkpoint (entries missing); {fix}")
+    return ckpt
+
+
 def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
           mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
     """Train (or resume) a tracker for ``model`` into ``out``; returns the model card."""
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
-    ckpt_path = out / "checkpoint.pt"
+    ckpt_path = out / CHECKPOINT_NAME
     run_config = {"train": asdict(cfg), "network": net_cfg.to_dict(), "pairs": pair_cfg.to_dict(),
                   "mesh": {"source": portable_source(model.source), "sha256": model.sha256,
                            "symmetric": model.symmetric, **mesh_flags},
@@ -256,7 +306,7 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     if resume:
         if not ckpt_path.is_file():
             raise InputError(f"{ckpt_path}: no checkpoint to resume from; run without --resume")
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        ckpt = load_checkpoint(out)
         if not same_run(ckpt["run_config"], run_config):
             raise InputError(f"{ckpt_path}: the checkpoint was made with another configuration; use the same "
                              f"flags as before (only --epochs may change; see {out / 'train_config.json'}) "
@@ -316,11 +366,16 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
             print(f"epoch {epoch}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
                   f"({row['val_trans_mm']:.2f} mm, {row['val_rot_deg']:.2f} deg)  {elapsed / 60:.1f} min", flush=True)
             _write_log(out / "train_log.csv", log_rows)
-            tmp = out / "checkpoint.pt.partial"
-            torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "epoch": epoch, "next_chunk": feed.next_chunk, "elapsed": elapsed, "log": log_rows,
-                        "run_config": run_config}, tmp)
-            os.replace(tmp, ckpt_path)
+            save_checkpoint(out, {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                                  "epoch": epoch, "next_chunk": feed.next_chunk, "elapsed": elapsed,
+                                  "log": log_rows, "run_config": run_config})
+    except KeyboardInterrupt:
+        if ckpt_path.is_file():
+            raise Interrupted(f"the checkpoint after epoch {epoch} of {cfg.epochs} is kept in {ckpt_path}; to "
+                              "continue, run the same command with --resume (or write weights from it with "
+                              f"python -m tracking.train --out {out} --export)") from None
+        raise Interrupted(f"no epoch had finished, so there is no checkpoint in {out}; run the same command again "
+                          "to start over") from None
     finally:
         feed.close()
     return _finish(out, net, model, mesh_flags, net_cfg, pair_cfg, cfg, log_rows, feed.next_chunk, data,
@@ -338,22 +393,21 @@ def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_
                "pairs_seen": last["epoch"] * cfg.steps_per_epoch * cfg.batch,
                "pairs_rendered": chunks * cfg.chunk_pairs if data is None else n_fixed,
                "validation": "held-out pairs from a separate seed stream, never trained on"}
-    tmp = out / (WEIGHTS_NAME + ".partial")
-    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, tmp)
-    os.replace(tmp, out / WEIGHTS_NAME)
+    half = {k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}
+    atomic_write(out / WEIGHTS_NAME, lambda tmp: torch.save(half, tmp))
     card = model_card(model, mesh_flags, net_cfg, pair_cfg, cfg, figures, count_parameters(net))
+    card = tie_weights(card, out / WEIGHTS_NAME)
     write_json(out / CARD_NAME, card)
     return card
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
     """The training log as CSV, atomically."""
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -384,10 +438,10 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
 
 def export_checkpoint(out: Path) -> dict:
     """Write weights.pt and card.json from the folder's latest checkpoint (a run stopped early)."""
-    ckpt_path = out / "checkpoint.pt"
+    ckpt_path = out / CHECKPOINT_NAME
     if not ckpt_path.is_file():
         raise InputError(f"{ckpt_path}: no checkpoint to export")
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(out)
     rc = ckpt["run_config"]
     cfg, net_cfg = TrainConfig(**rc["train"]), NetConfig(**rc["network"])
     pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
@@ -423,8 +477,7 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--{flag} {value} is out of range (at least {0 if key == 'seed' else 1})")
     if args.lr is not None and not args.lr > 0:
         raise InputError(f"--lr {args.lr} must be a positive learning rate, e.g. 1e-3")
-    if args.out.exists() and not args.out.is_dir():
-        raise InputError(f"--out {args.out} exists and is not a folder; give a model folder, e.g. models/cube")
+    validate.output_folder(args.out)
     cfg = replace(TrainConfig(), **overrides)
     net_cfg = NetConfig() if args.crop is None else NetConfig(crop_px=args.crop)
     if net_cfg.crop_px % 16:

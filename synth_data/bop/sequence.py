@@ -156,7 +156,11 @@ _WORKER: dict = {}
 
 
 def _init_worker(model: ObjectModel, cfg: SequenceConfig, seed: int, out: str) -> None:
-    """Per-process state: the sequence setup (its render caches live in the process)."""
+    """Per-process state of a pool's worker: the sequence setup (its render caches live in the process); Ctrl-C is
+    left to the parent, which stops the pool."""
+    from qgait.errors import worker_ignores_interrupt
+
+    worker_ignores_interrupt()
     _WORKER["setup"] = make_setup(model, cfg, seed)
     _WORKER["out"] = Path(out)
 
@@ -244,8 +248,9 @@ def generate_sequence(model: ObjectModel, out: str | Path, cfg: SequenceConfig |
     cfg = cfg or SequenceConfig()
     lay = layout(out)
     scene = lay.scene_dir
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder; choose another --out")
+    from qgait.validate import output_folder
+
+    output_folder(out)
     check_config(cfg)
     if (out / "sequence_meta.json").is_file():
         raise InputError(f"{out}: holds a sequence in the old flat layout (sequence_meta.json beside camera.json); "

@@ -63,8 +63,9 @@ class SceneCamera(_Closing):
         except bop.BopFormatError as e:
             raise CameraError(str(e)) from None
         if depth.shape != rgb.shape[:2]:
-            raise CameraError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]} but {rgb_path.name} is "
-                              f"{rgb.shape[1]}x{rgb.shape[0]}; depth must be aligned to colour")
+            raise CameraError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]} but the colour image "
+                              f"{rgb_path.parent.name}/{rgb_path.name} is {rgb.shape[1]}x{rgb.shape[0]}; depth must "
+                              "be aligned to colour: render or export the scene again")
         intr = Intrinsics.from_K(cam.K, rgb.shape[1], rgb.shape[0])
         return Frame(index=im_id, t=im_id / self.rate_hz, rgb=rgb, depth=depth, intrinsics=intr)
 

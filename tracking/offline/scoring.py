@@ -92,6 +92,41 @@ def check_config(cfg: EvalConfig) -> None:
         raise EvalInputError(f"fps = {cfg.fps} must be positive")
 
 
+def image_size(path: Path) -> tuple[int, int]:
+    """An image file's (width, height) in pixels from its header (EvalInputError when it cannot be read)."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, UnidentifiedImageError, ValueError) as e:
+        raise EvalInputError(f"{path}: cannot read the image ({type(e).__name__}); export the scene again") from None
+
+
+def check_image_sizes(scene: BopScene, im_ids: list[int]) -> None:
+    """EvalInputError naming the first frame whose colour image is missing, whose size is not the scene's
+    (camera.json's width and height, else the first frame's), or whose depth image is not the colour image's
+    size (depth must be aligned to colour, as tracking.run's cameras require)."""
+    expected = (scene.width, scene.height) if scene.width and scene.height else None
+    for im_id in im_ids:
+        rgb_path = scene.rgb_path(im_id)
+        if rgb_path is None:
+            raise EvalInputError(f"{scene.path / 'rgb' / bop.image_name(im_id)}: image {im_id} not found "
+                                 "(a tracker run needs every annotated frame's image)")
+        size = image_size(rgb_path)
+        if expected is None:
+            expected = size
+        where = f"{rgb_path.parent.name}/{rgb_path.name}"
+        if size != expected:
+            raise EvalInputError(f"{rgb_path}: the image is {size[0]}x{size[1]} but the scene's frames are "
+                                 f"{expected[0]}x{expected[1]}; every frame of a scene must have one size")
+        depth_path = scene.depth_path(im_id)
+        if depth_path is not None and image_size(depth_path) != size:
+            w, h = image_size(depth_path)
+            raise EvalInputError(f"{depth_path}: depth is {w}x{h} but the colour image {where} is "
+                                 f"{size[0]}x{size[1]}; depth must be aligned to colour: export the scene again")
+
+
 @dataclass
 class ObjectPoints:
     """An object's evaluation geometry (m): the points ADD/ADD-S run over, the vertices MSSD/MSPD run over,

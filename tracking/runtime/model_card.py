@@ -1,8 +1,11 @@
 """Shipped tracker models: ``models/<object>/weights.pt`` plus ``card.json``, written and read back.
 
 The card says what the weights were trained for (the mesh's sha256, units and scale, its diameter,
-the crop size and normalizers, the sensor model) and how (training time and figures). Loading checks
-that the mesh the user gives is the one the model was trained on.
+the crop size and normalizers, the sensor model), how (training time and figures), and which weights it
+describes: ``card["weights"]`` records the weights file's sha256 (``tie_weights``). Loading checks that the
+weights are the ones the card names (a card from another model folder beside these weights is refused), and
+that the mesh the user gives is the one the model was trained on. A card that records no weights hash (made
+before the record existed) is loaded on the network's own checks alone.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from qgait import validate
 from qgait.errors import InputError
 from synth_data.objects.mesh import load_model
 from synth_data.objects.model import ObjectModel
@@ -49,10 +53,53 @@ def read_card(folder: str | Path) -> dict:
         card = json.loads(path.read_text())
     except ValueError as exc:
         raise InputError(f"{path}: not valid JSON ({exc}); retrain or restore the file") from None
+    if not isinstance(card, dict):
+        raise InputError(f"{path}: not a model card (a JSON table is expected); retrain or restore the file")
     for key in ("format", "mesh", "network"):
         if key not in card:
             raise InputError(f"{path}: missing entry {key!r}; this is not a qgait tracker card")
     return card
+
+
+def tie_weights(card: dict, weights: str | Path) -> dict:
+    """``card`` with ``card["weights"]`` naming the weights file and recording its sha256 (what loading checks)."""
+    weights = Path(weights)
+    return {**card, "weights": {"file": weights.name, "sha256": validate.sha256_file(weights)}}
+
+
+def check_weights(card: dict, folder: Path) -> Path:
+    """The folder's weights file, checked against the sha256 its card records (InputError naming both)."""
+    weights = validate.input_file(folder / WEIGHTS_NAME, "weights file",
+                                  "retrain with python -m tracking.train or restore the file")
+    record = card.get("weights")
+    if record is None:
+        return weights
+    if not isinstance(record, dict) or not isinstance(record.get("sha256"), str):
+        raise InputError(f"{folder / CARD_NAME}: the 'weights' entry must record the weights' sha256; "
+                         "retrain or restore the card")
+    validate.check_sha256(weights, record["sha256"], folder / CARD_NAME,
+                          "the card and the weights must come from the same training run: restore both from one "
+                          "model folder, or write them again with python -m tracking.train --export")
+    return weights
+
+
+def check_scene_object(card: dict, folder: Path, scene_dir: str | Path) -> None:
+    """InputError when the scene's sequence (synth_data.bop.sequence's sequence_meta.json) was rendered from another
+    mesh than the card's; scenes without that record (downloaded BOP data) are not checked."""
+    import json
+
+    from synth_data.bop.scene import scene_folder
+
+    try:
+        meta_path = scene_folder(scene_dir) / "sequence_meta.json"
+        obj = json.loads(meta_path.read_text()).get("object", {}) if meta_path.is_file() else {}
+    except (InputError, OSError, ValueError, AttributeError):
+        return  # the scene's own reader names what is wrong with it
+    scene_sha, card_sha = obj.get("sha256"), card.get("mesh", {}).get("sha256")
+    if scene_sha and card_sha and scene_sha != card_sha:
+        raise InputError(f"{scene_dir}: the scene shows {obj.get('name', 'another object')} (mesh sha256 "
+                         f"{scene_sha[:12]}...), but the model {folder} was trained on {card.get('object')} "
+                         f"({card_sha[:12]}...); give the model of the scene's object")
 
 
 def resolve_mesh_source(source: str, folder: Path) -> str:
@@ -85,18 +132,31 @@ def load_tracker_model(folder: str | Path, mesh: str | None = None) -> TrackerMo
     """Read a model folder: card, object model (hash-checked) and network weights (CPU, eval mode)."""
     folder = Path(folder)
     card = read_card(folder)
-    weights = folder / WEIGHTS_NAME
-    if not weights.is_file():
-        raise InputError(f"{weights}: weights missing; retrain with python -m tracking.train")
-    cfg = NetConfig(**card["network"])
+    weights = check_weights(card, folder)
+    try:
+        cfg = NetConfig(**card["network"])
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{folder / CARD_NAME}: the 'network' entry does not describe a TrackNet "
+                         f"({validate_message(exc)}); retrain or restore the card") from None
     net = TrackNet(cfg)
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types (and long advice) for a file that is not its own
+        raise InputError(f"{weights}: not a weights file torch can read ({type(exc).__name__}); retrain with "
+                         "python -m tracking.train or restore the file") from None
+    try:
         net.load_state_dict({k: v.float() for k, v in state.items()})
     except Exception as exc:
-        raise InputError(f"{weights}: cannot load the weights ({type(exc).__name__}: {exc})") from None
+        raise InputError(f"{weights}: the weights do not fit the network {folder / CARD_NAME} describes "
+                         f"({type(exc).__name__}); give the card and weights of one model folder") from None
     net.eval()
     return TrackerModel(net=net, cfg=cfg, model=load_object_for_card(card, folder, mesh), card=card, folder=folder)
+
+
+def validate_message(exc: BaseException) -> str:
+    """The first line of an exception's message (library messages can run to many lines)."""
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
 
 
 def uncorrected_rotation_deg(max_rotation_deg: float) -> float:
