@@ -33,6 +33,8 @@ import scipy
 
 from control.core.rotations import random_rotations
 from control.core.so3plan import DEFAULT_COSTS, PlannerCosts, RotationPlan, clear_tree_cache, plan_residual, so3_plan
+from qgait import validate
+from qgait.errors import InputError
 from qgait.io import write_json
 
 RHO = 0.2
@@ -137,11 +139,9 @@ def main(argv: list[str] | None = None) -> int:
               f"({args.repeat}) must be >= 1", file=sys.stderr)
         return 2
     try:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        if not os.access(args.out.parent, os.W_OK):
-            raise PermissionError
-    except OSError:
-        print(f"error: cannot write to {args.out.parent}: choose a writable --out", file=sys.stderr)
+        validate.output_file(args.out)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     print(f"planner benchmark: {args.pairs} seeded random pairs (seed {args.seed}), rho = {RHO} rad")

@@ -35,22 +35,18 @@ from dataclasses import dataclass
 from itertools import zip_longest
 from pathlib import Path
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from control.core.config import ConfigError, build, parse_override
 from control.core.object_control import ObjectControlConfig
 from control.core.so3plan import PlannerCosts
 from control.loop import plots as demo_plots
 from control.loop.runner import ClosedLoop, LoopResult, RunnerConfig, costs_from_hand, final_errors, tracker_accuracy
 from control.plots import plot_action_log
 from hand.worlds.kinematic import KinematicConfig, KinematicWorld
+from qgait import validate
 from qgait.clock import SimClock
+from qgait.config import build_dataclass, parse_override, read_config_file
 from qgait.errors import InputError, run_cli
 from qgait.io import atomic_write_text
 
@@ -106,49 +102,46 @@ SECTIONS = {"demo": DemoConfig, "sim": KinematicConfig, "runner": RunnerConfig, 
             "planner_costs": PlannerCosts}
 
 
-def _build(cls: type, base, values: dict, where: str):
-    """``base`` (or the defaults) with ``values`` replaced (control.core.config.build), bad input as InputError."""
-    try:
-        return build(cls, values, where, base)
-    except ConfigError as e:
-        raise InputError(str(e)) from None
-
-
 def load_config(args: argparse.Namespace) -> dict:
-    """The run's configs: defaults, then --config's tables, then --set overrides, then the demo flags."""
-    raw: dict[str, dict] = {}
-    where = "--config"
-    if args.config is not None:
-        where = str(args.config)
-        try:
-            with open(args.config, "rb") as f:
-                raw = tomllib.load(f)
-        except FileNotFoundError:
-            raise InputError(f"{args.config}: config file not found; check the --config path") from None
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise InputError(f"{args.config}: cannot read it as TOML ({e})") from None
+    """The run's configs: defaults, then --config's tables, then --set overrides, then the demo flags; each
+    layer read by qgait.config.build_dataclass (every key and type checked) and blamed by name in its errors:
+    the file for its tables, ``--set`` for overrides, the flag itself for a flag."""
+    raw: dict[str, dict] = read_config_file(args.config) if args.config is not None else {}
+    where = str(args.config) if args.config is not None else "defaults"
     unknown = sorted(set(raw) - set(SECTIONS))
     if unknown:
         raise InputError(f"{where}: unknown table(s) {unknown}; known: {sorted(SECTIONS)}")
+    overrides: dict[str, dict] = {}
     for text in args.set or []:
-        try:
-            section, key, value = parse_override(text)
-        except ValueError as e:
-            raise InputError(f"--set {text!r}: {e}") from None
+        section, key, value = parse_override(text)
         if section not in SECTIONS:
             raise InputError(f"--set {text!r}: unknown section {section!r}; known: {sorted(SECTIONS)}")
-        raw.setdefault(section, {})[key] = value
+        overrides.setdefault(section, {})[key] = value
+    cfgs = {}
+    for name, cls in SECTIONS.items():
+        cfg = build_dataclass(cls, raw.get(name, {}), source=where, section=name)
+        if name in overrides:
+            cfg = build_dataclass(cls, overrides[name], source="--set", section=name, base=cfg)
+        cfgs[name] = cfg
     flags = {"object": args.object, "units": args.units, "model": args.model, "goal_rpy_deg": args.goal_rpy_deg,
              "seed": args.seed, "tracker": args.tracker, "max_actions": args.max_actions}
-    raw.setdefault("demo", {}).update({k: v for k, v in flags.items() if v is not None})
-    cfgs = {name: _build(cls, None, raw.get(name, {}), where) for name, cls in SECTIONS.items()}
+    if args.goal_rpy_deg is not None:
+        for v in args.goal_rpy_deg:
+            validate.number(v, "--goal-rpy-deg")
+    if args.seed is not None:
+        validate.number(args.seed, "--seed", lo=0)
+    if args.max_actions is not None:
+        validate.number(args.max_actions, "--max-actions", lo=1)
+    given = {k: v for k, v in flags.items() if v is not None}
+    if given:
+        cfgs["demo"] = build_dataclass(DemoConfig, given, source="flags", section="demo", base=cfgs["demo"])
     demo = cfgs["demo"]
-    cfgs["runner"] = _build(RunnerConfig, cfgs["runner"], {"tracker": demo.tracker, "seed": demo.seed}, "flags")
-    cfgs["object_control"] = _build(ObjectControlConfig, cfgs["object_control"],
-                                    {"max_actions": demo.max_actions}, "flags")
-    if "planner_costs" not in raw:  # none given: the hand's own speeds and strokes (control.loop.runner)
-        cfgs["planner_costs"] = None
-    cfgs["_T_center_given"] = "T_center" in raw.get("object_control", {})
+    validate.number(demo.seed, f"{where}: [demo] seed", lo=0)  # numpy refuses negative seeds
+    cfgs["runner"] = dataclasses.replace(cfgs["runner"], tracker=demo.tracker, seed=demo.seed)
+    cfgs["object_control"] = dataclasses.replace(cfgs["object_control"], max_actions=demo.max_actions)
+    if "planner_costs" not in raw and "planner_costs" not in overrides:
+        cfgs["planner_costs"] = None  # none given: the hand's own speeds and strokes (control.loop.runner)
+    cfgs["_T_center_given"] = "T_center" in {**raw.get("object_control", {}), **overrides.get("object_control", {})}
     return cfgs
 
 
@@ -363,8 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parse_args(argv)
     cfgs = load_config(args)
     out: Path = args.out
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder; choose another --out")
+    validate.output_folder(out)
     loop, T0, T_goal, model = build_loop(cfgs)
     try:
         out.mkdir(parents=True, exist_ok=True)

@@ -89,7 +89,10 @@ def build_dataclass(cls: type, table: Mapping[str, Any], *, source: str | Path =
         inner = getattr(base, key, None) if base is not None else None
         values[key] = _convert(value, hint, f"{source}: [{section}] {key}", source, _sub(section, key), inner)
     if base is not None:
-        return dataclasses.replace(base, **values)
+        try:
+            return dataclasses.replace(base, **values)
+        except (TypeError, ValueError) as exc:  # a check of the dataclass's own (__post_init__)
+            raise InputError(f"{source}: [{section}]: {exc}") from None
     missing = sorted(n for n, f in fields.items() if n not in values and f.default is dataclasses.MISSING
                      and f.default_factory is dataclasses.MISSING)
     if missing:

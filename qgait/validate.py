@@ -4,8 +4,8 @@ Each check either returns the value (converted where it says so) or raises :clas
 with one line naming the flag, file or value and what to do, so a CLI that calls these before it writes
 anything gets the project's promise (one ``error:`` line, exit code 2, nothing half-written) for free:
 
-- :func:`output_folder`: ``--out`` can be made and written (not a file, not under an unwritable parent such as
-  ``/proc``), probed without creating it;
+- :func:`output_folder` / :func:`output_file`: ``--out`` can be made and written (a folder not a file, or a file
+  not a folder; not under an unwritable parent such as ``/proc``), probed without creating anything;
 - :func:`input_file`: a file that exists, is a file and is not empty;
 - :func:`sha256_file` / :func:`check_sha256`: the hash that ties a file to the record that names it (a shard to its
   data set's metadata, weights to their model card, a checkpoint to its record);
@@ -32,7 +32,7 @@ import numpy as np
 from qgait.errors import InputError
 
 __all__ = ["MAX_POSE_DISTANCE_M", "MIN_POSE_DISTANCE_M", "OBJECT_EXTENT_M", "check_sha256", "input_file", "number",
-           "object_extent", "output_folder", "rigid_pose", "sha256_file"]
+           "object_extent", "output_file", "output_folder", "rigid_pose", "sha256_file"]
 
 OBJECT_EXTENT_M = (0.002, 1.0)
 """Largest extent (metres) of an object after its units, whatever flags gave them: a hand-held object for the
@@ -68,6 +68,16 @@ def output_folder(path: str | Path, flag: str = "--out") -> Path:
         what = "cannot be written" if probe_in == path else f"cannot be created (in {probe_in})"
         raise InputError(f"{flag} {path}: the folder {what}: {exc.strerror or exc}; choose a folder you can "
                          "write to") from None
+    return path
+
+
+def output_file(path: str | Path, flag: str = "--out") -> Path:
+    """``path`` as an output file that can be written: not a folder, and its folder can be created and written
+    (:func:`output_folder`)."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{flag} {path} is a folder; give a file name (e.g. {path / 'result.json'})")
+    output_folder(path.parent, flag)
     return path
 
 

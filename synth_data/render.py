@@ -21,8 +21,8 @@ if __package__ in (None, ""):  # run as a script: make the project importable
 
 import numpy as np  # noqa: E402
 
-from qgait.config import load_section  # noqa: E402
 from qgait import validate  # noqa: E402
+from qgait.config import load_section  # noqa: E402
 from qgait.errors import InputError, Interrupted, run_cli  # noqa: E402
 from synth_data.objects.mesh import load_model  # noqa: E402
 from synth_data.training.pairs import PairConfig, PairMaker  # noqa: E402

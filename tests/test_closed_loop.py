@@ -172,12 +172,12 @@ def test_demo_without_weights_exits_2_and_says_how_to_train(tmp_path, capsys):
 
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("argv, words", [
-    (["--tracker", "gt", "--max-actions", "0"], "max_actions"),
+    (["--tracker", "gt", "--max-actions", "0"], "--max-actions 0"),
     (["--tracker", "gt", "--object", "no_such_mesh.obj"], "no_such_mesh.obj"),
     (["--tracker", "gt", "--set", "sim.no_such_key=1"], "no_such_key"),
     (["--tracker", "gt", "--set", "nosection.key=1"], "nosection"),
     (["--tracker", "gt", "--config", "missing.toml"], "missing.toml"),
-    (["--tracker", "gt", "--goal-rpy-deg", "nan", "0", "0"], "goal_rpy_deg"),
+    (["--tracker", "gt", "--goal-rpy-deg", "nan", "0", "0"], "--goal-rpy-deg nan"),
 ])
 def test_demo_bad_inputs_exit_2_with_one_line(tmp_path, capsys, argv, words):
     out = tmp_path / "out"
