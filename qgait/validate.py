@@ -178,8 +178,9 @@ def object_extent(extent_m: float, source: str, flags: Mapping[str, object] | No
     given = " ".join(f"{k} {v:g}" if isinstance(v, float) else f"{k} {v}"
                      for k, v in (flags or {}).items() if v is not None)
     hint = ""
+    by_units = (flags or {}).get("--size") is None and (flags or {}).get("--scale") is None
     for name, factor in (("--units mm", 1e-3), ("--units cm", 1e-2), ("--units m", 1e3)):
-        if lo <= extent_m * factor <= hi:
+        if by_units and lo <= extent_m * factor <= hi:
             hint = f"; did you mean {name}?"
             break
     with_flags = f" with {given}" if given else ""

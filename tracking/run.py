@@ -98,7 +98,10 @@ def open_camera(args: argparse.Namespace):
                              "python -m tracking.benchmark make)")
         from synth_data.bop.scene import read_scene
 
+        from tracking.offline.scoring import check_image_sizes
+
         scene = read_scene(args.scene)
+        check_image_sizes(scene, scene.im_ids)  # every frame's images, from their headers, before anything is written
         first = scene.im_ids[0]
         gt = [g.T_cam_obj for g in scene.gt.get(first, [])]
         return SceneCamera(args.scene, realtime=args.realtime), (gt[0] if gt else None)

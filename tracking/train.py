@@ -340,6 +340,7 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     write_json(out / "train_config.json", run_config)
     feed = PairFeed(model, pair_cfg, cfg, next_chunk, fixed)
     rng = np.random.default_rng([cfg.seed, 99, epoch])
+    saved_epoch = epoch  # the epoch the checkpoint on disk holds (0: none yet)
     try:
         while epoch < cfg.epochs:
             t0 = time.time()
@@ -369,9 +370,10 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
             save_checkpoint(out, {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                                   "epoch": epoch, "next_chunk": feed.next_chunk, "elapsed": elapsed,
                                   "log": log_rows, "run_config": run_config})
+            saved_epoch = epoch
     except KeyboardInterrupt:
-        if ckpt_path.is_file():
-            raise Interrupted(f"the checkpoint after epoch {epoch} of {cfg.epochs} is kept in {ckpt_path}; to "
+        if saved_epoch:
+            raise Interrupted(f"the checkpoint after epoch {saved_epoch} of {cfg.epochs} is kept in {ckpt_path}; to "
                               "continue, run the same command with --resume (or write weights from it with "
                               f"python -m tracking.train --out {out} --export)") from None
         raise Interrupted(f"no epoch had finished, so there is no checkpoint in {out}; run the same command again "
