@@ -97,7 +97,6 @@ def open_camera(args: argparse.Namespace):
             raise InputError("--camera sim needs --scene DIR (a BOP scene, e.g. made by "
                              "python -m tracking.benchmark make)")
         from synth_data.bop.scene import read_scene
-
         from tracking.offline.scoring import check_image_sizes
 
         scene = read_scene(args.scene)
