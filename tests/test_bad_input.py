@@ -248,6 +248,10 @@ CASES: dict[str, Case] = {
                         lambda c: PROC),
     "1-bench-proc": Case("bench", lambda c: ["--pairs", "1", "--out", str(PROC / "planner.json")],
                          lambda c: (str(PROC),), lambda c: PROC),
+    "1-recording-proc": Case("recording", lambda c: ["--scene", str(c.scene / "test" / "000001"), "--out",
+                                                     str(PROC / "rec.db3")], lambda c: (str(PROC),), lambda c: PROC),
+    "1-plots-proc": Case("plots", lambda c: ["--out", str(PROC / "p.png")], lambda c: (str(PROC),), lambda c: PROC),
+    "1-plots-out-is-a-folder": Case("plots", lambda c: ["--out", str(c.out)], lambda c: (str(c.out),)),
     # 2: explicit units are size-checked too
     "2-10km-mesh-with-units-m": Case("render", lambda c: ["--mesh", c.f("huge_m.obj"), "--units", "m", "--preview",
                                                           "1", "--out", str(c.out), *RENDER],
