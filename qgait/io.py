@@ -30,24 +30,35 @@ def publishable(path: str | Path) -> None:
     os.chmod(path, 0o666 & ~_umask())
 
 
+def temporary_beside(path: str | Path) -> Path:
+    """A new, empty temporary file in ``path``'s folder (created), named ``.<name>.<random>.tmp<suffix>``: write
+    it, then :func:`commit` it onto ``path`` (or unlink it). For writers that stream, like a growing log."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    os.close(fd)
+    return Path(tmp_name)
+
+
+def commit(tmp: str | Path, path: str | Path) -> Path:
+    """Give a finished temporary file the permissions of a plain new file and rename it onto ``path``."""
+    publishable(tmp)
+    os.replace(tmp, path)
+    return Path(path)
+
+
 def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it onto ``path``.
 
     The parent folder is created. On any exception (KeyboardInterrupt included) the temporary file is removed
     and ``path`` is left as it was. Returns ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
+    tmp = temporary_beside(path)
     try:
         write(tmp)
-        publishable(tmp)
-        os.replace(tmp, path)
+        return commit(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return path
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:

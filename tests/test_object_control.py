@@ -212,8 +212,9 @@ def test_config_validation():
 
 
 def test_config_from_toml_and_overrides(tmp_path):
-    from control.core.config import ConfigError, load_configs
+    from control.core.config import load_configs
     from control.core.so3plan import PlannerCosts
+    from qgait.errors import InputError
 
     p = tmp_path / "control.toml"
     p.write_text("[object_control]\ntau_R = 0.12\nT_center = [0.0, 0.01, 0.09]\n\n"
@@ -225,9 +226,9 @@ def test_config_from_toml_and_overrides(tmp_path):
     assert cfgs["planner_costs"].omega_x == PlannerCosts().omega_x  # defaults where the file is silent
     assert set(cfgs) == {"object_control", "planner_costs"}
     p.write_text("[object_control]\ntau_r = 0.1\n")
-    with pytest.raises(ConfigError, match="tau_r"):
+    with pytest.raises(InputError, match="tau_r"):
         load_configs(p)
-    with pytest.raises(ConfigError, match="not found"):
+    with pytest.raises(InputError, match="not found"):
         load_configs(tmp_path / "missing.toml")
 
 

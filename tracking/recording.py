@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from qgait.errors import run_cli
+from qgait.io import commit
 from tracking.cameras.base import CameraError
 from tracking.cameras.realsense import _rs, check_recording_path
 from tracking.cameras.scene import SceneCamera
@@ -170,7 +171,7 @@ def record_frames(frames: Iterable[Frame], path: str | Path, depth_units: float 
         cam.stop()
         cam = None
         gc.collect()  # the recorder (held by cam) writes and closes the bag when it is destroyed
-        os.replace(tmp, path)
+        commit(tmp, path)
     except BaseException:
         cam = None
         gc.collect()

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from qgait.io import commit
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.cameras.base import WAIT_S, CameraError, FrameStats, _Closing
 from tracking.runtime.frame import Frame
@@ -221,7 +222,7 @@ class RealSenseCamera(_RsSource):
 
             gc.collect()  # the recorder writes its file when the pipeline's device is released
             if tmp.exists():
-                tmp.replace(self._record_to)
+                commit(tmp, self._record_to)
 
 
 def check_recording_path(path: str | Path) -> Path:

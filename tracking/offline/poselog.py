@@ -21,14 +21,13 @@ Converted to/from metres here.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
 
 import numpy as np
 
-from qgait.io import atomic_write_text
+from qgait.io import atomic_write_text, commit, temporary_beside
 from synth_data.bop.scene import MM, BopFormatError, check_rotation
 
 STATES = ("tracking", "lost", "recovered")
@@ -89,7 +88,7 @@ class PoseLogWriter:
     def __init__(self, path: Path | str, atomic: bool = True) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.partial") if atomic else self.path
+        self._tmp = temporary_beside(self.path) if atomic else self.path
         self._f: TextIO | None = open(self._tmp, "w", encoding="utf-8")  # noqa: SIM115 -- closed by close()
         self._f.write(POSE_LOG_HEADER + "\n")
         self._f.flush()
@@ -107,7 +106,7 @@ class PoseLogWriter:
             self._f.close()
             self._f = None
             if self._tmp != self.path:
-                os.replace(self._tmp, self.path)
+                commit(self._tmp, self.path)
         return self.path
 
     def abort(self) -> None:
