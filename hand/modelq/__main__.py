@@ -28,7 +28,6 @@ import tomllib
 
 from hand.driver import xm430
 from hand.faults import HandFault, UnsupportedModeError, describe_event
-from hand.modelq.backend import HandState
 from hand.modelq.description import (
     DEFAULT_PARAMS_PATH,
     SAFE_STATES,
@@ -37,12 +36,6 @@ from hand.modelq.description import (
 )
 from hand.modelq.executor import ModelQ
 from hand.modelq.gaits import (
-    FINGER_3,
-    FINGER_4,
-    HOLD,
-    PAIR,
-    ROTARY,
-    GaitPlan,
     GaitState,
     check_mode,
     plan_action,
@@ -124,73 +117,6 @@ def _print_status(statuses, desc: ModelQDescription) -> None:
               f"{'on' if v['torque'] else 'off':>6} {wd:>8}  {errors}{where}")
 
 
-class _Recorder:
-    """A HandBackend around the driver that passes each waypoint's planned duration and keeps the readings
-    before and after it, so the CLI's report is measured from Present Position (``measured_achievement``)."""
-
-    def __init__(self, backend, plan: GaitPlan) -> None:
-        self.backend, self.plan = backend, plan
-        self.readings: list[tuple[HandState, HandState]] = []
-        self._before: HandState | None = None
-
-    def send(self, targets: dict[int, float], duration_s: float | None = None) -> None:
-        k = len(self.readings)
-        if duration_s is None and k < len(self.plan.waypoints):
-            duration_s = self.plan.waypoints[k].duration_s
-        self._before = self.backend.read_state()
-        self.backend.send(targets, duration_s)
-
-    def wait_until_reached(self, timeout_s: float) -> bool:
-        ok = self.backend.wait_until_reached(timeout_s)
-        self.readings.append((self._before or self.backend.read_state(), self.backend.read_state()))
-        return ok
-
-    def read_state(self) -> HandState:
-        return self.backend.read_state()
-
-
-def _mode_coordinate(mode: str, before: GaitState, after: GaitState, params) -> float:
-    """The planned motion of the object along the mode's axis in one waypoint (rad or m)."""
-    if mode == "rot_z":
-        return after.rotary_rad - before.rotary_rad if before.pair == HOLD and after.pair == HOLD else 0.0
-    if mode == "rot_x":
-        pushed = after.push_used_m - before.push_used_m
-        if after.push_finger is None or pushed <= 0.0:
-            return 0.0
-        sign = 1.0 if after.push_finger == params.rot_x_positive_finger else -1.0
-        return sign * pushed / params.push_lever_arm_m
-    if mode == "trans_y":
-        return after.y_offset_m - before.y_offset_m
-    if mode == "trans_z":
-        return after.z_offset_m - before.z_offset_m
-    return 0.0
-
-
-MODE_ACTUATORS = {"rot_z": (ROTARY,), "rot_x": (FINGER_3, FINGER_4), "trans_y": (FINGER_3, FINGER_4),
-                  "trans_z": (PAIR, FINGER_3, FINGER_4)}
-"""The actuators whose motion moves the object in each mode (the others only hold or clear)."""
-
-
-def measured_achievement(mode: str, start: GaitState, plan: GaitPlan, readings, params) -> float:
-    """The action's achievement from readings: each waypoint's planned object motion along the mode's axis times
-    the fraction of its planned motion that the mode's actuators made (measured change projected on the planned
-    one, in [0, 1])."""
-    total, state = 0.0, start
-    targets_before = None
-    for wp, (before, after) in zip(plan.waypoints, readings, strict=False):
-        c = _mode_coordinate(mode, state, wp.state, params)
-        if c:
-            ids = [i for i in MODE_ACTUATORS[mode] if i in wp.targets]
-            planned = {i: wp.targets[i] - (targets_before or before.normalized).get(i, before.normalized[i])
-                       for i in ids}
-            moved = {i: after.normalized[i] - before.normalized[i] for i in ids}
-            norm = sum(d * d for d in planned.values())
-            fraction = sum(planned[i] * moved[i] for i in planned) / norm if norm > 1e-12 else 0.0
-            total += c * min(max(fraction, 0.0), 1.0)
-        targets_before, state = wp.targets, wp.state
-    return total
-
-
 def _run_motion(hand: ModelQ, backend, command: str, action: _CliAction | None, desc: ModelQDescription) -> int:
     planners = {"home": plan_home, "open": plan_open, "grasp": plan_grasp}
     start = hand.state
@@ -200,13 +126,8 @@ def _run_motion(hand: ModelQ, backend, command: str, action: _CliAction | None, 
     else:
         plan = planners[command](start, desc.gait)
         mode, requested = command, 0.0
-    recorder = _Recorder(backend, plan)
-    hand.backend = recorder
-    try:
-        result = hand.execute(plan, mode, requested)
-    finally:
-        hand.backend = backend
-    achieved = measured_achievement(mode, start, plan, recorder.readings, desc.gait)
+    result = hand.execute(plan, mode, requested)
+    achieved = result.achieved
     unit = "rad" if mode.startswith("rot") else "m"
     line = (f"{mode}: {result.waypoints_sent} waypoints, planned {result.duration_s:.2f} s, took "
             f"{result.elapsed_s:.2f} s")
