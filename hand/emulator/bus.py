@@ -205,6 +205,22 @@ class BusEmulator:
             side = b - s.position if b != s.position else s.get(xm.GOAL_POSITION) - s.position
             s.block_at, s.block_side = b, (1 if side >= 0 else -1)
 
+    def positions(self) -> dict[int, float]:
+        """Every present servo's true position (ticks, emulated physics), read under the bus lock: what a world
+        coupled to the emulator follows (hand.worlds.emulated)."""
+        with self._lock:
+            return {i: float(s.position) for i, s in self.servos.items() if not s.removed}
+
+    def place(self, servo_id: int, position_ticks: float) -> None:
+        """Put a servo at ``position_ticks`` at rest, its Goal Position there too (before a host connects: where
+        the hand was left holding the object)."""
+        with self._lock:
+            s = self._servo(servo_id)
+            s.position = s.trajectory = float(position_ticks)
+            s.profile, s.velocity = None, 0.0
+            s.set(xm.GOAL_POSITION, round(position_ticks))
+            es.refresh_registers(s, self.model)
+
     def goal_log(self, servo_id: int) -> list[int]:
         """Every Goal Position (116) value that arrived on the bus for ``servo_id``, in order, unclamped."""
         with self._lock:
