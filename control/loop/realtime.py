@@ -80,11 +80,27 @@ class RealtimeLoop:
         """Start the stream, drive the object to ``T_goal`` (hand frame) with ObjectControl (default config), stop
         the stream (also on an exception or Ctrl-C); returns ObjectControl's result. ``on_start`` is called once the
         stream runs."""
+        return self.run_goals([T_goal], config, costs, on_start)[0]
+
+    def run_goals(self, goals: list[np.ndarray], config: ObjectControlConfig | None = None,
+                  costs: PlannerCosts = DEFAULT_COSTS, on_start: Callable[[], None] | None = None,
+                  on_goal: Callable[[int, ControlResult], None] | None = None) -> list[ControlResult]:
+        """A sequence of goals (hand frame) on one running stream, each from where the last one left the object,
+        until one is not reached; the results so far (``on_goal(k, result)`` after each). The stream is stopped
+        on every way out."""
         config = config if config is not None else ObjectControlConfig()
+        results: list[ControlResult] = []
         self.stream.start()
         try:
             if on_start is not None:
                 on_start()
-            return ObjectControl(self.source, self.hand, self.clock, config, costs).run(np.asarray(T_goal, float))
+            for k, T_goal in enumerate(goals):
+                res = ObjectControl(self.source, self.hand, self.clock, config, costs).run(np.asarray(T_goal, float))
+                results.append(res)
+                if on_goal is not None:
+                    on_goal(k, res)
+                if res.status != "reached":
+                    break
+            return results
         finally:
             self.stream.stop()

@@ -8,7 +8,7 @@ finger 3's closure relative to the object is ``u3 + y / tip_travel_per_unit_m`` 
 
 - The pair touches when ``u1 >= pair_grasp``; finger 3 or 4 when its relative closure ``>= finger_contact``.
 - Between two positions, with the pair touching before and after: the palm rotary turns the object by the
-  rotary's angle; one of fingers 3/4 touching before and after while the other touches at neither rolls it
+  rotary's angle; one of fingers 3/4 touching before and after, closing, while the other touches at neither rolls it
   about hand x by its tip travel over ``push_lever_arm_m`` (finger ``rot_x_positive_finger`` positive).
 - Fingers 3 and 4 both touching before and after shift it along y by half their antagonistic tip travel and,
   with the pair touching too, squeeze it toward the palm by ``squeeze_z_per_unit_m`` per unit of common closure.
@@ -103,7 +103,7 @@ def object_motion(u_a: dict[int, float], u_b: dict[int, float], y_m: float,
         for finger, touching, other_touching in (
                 (FINGER_3, (before.finger_3, after.finger_3), (before.finger_4, after.finger_4)),
                 (FINGER_4, (before.finger_4, after.finger_4), (before.finger_3, after.finger_3))):
-            if all(touching) and not any(other_touching):
+            if all(touching) and not any(other_touching) and d[finger] > 0.0:  # a pad pushes, it cannot pull
                 sign = 1.0 if finger == params.rot_x_positive_finger else -1.0
                 m[0] = sign * d[finger] * tip / params.push_lever_arm_m
     return m, before, after
