@@ -139,9 +139,9 @@ def goal_poses(goals: list[tuple[str, object]], model, T_cam_hand: np.ndarray, T
 
 
 # --------------------------------------------------------------------------------------- frames, trackers
-def truth_frames(world, clock, fps: float):
+def truth_frames(clock, fps: float, stats):
     """Placeholder frames at ``fps`` on ``clock`` (nothing rendered) for the ground-truth tracker: frame k at
-    k / fps, dropped when the clock has passed it."""
+    k / fps, dropped (counted in ``stats``, a tracking.cameras.base.FrameStats) when the clock has passed it."""
     from synth_data.scene.motion import SequenceConfig
     from tracking.runtime.frame import Frame
 
@@ -153,6 +153,7 @@ def truth_frames(world, clock, fps: float):
         if wait > 0:
             clock.wait(wait)
         k = max(k, math.floor(clock.now() * fps))
+        stats.note(k)
         yield Frame(k, k / fps, rgb, depth, intr)
         k += 1
 
@@ -471,6 +472,10 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
         desc = load_description(params_path, baudrate=args.baud, safe_state=args.safe_state)
     except (OSError, ValueError) as exc:
         raise InputError(f"parameter file {params_path}: {exc}") from None
+    if args.emulator:  # the emulator shares this machine's cores with the host (a real bus does not) and may
+        # answer late when they are busy: the dry run retries more before it calls a servo lost
+        desc = dataclasses.replace(desc, servo=dataclasses.replace(desc.servo, retries=max(desc.servo.retries, 10),
+                                                                   retry_wait_s=max(desc.servo.retry_wait_s, 0.02)))
     goals_spec = parse_goals(args.goal, args.goal_rpy_deg)
     translate = ((args.translate_y or 0.0) * 1e3, (args.translate_z or 0.0) * 1e3)
     out: Path = args.out or Path("runs/run") / time.strftime("%Y%m%d-%H%M%S")
@@ -584,7 +589,13 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
             yield f
 
     if camera_kind == "sim":
-        frames = truth_frames(world, world.clock, fps) if tracker_kind == "gt" else camera.frames()
+        if tracker_kind == "gt":
+            from tracking.cameras.base import FrameStats
+
+            camera.stats = FrameStats()  # the placeholder frames' count; nothing is rendered
+            frames = truth_frames(world.clock, fps, camera.stats)
+        else:
+            frames = camera.frames()
     else:
         frames = camera.frames()
     for kind, _, t_s in injections:
@@ -677,6 +688,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
             error = str(exc)
             ended_by = "hand_fault"
         finally:
+            cpu_s = cpu.read()  # before the threads end
             if bus is not None:
                 bus.stop()
             if backend is not None:
@@ -718,7 +730,6 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                    (frames_rec[-1].T_track if frames_rec and frames_rec[-1].T_track is not None else T0))
         trajectory: list = []  # the frames carry the true pose at 60 Hz; the follower's keyframes are too dense
         stats = stream.stats if stream is not None else None
-        cpu_s = cpu.read()
         timings = {"wall_s": wall, "render_s": render_cpu[0], "track_s": float(sum(stats.latencies)) if stats else 0.0}
         timings["control_s"] = max(0.0, wall - timings["render_s"] - timings["track_s"])
         T_goal = goals[min(len(results), len(goals)) - 1][1] if results else goals[0][1]
