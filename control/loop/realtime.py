@@ -71,9 +71,20 @@ class RealtimeLoop:
     def __init__(self, stream: StreamLike, hand: Hand, T_cam_hand: np.ndarray, clock: Clock | None = None,
                  source=None, frame_times_on_clock: bool = False) -> None:
         self.stream, self.hand = stream, hand
+        self.first_pose_timeout_s = 60.0
         self.clock = clock if clock is not None else WallClock()
         self.source = source if source is not None else StreamPoseSource(stream, T_cam_hand, self.clock,
                                                                          frame_times_on_clock)
+
+    def wait_for_first_pose(self, timeout_s: float | None = None) -> bool:
+        """Wait (on the clock, bounded by ``timeout_s``, default ``first_pose_timeout_s``) until the stream has
+        published its first estimate or ended; whether it has one. The tracker's first frame (rendering, network,
+        registration) may take longer than ObjectControl's pose age limit, which then applies to every later one."""
+        timeout_s = self.first_pose_timeout_s if timeout_s is None else timeout_s
+        t_end = self.clock.now() + timeout_s
+        while self.stream.latest() is None and not self.stream.finished.is_set() and self.clock.now() < t_end:
+            self.clock.wait(0.01)
+        return self.stream.latest() is not None
 
     def run(self, T_goal: np.ndarray, config: ObjectControlConfig | None = None,
             costs: PlannerCosts = DEFAULT_COSTS, on_start: Callable[[], None] | None = None) -> ControlResult:
@@ -92,6 +103,7 @@ class RealtimeLoop:
         results: list[ControlResult] = []
         self.stream.start()
         try:
+            self.wait_for_first_pose()
             if on_start is not None:
                 on_start()
             for k, T_goal in enumerate(goals):
