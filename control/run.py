@@ -188,24 +188,42 @@ class TruthTracker:
 
 
 class CpuMeter:
-    """CPU time (s) of each named thread of this process, from /proc/self/task/<tid>/stat (user + system)."""
+    """CPU time (s) each named thread of this process spent since it was named, from
+    /proc/self/task/<tid>/stat (user + system, 10 ms ticks); a thread that reports its own ``time.thread_time()``
+    (``own``) is counted from that, as it may have ended before the last read."""
 
     def __init__(self) -> None:
         self.tids: dict[str, int] = {}
+        self.base: dict[str, float] = {}
+        self.own: dict[str, list[float]] = {}
         self.hz = os.sysconf("SC_CLK_TCK")
 
+    def _cpu(self, tid: int) -> float | None:
+        try:
+            fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / self.hz
+        except (OSError, IndexError, ValueError):
+            return None
+
     def name(self, label: str, native_id: int | None) -> None:
-        if native_id is not None:
-            self.tids.setdefault(label, native_id)
+        """Count thread ``native_id`` as ``label`` from now on."""
+        if native_id is not None and label not in self.tids:
+            self.tids[label] = native_id
+            self.base[label] = self._cpu(native_id) or 0.0
+
+    def report_own(self, label: str) -> None:
+        """Called from a thread: its CPU time so far (the first call is the baseline)."""
+        t = time.thread_time()
+        self.own.setdefault(label, [t, t])[1] = t
 
     def read(self) -> dict[str, float]:
         out = {}
         for label, tid in self.tids.items():
-            try:
-                fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
-                out[label] = (int(fields[11]) + int(fields[12])) / self.hz
-            except (OSError, IndexError, ValueError):
-                continue
+            v = self._cpu(tid)
+            if v is not None:
+                out[label] = v - self.base[label]
+        for label, (t0, t1) in self.own.items():
+            out[label] = t1 - t0
         return out
 
 
@@ -564,7 +582,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     hand_ref: list = [None]
 
     def on_estimate(est) -> None:
-        cpu.name("tracker", threading.get_native_id())
+        cpu.report_own("tracker thread (camera + tracker)")
         T_hand = np.linalg.inv(T_cam_hand) @ est.T_cam_obj
         T_true = world.pose_at(est.t) if (world is not None and camera_kind == "sim") else T_hand
         active = hand_ref[0].active if hand_ref[0] is not None else -1

@@ -1,0 +1,127 @@
+"""The real-time budget of the wall-clock loop on this machine (a benchmark, not a test)::
+
+    python -m control.realtime_bench [--seconds 60] [--tracker model gt] [--baud 57600] [--out runs/rt_bench]
+
+1. The idle loop: the servo-bus emulator and the Dynamixel driver alone, ModelQ alternating rot_z +-0.3 rad
+   for ``--idle-actions`` actions: bus reads per second inside the driver's waits.
+2. The full dry run, per tracker: ``python -m control.run --camera sim --emulator --goal B`` (in this process),
+   stopped by SIGTERM after ``--seconds`` s (or when it ends): frames tracked per second, frames dropped of the
+   camera's 60 Hz grid, the pose age when the controller first reads each estimate, bus reads per second inside
+   the driver's waits, and the CPU time of each thread as a share of one core.
+
+Targets (issue 14): >= 60 frames/s with <= 1 % dropped; pose age p99 <= 35 ms; the bus's poll rate as in the idle
+loop. Prints a markdown table with the machine's load (os.getloadavg, CPU count) and writes ``bench.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def idle_bus(actions: int, baud: int | None) -> dict:
+    """Bus reads per second inside the driver's waits with nothing else running (emulator + driver + ModelQ)."""
+    from control.run import KeptAliveBus
+    from hand.driver.dynamixel import DynamixelHand
+    from hand.modelq.description import load_description
+    from hand.modelq.executor import ModelQ
+    from hand.modelq.modes import ModeAction
+    from hand.worlds.emulated import EmulatedWorld
+
+    desc = load_description(baudrate=baud)
+    T0 = np.eye(4)
+    T0[2, 3] = 0.07
+    world = EmulatedWorld(T0, np.random.default_rng(0), desc)
+    port = world.start()
+    t0 = time.monotonic()
+    cpu0 = time.thread_time()
+    try:
+        with DynamixelHand(desc, port) as backend:
+            bus = KeptAliveBus(backend)
+            q = ModelQ(bus, desc)
+            q.sync_rotary_from_backend()
+            for k in range(actions):
+                q.mode_action(ModeAction("rot_z", 0.3 if k % 2 == 0 else -0.3))
+    finally:
+        world.stop()
+    wall = time.monotonic() - t0
+    return {"baud": desc.servo.baudrate, "actions": actions, "wall_s": wall,
+            "bus_polls_per_s_in_motion": bus.poll_rate_in_motion(),
+            "controller_cpu_share": (time.thread_time() - cpu0) / wall}
+
+
+def full_loop(tracker: str, seconds: float, baud: int | None, out: Path, max_pose_age_s: float) -> dict:
+    """One control.run dry run, stopped by SIGTERM after ``seconds``; its summary's real-time figures."""
+    from control import run
+
+    argv = ["--camera", "sim", "--emulator", "--tracker", tracker, "--goal", "B", "--out", str(out), "--quiet",
+            "--set", f"object_control.max_pose_age_s={max_pose_age_s}"]
+    if baud:
+        argv += ["--baud", str(baud)]
+    timer = threading.Timer(seconds, lambda: os.kill(os.getpid(), signal.SIGTERM))
+    timer.daemon = True
+    timer.start()
+    load0 = os.getloadavg()
+    try:
+        run.main(argv)
+    finally:
+        timer.cancel()
+    s = json.loads((out / "summary.json").read_text())
+    return {"tracker": tracker, "ended_by": s["ended_by"], "actions": s["actions"], "wall_s": s["time"]["wall_s"],
+            "load_before": load0,
+            "load_after": os.getloadavg(), **s["realtime"]}
+
+
+def _fmt(v, spec: str = ".1f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m control.realtime_bench", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=60.0, help="length of each full dry run (s)")
+    p.add_argument("--tracker", nargs="+", default=["model", "gt"], choices=("model", "gt"))
+    p.add_argument("--baud", type=int, default=None, help="bus baud rate (default: the parameter file's)")
+    p.add_argument("--idle-actions", type=int, default=6)
+    p.add_argument("--max-pose-age-s", type=float, default=1.0,
+                   help="ObjectControl's stale-pose limit during the benchmark (default 1.0 s, so a slow tracker "
+                        "still runs the whole time; the run's own default is 0.25 s)")
+    p.add_argument("--out", type=Path, default=Path("runs/rt_bench"))
+    args = p.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    result = {"cpus": os.cpu_count(), "load_start": os.getloadavg(), "idle": idle_bus(args.idle_actions, args.baud),
+              "runs": []}
+    for tr in args.tracker:
+        result["runs"].append(full_loop(tr, args.seconds, args.baud, args.out / tr, args.max_pose_age_s))
+    result["load_end"] = os.getloadavg()
+    (args.out / "bench.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
+    idle = result["idle"]
+    print(f"machine: {result['cpus']} CPUs, load average (1/5/15 min) at start "
+          f"{' / '.join(f'{v:.1f}' for v in result['load_start'])}, at end "
+          f"{' / '.join(f'{v:.1f}' for v in result['load_end'])}; bus at {idle['baud']} baud")
+    print(f"idle loop (emulator + driver only): {_fmt(idle['bus_polls_per_s_in_motion'])} bus reads/s in the "
+          f"driver's waits\n")
+    print("| tracker | wall s | actions | frames/s (target >= 60) | dropped (<= 1 %) | pose age median / p99 ms "
+          "(p99 <= 35) | bus reads/s in waits (idle: "
+          f"{_fmt(idle['bus_polls_per_s_in_motion'])}) | CPU share of one core per thread |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in result["runs"]:
+        age = r["pose_age_ms"] or {}
+        cpu = ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["cpu_share_of_one_core"].items()))
+        render = r["render_cpu_s"]
+        print(f"| {r['tracker']} | {r['wall_s']:.0f} ({r['ended_by']}) | {r['actions']} | {r['frames_per_s']:.1f} | "
+              f"{r['dropped_fraction'] * 100:.1f} % | {_fmt(age.get('median'), '.0f')} / {_fmt(age.get('p99'), '.0f')} "
+              f"| {_fmt(r['bus_polls_per_s_in_motion'])} | {cpu}; of it rendering {render:.1f} s CPU |")
+    print(f"\nwrote {args.out / 'bench.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
