@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from control.run import KeptAliveBus, face_rotation, goal_poses, main, parse_goals
 from hand.modelq.description import load_description
@@ -228,3 +229,22 @@ def test_playback_with_the_emulator_runs(tmp_path: Path) -> None:
     assert s["ended_by"] in ("lost_tracking", "timeout", "stalled", "reached")  # the recording ends: lost_tracking
     assert s["hand"]["safe_state"] is not None
     assert (out / "actions.csv").is_file() and (out / "trajectory.csv").is_file()
+
+
+def test_sim_delegates_to_the_simulated_time_demo(tmp_path: Path) -> None:
+    main(["--sim", "--tracker", "gt", "--goal", "B", "--max-actions", "2", "--out", str(tmp_path), "--quiet"])
+    s = _summary(tmp_path)
+    assert s["actions"] == 2 and s["tracker"]["kind"] == "gt"
+    cfg = json.loads((tmp_path / "run_config.json").read_text())
+    R = Rotation.from_euler("xyz", cfg["demo"]["goal_rpy_deg"], degrees=True).as_matrix()
+    assert np.allclose(R, face_rotation("B", load_model("cube"), load_camera().T_cam_hand), atol=1e-6)
+
+
+def test_viz_without_rerun_is_one_clear_message(tmp_path: Path) -> None:
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        with pytest.raises(InputError, match="rerun-sdk"):
+            main(_dry_run_args(tmp_path, "--viz"))
+    else:
+        pytest.skip("rerun-sdk is installed")
