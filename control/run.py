@@ -659,45 +659,47 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
             with backend:
                 bus = KeptAliveBus(backend, args.keepalive_s)
                 bus.start()
-                cpu.name("bus keep-alive", bus._thread.native_id)
-                modelq = ModelQ(bus, desc, clock=clock)
-                modelq.sync_rotary_from_backend()
+                try:
+                    cpu.name("bus keep-alive", bus._thread.native_id)
+                    modelq = ModelQ(bus, desc, clock=clock)
+                    modelq.sync_rotary_from_backend()
 
-                def on_action(rec) -> None:
-                    status.show(line(), force=True)
+                    def on_action(rec) -> None:
+                        status.show(line(), force=True)
 
-                modelq_hand = ModelQHand(modelq, on_action=on_action)
-                hand_ref[0] = modelq_hand
-                stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", rate_hz=fps,
-                                    on_estimate=on_estimate)
-                source = TimedSource(StreamPoseSource(stream, T_cam_hand, clock, frame_times_on_clock), clock)
-                loop = RealtimeLoop(stream, modelq_hand, T_cam_hand, clock, source=source)
-                for kind, servo, t_s in injections:
-                    if kind in FAULT_BITS:
-                        def fire(kind=kind, servo=servo) -> None:
-                            if kind == "overheat":
-                                world.bus.set_temperature(servo, 90.0)
-                            else:
-                                world.bus.set_hardware_error(servo, FAULT_BITS[kind])
-                        timer = threading.Timer(max(0.0, t_origin + t_s - clock.now()), fire)
-                        timer.daemon = True
-                        timer.start()
-                        injected.append(timer)
-                costs = cfgs["planner_costs"] or costs_from_hand(desc)
-                cfgs["planner_costs"] = costs
+                    modelq_hand = ModelQHand(modelq, on_action=on_action)
+                    hand_ref[0] = modelq_hand
+                    stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", rate_hz=fps,
+                                        on_estimate=on_estimate)
+                    source = TimedSource(StreamPoseSource(stream, T_cam_hand, clock, frame_times_on_clock), clock)
+                    loop = RealtimeLoop(stream, modelq_hand, T_cam_hand, clock, source=source)
+                    for kind, servo, t_s in injections:
+                        if kind in FAULT_BITS:
+                            def fire(kind=kind, servo=servo) -> None:
+                                if kind == "overheat":
+                                    world.bus.set_temperature(servo, 90.0)
+                                else:
+                                    world.bus.set_hardware_error(servo, FAULT_BITS[kind])
+                            timer = threading.Timer(max(0.0, t_origin + t_s - clock.now()), fire)
+                            timer.daemon = True
+                            timer.start()
+                            injected.append(timer)
+                    costs = cfgs["planner_costs"] or costs_from_hand(desc)
+                    cfgs["planner_costs"] = costs
 
-                def on_goal(k, res) -> None:
-                    goal_log.append({"goal": goals[k][0], "status": res.status, "reason": res.reason,
-                                     "actions": res.n_actions, "elapsed_s": res.elapsed_s})
+                    def on_goal(k, res) -> None:
+                        goal_log.append({"goal": goals[k][0], "status": res.status, "reason": res.reason,
+                                         "actions": res.n_actions, "elapsed_s": res.elapsed_s})
 
-                if not args.quiet:
-                    print(f"run: {model.name}, tracker {tracker_kind}, camera {camera_kind}, hand "
-                          f"{'emulator' if args.emulator else port} at {backend.bus.baudrate} baud; goal "
-                          f"{' -> '.join(g[0] for g in goals)}", flush=True)
-                results = loop.run_goals([g[1] for g in goals], oc, costs, on_goal=on_goal)
-                for timer in injected:
-                    timer.cancel()
-                bus.stop()
+                    if not args.quiet:
+                        print(f"run: {model.name}, tracker {tracker_kind}, camera {camera_kind}, hand "
+                              f"{'emulator' if args.emulator else port} at {backend.bus.baudrate} baud; goal "
+                              f"{' -> '.join(g[0] for g in goals)}", flush=True)
+                    results = loop.run_goals([g[1] for g in goals], oc, costs, on_goal=on_goal)
+                finally:  # the keep-alive stops before the driver's close() applies the safe state
+                    for timer in injected:
+                        timer.cancel()
+                    bus.stop()
         except Interrupted as exc:
             ended_by = signal.Signals(exc.signum).name
         except KeyboardInterrupt:
