@@ -526,14 +526,6 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     T0[:3, 3] -= T0[:3, :3] @ centre_obj
     if not cfgs.pop("_T_center_given", False):  # recovery returns the object to where it started
         oc = dataclasses.replace(oc, T_center=tuple(T0[:3, 3].tolist()))
-    if not goals_spec and not any(translate):  # control.demo's default goal
-        goals = [("rpy " + " ".join(f"{v:g}" for v in dcfg.goal_rpy_deg),
-                  demo.pose(dcfg.goal_rpy_deg, T0[:3, 3] + np.array(dcfg.goal_offset_mm) * 1e-3 * [0, 1, 1]))]
-    else:
-        from synth_data.sensor.camera import load_camera
-
-        goals = goal_poses(goals_spec, model, load_camera().T_cam_hand, T0, translate)
-
     # ---- world, camera, hand
     clock = WallClock()
     world = None
@@ -566,6 +558,12 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                   else RealSenseCamera(serial=args.serial))
         if args.init and args.init != "registration":
             first_pose = read_pose_file(Path(args.init))
+    if not goals_spec and not any(translate):  # control.demo's default goal
+        goals = [("rpy " + " ".join(f"{v:g}" for v in dcfg.goal_rpy_deg),
+                  demo.pose(dcfg.goal_rpy_deg, T0[:3, 3] + np.array(dcfg.goal_offset_mm) * 1e-3 * [0, 1, 1]))]
+    else:  # faces as this camera sees them
+        goals = goal_poses(goals_spec, model, T_cam_hand, T0, translate)
+
     viz = None
     if args.viz:
         from tracking.run import _rerun_logger
