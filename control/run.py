@@ -621,7 +621,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
 
     old = {sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)}
     ended_by, error, results = None, None, []
-    backend = bus = modelq_hand = stream = source = None
+    backend = bus = modelq_hand = stream = source = cpu_s = None
     port = args.port
     report = None
     goal_log: list[dict] = []
@@ -695,6 +695,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                               f"{' -> '.join(g[0] for g in goals)}", flush=True)
                     results = loop.run_goals([g[1] for g in goals], oc, costs, on_goal=on_goal)
                 finally:  # the keep-alive stops before the driver's close() applies the safe state
+                    cpu_s = cpu.read()  # before the threads end
                     for timer in injected:
                         timer.cancel()
                     bus.stop()
@@ -706,7 +707,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
             error = str(exc)
             ended_by = "hand_fault"
         finally:
-            cpu_s = cpu.read()  # before the threads end
+            if cpu_s is None:
+                cpu_s = cpu.read()
             if bus is not None:
                 bus.stop()
             if backend is not None:
