@@ -11,7 +11,9 @@ published (the clock's now less the estimate's age; ObjectControlConfig.settle_s
 latency, so a frame taken before an action ended is not read as taken after it), or the frame's own capture time
 where the frames are timestamped on that clock (``frame_times_on_clock``: the simulated camera on a WallClock).
 Once the stream has ended (its source stopped or it faulted) every sample says "ended" and ObjectControl stops with
-``lost_tracking``. The stream is started by :meth:`RealtimeLoop.run` and stopped on every way out of it.
+``lost_tracking``. The stream is started by :meth:`RealtimeLoop.run` (one goal) or :meth:`RealtimeLoop.run_goals` (a
+sequence, each goal from where the last left the object), which wait (bounded) for its first estimate before
+ObjectControl starts, and stopped on every way out of them. control.run wires this to the cameras and the driver.
 """
 
 from __future__ import annotations
