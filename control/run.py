@@ -496,6 +496,10 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                                                                    retry_wait_s=max(desc.servo.retry_wait_s, 0.02)))
     goals_spec = parse_goals(args.goal, args.goal_rpy_deg)
     translate = ((args.translate_y or 0.0) * 1e3, (args.translate_z or 0.0) * 1e3)
+    reach_y = desc.gait.trans_y_max_m
+    if abs(translate[0]) > reach_y * 1e3 + 1e-9:
+        raise InputError(f"--translate-y {args.translate_y:g}: beyond the hand's reach along y (trans_y_max_m = "
+                         f"{reach_y:g} m in {params_path}); give at most {reach_y:g} m either way")
     out: Path = args.out or Path("runs/run") / time.strftime("%Y%m%d-%H%M%S")
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder; choose another --out")

@@ -190,6 +190,8 @@ def test_bad_inputs_are_one_message(tmp_path: Path) -> None:
         main(["--camera", "sim", "--port", "/dev/null", "--out", str(tmp_path)])
     with pytest.raises(InputError, match="inject"):
         main(_dry_run_args(tmp_path, "--inject", "melt@1"))
+    with pytest.raises(InputError, match="beyond the hand's reach"):
+        main(_dry_run_args(tmp_path, "--translate-y", "-0.5"))
     with pytest.raises(InputError, match="gt needs --camera sim"):
         main(["--camera", "realsense", "--emulator", "--tracker", "gt", "--out", str(tmp_path)])
 
