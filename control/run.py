@@ -638,10 +638,10 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
         polls = len(bus.polls) if bus is not None else 0
         to_goal = ""
         if f is not None and f.T_track is not None:
-            e = final_errors(f.T_track, goals[min(len(results), len(goals) - 1)][1])
+            e = final_errors(f.T_track, goals[min(len(goal_log), len(goals) - 1)][1])
             to_goal = f" | to goal {e['rotation_deg']:5.1f} deg {e['translation_yz_mm']:4.1f} mm (tracked)"
         last = f" | {h.records[-1].action.mode}" if n else ""
-        return (f"t {clock.now() - t_origin:6.1f} s | goal {min(len(results) + 1, len(goals))}/{len(goals)} | "
+        return (f"t {clock.now() - t_origin:6.1f} s | goal {min(len(goal_log) + 1, len(goals))}/{len(goals)} | "
                 f"actions {n}{last}{to_goal} | tracker {f.state if f else '-'} {rate:4.1f} Hz | bus {polls} polls")
 
     try:
