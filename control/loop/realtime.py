@@ -11,7 +11,9 @@ published (the clock's now less the estimate's age; ObjectControlConfig.settle_s
 latency, so a frame taken before an action ended is not read as taken after it), or the frame's own capture time
 where the frames are timestamped on that clock (``frame_times_on_clock``: the simulated camera on a WallClock).
 Once the stream has ended (its source stopped or it faulted) every sample says "ended" and ObjectControl stops with
-``lost_tracking``. The stream is started by :meth:`RealtimeLoop.run` and stopped on every way out of it.
+``lost_tracking``. The stream is started by :meth:`RealtimeLoop.run` (one goal) or :meth:`RealtimeLoop.run_goals` (a
+sequence, each goal from where the last left the object), which wait (bounded) for its first estimate before
+ObjectControl starts, and stopped on every way out of them. control.run wires this to the cameras and the driver.
 """
 
 from __future__ import annotations
@@ -71,20 +73,48 @@ class RealtimeLoop:
     def __init__(self, stream: StreamLike, hand: Hand, T_cam_hand: np.ndarray, clock: Clock | None = None,
                  source=None, frame_times_on_clock: bool = False) -> None:
         self.stream, self.hand = stream, hand
+        self.first_pose_timeout_s = 60.0
         self.clock = clock if clock is not None else WallClock()
         self.source = source if source is not None else StreamPoseSource(stream, T_cam_hand, self.clock,
                                                                          frame_times_on_clock)
+
+    def wait_for_first_pose(self, timeout_s: float | None = None) -> bool:
+        """Wait (on the clock, bounded by ``timeout_s``, default ``first_pose_timeout_s``) until the stream has
+        published its first estimate or ended; whether it has one. The tracker's first frame (rendering, network,
+        registration) may take longer than ObjectControl's pose age limit, which then applies to every later one."""
+        timeout_s = self.first_pose_timeout_s if timeout_s is None else timeout_s
+        t_end = self.clock.now() + timeout_s
+        while self.stream.latest() is None and not self.stream.finished.is_set() and self.clock.now() < t_end:
+            self.clock.wait(0.01)
+        return self.stream.latest() is not None
 
     def run(self, T_goal: np.ndarray, config: ObjectControlConfig | None = None,
             costs: PlannerCosts = DEFAULT_COSTS, on_start: Callable[[], None] | None = None) -> ControlResult:
         """Start the stream, drive the object to ``T_goal`` (hand frame) with ObjectControl (default config), stop
         the stream (also on an exception or Ctrl-C); returns ObjectControl's result. ``on_start`` is called once the
         stream runs."""
+        return self.run_goals([T_goal], config, costs, on_start)[0]
+
+    def run_goals(self, goals: list[np.ndarray], config: ObjectControlConfig | None = None,
+                  costs: PlannerCosts = DEFAULT_COSTS, on_start: Callable[[], None] | None = None,
+                  on_goal: Callable[[int, ControlResult], None] | None = None) -> list[ControlResult]:
+        """A sequence of goals (hand frame) on one running stream, each from where the last one left the object,
+        until one is not reached; the results so far (``on_goal(k, result)`` after each). The stream is stopped
+        on every way out."""
         config = config if config is not None else ObjectControlConfig()
+        results: list[ControlResult] = []
         self.stream.start()
         try:
+            self.wait_for_first_pose()
             if on_start is not None:
                 on_start()
-            return ObjectControl(self.source, self.hand, self.clock, config, costs).run(np.asarray(T_goal, float))
+            for k, T_goal in enumerate(goals):
+                res = ObjectControl(self.source, self.hand, self.clock, config, costs).run(np.asarray(T_goal, float))
+                results.append(res)
+                if on_goal is not None:
+                    on_goal(k, res)
+                if res.status != "reached":
+                    break
+            return results
         finally:
             self.stream.stop()
