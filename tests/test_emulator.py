@@ -501,26 +501,30 @@ def test_overheating_at_temperature_limit(bus):
 
 
 def test_sustained_stall_current_heats_the_servo_until_it_shuts_down():
+    """Emulated time is stepped by the test (the serving thread's own pace is a negligible 1e-9 x real time)."""
     model = es.ServoModel(current_noise_units=0.0)
-    with BusEmulator(ids=(1,), time_scale=600.0, model=model) as emu:  # 10 emulated minutes per second
+    with BusEmulator(ids=(1,), time_scale=1e-9, model=model) as emu:
         port = sdk.PortHandler(emu.path)
         assert port.openPort() and port.setBaudRate(57600)
         ph = sdk.PacketHandler(2.0)
         ok_write(ph, port, 1, xm.TORQUE_ENABLE, 1)
         emu.block(1, 2048)
         ok_write(ph, port, 1, xm.GOAL_POSITION, 3000)  # stalled at Current Limit: 3.2 A
-        temps = []
-
-        def latched() -> bool:  # at 600x the servo cools fast once it shuts down: wait for the latch itself
+        temps = [read(ph, port, 1, xm.PRESENT_TEMPERATURE)]
+        for _ in range(2000):  # 5 emulated seconds a step, at most about 2.8 emulated hours
+            emu.advance(5.0)
             temps.append(read(ph, port, 1, xm.PRESENT_TEMPERATURE))
-            return read(ph, port, 1, xm.HARDWARE_ERROR_STATUS) == 1 << 2
-
-        assert wait_until(latched)
+            if read(ph, port, 1, xm.HARDWARE_ERROR_STATUS) == 1 << 2:
+                break
+        assert read(ph, port, 1, xm.HARDWARE_ERROR_STATUS) == 1 << 2  # overheating latched
         assert temps[0] < 60 and max(temps) >= 75  # it heated up to the limit (80 C) before it latched
-        assert temps[: temps.index(max(temps)) + 1] == sorted(temps[: temps.index(max(temps)) + 1])
+        assert temps == sorted(temps)  # while stalled, it only heats
         assert read(ph, port, 1, xm.TORQUE_ENABLE) == 0
-        # torque off: no current, it cools back toward ambient
-        assert wait_until(lambda: read(ph, port, 1, xm.PRESENT_TEMPERATURE) < 40)
+        for _ in range(2000):  # torque off: no current, it cools back toward ambient
+            emu.advance(5.0)
+            if read(ph, port, 1, xm.PRESENT_TEMPERATURE) < 40:
+                break
+        assert read(ph, port, 1, xm.PRESENT_TEMPERATURE) < 40
         port.closePort()
 
 

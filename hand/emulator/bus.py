@@ -317,6 +317,12 @@ class BusEmulator:
                 return
             view = view[n:]
 
+    def advance(self, dt: float) -> None:
+        """Step every servo's physics by ``dt`` emulated seconds at once (a test's clock; the serving thread also
+        advances time by real time x ``time_scale``)."""
+        with self._lock:
+            self._advance(dt)
+
     def _advance(self, dt: float) -> None:
         if dt <= 0:
             return
