@@ -1,8 +1,13 @@
-"""Shipped tracker models: ``models/<object>/weights.pt`` plus ``card.json``, written and read back.
+"""Shipped tracker models: ``models/<object>/`` with ``weights.pt``, ``card.json`` and the render mesh, written and
+read back.
 
 The card says what the weights were trained for (the mesh's sha256, units and scale, its diameter,
-the crop size and normalizers, the sensor model) and how (training time and figures). Loading checks
-that the mesh the user gives is the one the model was trained on.
+the crop size and normalizers, the sensor model) and how (training time and figures). A model folder is
+self-contained: it carries the mesh the tracker renders (``render_mesh.ply`` and its textures, see
+synth_data.objects.render_mesh: metres, the source's model frame), whose sha256 the card records beside the
+source mesh's, so the folder works copied anywhere. Loading checks the stored mesh against its hashes; a mesh
+the user gives instead (``mesh=``) is checked against the source's sha256. A card without a render mesh (an
+older folder) falls back to its source path.
 """
 
 from __future__ import annotations
@@ -15,9 +20,11 @@ from pathlib import Path
 import torch
 
 from qgait.errors import InputError
-from synth_data.objects.mesh import load_model
+from qgait.io import write_json
+from synth_data.objects.mesh import file_sha256, load_model
 from synth_data.objects.model import ObjectModel
-from tracking.runtime.network import NetConfig, TrackNet
+from synth_data.objects.render_mesh import RENDER_MESH_NAME, read_render_mesh, write_render_mesh
+from tracking.runtime.network import NetConfig, TrackNet, resolve_device
 
 CARD_NAME = "card.json"
 WEIGHTS_NAME = "weights.pt"
@@ -68,9 +75,55 @@ def resolve_mesh_source(source: str, folder: Path) -> str:
     return source
 
 
-def load_object_for_card(card: dict, folder: Path, mesh: str | None = None) -> ObjectModel:
-    """The object model a card was trained on (or ``mesh`` if given), checked against the card's sha256."""
+def render_mesh_entry(model: ObjectModel, folder: Path) -> dict:
+    """Write ``model`` as the folder's render mesh; returns the card's ``render_mesh`` entry (file names and
+    sha256s, sizes)."""
+    paths = write_render_mesh(model, folder)
+    ply = paths[-1]
+    return {"file": ply.name, "sha256": file_sha256(ply),
+            "textures": {p.name: file_sha256(p) for p in paths[:-1]},
+            "vertices": len(model.vertices), "faces": len(model.faces), "decimated": False, "units": "m",
+            "frame": "the source mesh's model frame (not recentred or reoriented)"}
+
+
+def store_render_mesh(folder: str | Path, mesh: str | None = None) -> dict:
+    """Add the render mesh to a model folder whose card has none (loaded from the card's source, or ``mesh``,
+    hash-checked) and record it in the card; returns the updated card."""
+    folder = Path(folder)
+    card = read_card(folder)
+    model = load_object_for_card({**card, "render_mesh": None}, folder, mesh)
+    card["render_mesh"] = render_mesh_entry(model, folder)
+    write_json(folder / CARD_NAME, card)
+    return card
+
+
+def _read_stored_mesh(card: dict, folder: Path) -> ObjectModel:
+    """The render mesh stored in a model folder, checked against the card's sha256s."""
+    entry = card["render_mesh"]
+    files = {entry.get("file", RENDER_MESH_NAME): entry.get("sha256"), **entry.get("textures", {})}
+    for name, sha in files.items():
+        path = folder / name
+        if not path.is_file():
+            raise InputError(f"{path}: the model's render mesh is missing; copy the whole model folder "
+                             f"(card.json names {', '.join(files)})")
+        if file_sha256(path) != sha:
+            raise InputError(f"{path}: its sha256 does not match {folder / CARD_NAME}; restore the model folder "
+                             "or retrain the model")
+    model = read_render_mesh(folder / entry.get("file", RENDER_MESH_NAME))
     spec = card["mesh"]
+    model.sha256 = spec["sha256"]  # the object's identity stays the source mesh's (data sets, scenes name it)
+    model.units, model.scale = spec.get("units", "m"), float(spec.get("scale", 1.0))
+    model.symmetric = bool(spec.get("symmetric", False))
+    model.info = {**model.info, "mesh_source": spec.get("source")}
+    return model
+
+
+def load_object_for_card(card: dict, folder: Path, mesh: str | None = None) -> ObjectModel:
+    """The object model a card was trained on: the folder's stored render mesh (hash-checked), else ``mesh`` if
+    given or the card's source mesh, checked against the card's sha256."""
+    spec = card["mesh"]
+    if mesh is None and card.get("render_mesh"):
+        return _read_stored_mesh(card, folder)
     source = mesh if mesh is not None else resolve_mesh_source(spec["source"], folder)
     model = load_model(source, units=spec.get("units_flag"), scale=spec.get("scale_flag"),
                        size=spec.get("size_flag"), symmetric=bool(spec.get("symmetric", False)))
@@ -81,8 +134,9 @@ def load_object_for_card(card: dict, folder: Path, mesh: str | None = None) -> O
     return model
 
 
-def load_tracker_model(folder: str | Path, mesh: str | None = None) -> TrackerModel:
-    """Read a model folder: card, object model (hash-checked) and network weights (CPU, eval mode)."""
+def load_tracker_model(folder: str | Path, mesh: str | None = None, device: str = "cpu") -> TrackerModel:
+    """Read a model folder: card, object model (hash-checked) and network weights (eval mode, on ``device``:
+    cpu, cuda or auto, see tracking.runtime.network.resolve_device)."""
     folder = Path(folder)
     card = read_card(folder)
     weights = folder / WEIGHTS_NAME
@@ -95,7 +149,7 @@ def load_tracker_model(folder: str | Path, mesh: str | None = None) -> TrackerMo
         net.load_state_dict({k: v.float() for k, v in state.items()})
     except Exception as exc:
         raise InputError(f"{weights}: cannot load the weights ({type(exc).__name__}: {exc})") from None
-    net.eval()
+    net.to(resolve_device(device)).eval()
     return TrackerModel(net=net, cfg=cfg, model=load_object_for_card(card, folder, mesh), card=card, folder=folder)
 
 

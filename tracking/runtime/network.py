@@ -91,6 +91,24 @@ def decode_output(t_norm: np.ndarray, r_norm: np.ndarray, cfg: NetConfig) -> tup
     return np.asarray(t_norm) * cfg.max_translation_m, np.asarray(r_norm) * cfg.max_rotation_rad
 
 
+DEVICES = ("auto", "cpu", "cuda")
+"""The ``--device`` choices: auto is CUDA when torch sees a CUDA device, else the CPU."""
+
+
+def resolve_device(name: str = "cpu") -> torch.device:
+    """The torch device for a ``--device`` value (InputError for cuda when torch sees no CUDA device)."""
+    from qgait.errors import InputError
+
+    if name not in DEVICES:
+        raise InputError(f"--device {name!r}: use one of {', '.join(DEVICES)}")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda: torch sees no CUDA device (a CPU-only torch build, or no GPU); "
+                         "use --device cpu or auto")
+    return torch.device(name)
+
+
 def count_parameters(net: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in net.parameters() if p.requires_grad)

@@ -60,6 +60,7 @@ class TrackerConfig:
     workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
     nominal_dt_s: float = 1 / 60
     threads: int = 1
+    device: str = "cpu"  # where the network runs: cpu, cuda, or auto (CUDA when torch sees one)
     icp: ICPConfig = field(default_factory=ICPConfig)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
@@ -89,7 +90,8 @@ class Tracker:
                  cfg: TrackerConfig = TrackerConfig(), mesh: str | None = None,
                  workspace: Workspace | None = None):
         self.cfg = cfg
-        self.tm = load_tracker_model(model_dir, mesh)
+        self.tm = load_tracker_model(model_dir, mesh, device=cfg.device)
+        self.device = next(self.tm.net.parameters()).device
         self.model = self.tm.model
         self.intrinsics = intrinsics
         self.workspace = workspace
@@ -202,7 +204,7 @@ class Tracker:
         T = np.eye(4)
         T[:3, 3] = [0.0, 0.0, 0.5] - self.centre
         render(self.model, T, Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32), light=self.light, nthreads=1)
-        x = torch.zeros((1, 4, self.tm.cfg.crop_px, self.tm.cfg.crop_px))
+        x = torch.zeros((1, 4, self.tm.cfg.crop_px, self.tm.cfg.crop_px), device=self.device)
         with torch.inference_mode():
             self.tm.net(x, x)
 
@@ -249,11 +251,11 @@ class Tracker:
         obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px)
         t1 = time.perf_counter()
         z_centre = (T[:3, :3] @ self.centre + T[:3, 3])[2]
-        x_ren = torch.from_numpy(encode_rgbd(ren.rgb, ren.depth, z_centre, self.model.diameter))
-        x_obs = torch.from_numpy(encode_rgbd(obs_rgb, obs_depth, z_centre, self.model.diameter))
+        x_ren = torch.from_numpy(encode_rgbd(ren.rgb, ren.depth, z_centre, self.model.diameter)).to(self.device)
+        x_obs = torch.from_numpy(encode_rgbd(obs_rgb, obs_depth, z_centre, self.model.diameter)).to(self.device)
         with torch.inference_mode():
             t_norm, r_norm = self.tm.net(x_ren, x_obs)
-        d_t, d_rot = decode_output(t_norm.numpy()[0], r_norm.numpy()[0], cfg)
+        d_t, d_rot = decode_output(t_norm.cpu().numpy()[0], r_norm.cpu().numpy()[0], cfg)
         t2 = time.perf_counter()
         timings["render"] = timings.get("render", 0.0) + (t1 - t0)
         timings["network"] = timings.get("network", 0.0) + (t2 - t1)
