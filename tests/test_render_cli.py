@@ -51,7 +51,7 @@ def bad_inputs(tmp: Path) -> dict[str, tuple[list[str], str]]:
         "config value type": (["--mesh", "cube", "--config", str(tmp / "badtype.toml"), "--preview", "1"],
                               "crop_px"),
         "missing config": (["--mesh", "cube", "--config", str(tmp / "none.toml"), "--preview", "1"], "none.toml"),
-        "nothing to do": (["--mesh", "cube"], "nothing to do"),
+        "nothing to do": (["--mesh", "cube", "--pairs", "0"], "nothing to do"),
         "negative pairs": (["--mesh", "cube", "--pairs", "-3"], "--pairs -3"),
     }
 
@@ -138,3 +138,55 @@ def test_preview_in_process_for_the_sphere_at_a_smaller_crop(tmp_path):
     img = cv2.imread(str(tmp_path / "preview.png"))
     assert img.shape == (22 + 2 * 130, 4 * 130, 3)  # tiles are shown at 128 px whatever the crop
     assert img[22:].std() > 10
+
+
+TETRA_OBJ = "v 0 0 0\nv 0.05 0 0\nv 0 0.05 0\nv 0 0 0.05\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+
+
+def test_only_mesh_makes_the_standard_set_in_data_stem_preview_first_and_resumes(tmp_path, monkeypatch, capsys):
+    """`render.py --mesh tetra.obj` as typed: data/tetra/ with the preview and the standard set (its size cut to 3
+    pairs by the environment variable), at the network's crop; a rerun keeps what is there."""
+    from synth_data.render import PREVIEW_PAIRS, STANDARD_CROP_PX, STANDARD_PAIRS_ENV
+    from tracking.runtime.network import NetConfig
+
+    assert NetConfig().crop_px == STANDARD_CROP_PX
+    (tmp_path / "tetra.obj").write_text(TETRA_OBJ)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv(STANDARD_PAIRS_ENV, "3")
+    assert run_cli(main, ["--mesh", "tetra.obj"]) == 0
+    out = tmp_path / "data" / "tetra"
+    assert sorted(p.name for p in out.iterdir()) == ["metadata.json", "preview.png", "preview_config.json",
+                                                      "shard_00000.npz"]
+    printed = capsys.readouterr().out
+    assert printed.index("preview.png") < printed.index("pairs: 3")  # the sheet first, then the pairs
+    assert "data/tetra" in printed and "tracking.train --mesh tetra.obj" in printed
+    meta = json.loads((out / "metadata.json").read_text())
+    assert meta["n_pairs"] == 3 and meta["pair_config"]["crop_px"] == STANDARD_CROP_PX
+    assert json.loads((out / "preview_config.json").read_text())["pairs"] == PREVIEW_PAIRS
+    kept = ("preview.png", "preview_config.json", "shard_00000.npz")
+    before = {name: (out / name).stat().st_mtime_ns for name in kept}
+    assert run_cli(main, ["--mesh", "tetra.obj"]) == 0  # a rerun: nothing made again
+    assert {name: (out / name).stat().st_mtime_ns for name in kept} == before
+
+
+def test_a_missing_mesh_is_said_before_any_other_complaint(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert run_cli(main, ["--mesh", "bunny.obj", "--crop", "5", "--pairs", "-1"]) == 2
+    check_stderr(capsys.readouterr().err, "bunny.obj: mesh file not found")
+    assert not (tmp_path / "data").exists()
+
+
+def test_a_bad_pair_count_in_the_environment_is_one_error(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("QGAIT_STANDARD_PAIRS", "lots")
+    assert run_cli(main, ["--mesh", "cube"]) == 2
+    check_stderr(capsys.readouterr().err, "QGAIT_STANDARD_PAIRS")
+
+
+def test_help_and_argument_errors_load_no_heavy_library():
+    code = ("import sys\nfrom qgait.errors import run_cli\nfrom synth_data.render import main\n"
+            "for argv in (['--help'], ['--mesh', 'cube', '--pairs', 'x']):\n"
+            "    try:\n        run_cli(main, argv)\n    except SystemExit:\n        pass\n"
+            "print([m for m in ('numpy', 'trimesh', 'open3d', 'numba', 'cv2', 'torch') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"

@@ -174,7 +174,67 @@ def test_out_that_is_a_file_is_refused(tmp_path, capsys):
 def test_unknown_or_malformed_flags_exit_2(tmp_path):
     for args in (["--mesh", "cube", "--out", str(tmp_path), "--epochs", "many"],
                  ["--mesh", "cube", "--out", str(tmp_path), "--colour", "red"],
-                 ["--mesh", "cube"]):
+                 ["--out", str(tmp_path)]):
         with pytest.raises(SystemExit) as info:
             main(args)
         assert info.value.code == 2
+
+
+# -------------------------------------------------------------------------- defaults: the card's commands as typed
+
+TETRA_OBJ = "v 0 0 0\nv 0.05 0 0\nv 0 0.05 0\nv 0 0 0.05\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+
+
+@pytest.mark.timeout(300)
+def test_only_mesh_trains_into_models_stem_from_data_stem(tmp_path, monkeypatch, capsys):
+    """`render.py --mesh tetra.obj` then `tracking.train --mesh tetra.obj`: the data set in data/tetra is found,
+    the model goes to models/tetra with its render mesh, and that folder loads copied where the mesh is not."""
+    from synth_data.render import main as render_main
+
+    (tmp_path / "tetra.obj").write_text(TETRA_OBJ)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("QGAIT_STANDARD_PAIRS", "12")
+    assert run_cli(render_main, ["--mesh", "tetra.obj", "--preview", "0", "--pairs", "12", "--crop", "64",
+                                 "--quiet"]) == 0
+    assert run_cli(main, ["--mesh", "tetra.obj", "--epochs", "1", "--steps", "2", "--batch", "4", "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "from data/tetra (pair shards) on cpu" in printed and "models/tetra" in printed
+    out = tmp_path / "models" / "tetra"
+    assert json.loads((out / "train_config.json").read_text())["data"] == "data/tetra"
+    card = json.loads((out / "card.json").read_text())
+    assert card["render_mesh"]["file"] == "render_mesh.ply" and card["render_mesh"]["faces"] == 4
+    elsewhere = tmp_path / "far" / "tetra"
+    shutil.copytree(out, elsewhere)
+    (tmp_path / "tetra.obj").unlink()  # the source mesh is gone: the folder's own mesh serves
+    tm = load_tracker_model(elsewhere)
+    assert tm.model.sha256 == card["mesh"]["sha256"] and tm.model.extents.max() == pytest.approx(0.05)
+
+
+def test_a_finished_model_in_the_default_folder_is_not_overwritten(tmp_path, monkeypatch, capsys):
+    shutil.copytree(ROOT / "models" / "cube", tmp_path / "models" / "cube")
+    monkeypatch.chdir(tmp_path)
+    before = {p.name: p.read_bytes() for p in (tmp_path / "models" / "cube").iterdir()}
+    assert run_cli(main, ["--mesh", "cube", "--quiet"]) == 2
+    lines = error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "models/cube: holds a trained model" in lines[0] and "--out" in lines[0]
+    assert {p.name: p.read_bytes() for p in (tmp_path / "models" / "cube").iterdir()} == before
+
+
+def test_device_cuda_without_a_gpu_is_one_error(tmp_path, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert run_cli(main, ["--mesh", "cube", "--device", "cuda", "--out", str(tmp_path / "m"), "--quiet"]) == 2
+    lines = error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and "--device cuda" in lines[0]
+    assert not (tmp_path / "m").exists()
+
+
+def test_help_and_argument_errors_load_no_heavy_library():
+    code = ("import sys\nfrom tracking.train import main\n"
+            "for argv in (['--help'], ['--mesh', 'cube', '--epochs', 'x'], ['--mesh', 'nope.obj']):\n"
+            "    try:\n        main(argv)\n    except BaseException:\n        pass\n"
+            "print([m for m in ('numpy', 'torch', 'trimesh', 'open3d', 'numba', 'cv2') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"

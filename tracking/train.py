@@ -1,5 +1,6 @@
-"""Train a tracker for one object on synthetic pairs (CPU).
+"""Train a tracker for one object on synthetic pairs (CPU, or a CUDA GPU with --device).
 
+    python -m tracking.train --mesh bunny.obj        # into models/bunny, from data/bunny when it exists
     python -m tracking.train --mesh cube --out models/cube
     python -m tracking.train --mesh ../shared/meshes/lm_duck/duck.ply --units mm --out models/lm_duck
     python -m tracking.train --data data/bunny_pairs --mesh bunny.obj --out models/bunny
@@ -9,7 +10,13 @@ On-the-fly mode renders fresh pairs in ``--workers`` background processes while 
 each chunk of pairs seeded from (seed, chunk index) so a run is reproducible and resumable; ``--data``
 trains from shards made by synth_data/render.py. Adam with a cosine learning-rate schedule, a held-out
 validation set drawn from a separate seed stream, a checkpoint every epoch, a log of train and
-validation loss (train_log.csv), the configuration used (train_config.json), and the model card.
+validation loss (train_log.csv), the configuration used (train_config.json), the model card, and the mesh the
+tracker renders (render_mesh.ply, so the folder works copied anywhere).
+
+Defaults: ``--out models/<mesh stem>``; ``--data data/<mesh stem>`` when that folder holds a data set (what
+``python synth_data/render.py --mesh MESH`` makes), else pairs on the fly; ``--device cpu`` (``auto``: CUDA when
+torch sees one; the device changes where the arithmetic runs, not the run's configuration, so a run may resume
+on another device). The arguments are parsed before torch, numpy or the renderer are imported.
 """
 
 from __future__ import annotations
@@ -25,19 +32,19 @@ import time
 from collections import deque
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-
-import cv2
-import numpy as np
-import torch
-from tqdm import tqdm
+from typing import TYPE_CHECKING
 
 from qgait.errors import InputError, run_cli
-from qgait.io import write_json
-from synth_data.objects.model import ObjectModel
-from synth_data.render import add_mesh_arguments, model_from_args
-from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
-from tracking.runtime.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME
-from tracking.runtime.network import NetConfig, TrackNet, count_parameters, encode_rgbd
+from synth_data.render import add_mesh_arguments, mesh_stem, model_from_args, require_mesh
+from tracking.runtime.resolve import CARD_NAME, WEIGHTS_NAME
+
+if TYPE_CHECKING:  # the heavy modules are imported where they are used, after the arguments are parsed
+    import numpy as np
+    import torch
+
+    from synth_data.objects.model import ObjectModel
+    from synth_data.training.pairs import PairConfig
+    from tracking.runtime.network import NetConfig, TrackNet
 
 VAL_STREAM = 1_000_000
 """Chunk indices from here on are the validation stream (never used for training)."""
@@ -68,12 +75,20 @@ _GEN: dict = {}
 
 def _init_generator(model: ObjectModel, pair_cfg: PairConfig, seed: int) -> None:
     """Per-process pair maker (render caches live in the process)."""
+    import torch
+
+    from synth_data.training.pairs import PairMaker
+
     torch.set_num_threads(1)
     _GEN["maker"] = PairMaker(model, pair_cfg, seed)
 
 
 def _make_chunk(job: tuple[int, int, int]) -> dict[str, np.ndarray]:
     """Pairs of chunk ``index`` (size, seed): stacked arrays, depth as uint16 tenths of a millimetre."""
+    import numpy as np
+
+    from synth_data.training.pairs import stack_pairs
+
     index, size, seed = job
     rng = np.random.default_rng([seed, index])
     return stack_pairs([_GEN["maker"].make(rng) for _ in range(size)])
@@ -82,6 +97,13 @@ def _make_chunk(job: tuple[int, int, int]) -> dict[str, np.ndarray]:
 def prepare_batch(chunk: dict[str, np.ndarray], idx: np.ndarray, model_centre: np.ndarray, diameter: float,
                   net_cfg: NetConfig) -> tuple[torch.Tensor, ...]:
     """Network inputs and normalized targets for pairs ``idx`` of a chunk (resampled to the net's crop)."""
+    import cv2
+    import numpy as np
+    import torch
+
+    from synth_data.training.pairs import unstack_depth
+    from tracking.runtime.network import encode_rgbd
+
     T_A = chunk["T_A"][idx].astype(np.float64)
     depth_centre = np.einsum("nij,j->ni", T_A[:, :3, :3], model_centre)[:, 2] + T_A[:, 2, 3]
     out = []
@@ -100,6 +122,8 @@ def prepare_batch(chunk: dict[str, np.ndarray], idx: np.ndarray, model_centre: n
 def load_shards(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm)."""
     import json
+
+    import numpy as np
 
     from synth_data.training.shards import read_npz
 
@@ -124,18 +148,23 @@ def take(arrays: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray
 
 def evaluate_net(net: TrackNet, val: dict[str, np.ndarray], centre: np.ndarray, diameter: float,
                  cfg: NetConfig) -> dict[str, float]:
-    """Validation loss and the mean translation (mm) and rotation (deg) error of the predicted correction."""
+    """Validation loss and the mean translation (mm) and rotation (deg) error of the predicted correction (on the
+    network's device)."""
+    import numpy as np
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    device = next(net.parameters()).device
     net.eval()
     losses, t_err, r_err = [], [], []
     with torch.inference_mode():
         for start in range(0, len(val["d_t"]), 128):
             idx = np.arange(start, min(start + 128, len(val["d_t"])))
             ren, obs, t, r = prepare_batch(val, idx, centre, diameter, cfg)
-            pt, pr = net(ren, obs)
+            pt, pr = net(ren.to(device), obs.to(device))
+            pt, pr = pt.cpu(), pr.cpu()
             losses.append(float(((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()) * len(idx))
             t_err.append(torch.linalg.norm((pt - t) * cfg.max_translation_m, dim=1).numpy())
-            from scipy.spatial.transform import Rotation
-
             R_pred = Rotation.from_rotvec((pr * cfg.max_rotation_rad).numpy())
             R_true = Rotation.from_rotvec((r * cfg.max_rotation_rad).numpy())
             r_err.append(np.degrees((R_pred * R_true.inv()).magnitude()))
@@ -173,6 +202,8 @@ class PairFeed:
 
     def batch(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A random batch of pairs."""
+        import numpy as np
+
         if self.fixed is not None:
             return take(self.fixed, rng.integers(0, len(self.fixed["d_t"]), self.cfg.batch))
         self._pull(block=not self.buffer)
@@ -204,6 +235,8 @@ def portable_source(source: str) -> str:
 def model_card(model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig, pair_cfg: PairConfig,
                cfg: TrainConfig, figures: dict, n_params: int) -> dict:
     """The model card written next to the weights."""
+    from tracking.runtime.model_card import CARD_FORMAT
+
     return {
         "format": CARD_FORMAT,
         "object": model.name,
@@ -239,8 +272,19 @@ def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:
 
 
 def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
-          mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True) -> dict:
-    """Train (or resume) a tracker for ``model`` into ``out``; returns the model card."""
+          mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True,
+          device: str = "cpu") -> dict:
+    """Train (or resume) a tracker for ``model`` into ``out`` on ``device`` (cpu, cuda, auto); returns the model
+    card. Step progress is a bar on a terminal only; every epoch prints one flushed line."""
+    import numpy as np
+    import torch
+
+    from qgait.io import write_json
+    from qgait.progress import on_terminal
+    from qgait.progress import progress as progress_bar
+    from tracking.runtime.network import TrackNet, resolve_device
+
+    dev = resolve_device(device)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     ckpt_path = out / "checkpoint.pt"
@@ -248,7 +292,7 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
                   "mesh": {"source": portable_source(model.source), "sha256": model.sha256,
                            "symmetric": model.symmetric, **mesh_flags},
                   "data": str(data) if data else None}
-    net = TrackNet(net_cfg)
+    net = TrackNet(net_cfg).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = cfg.epochs * cfg.steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: cosine_lr(step, total, cfg.lr, cfg.lr_min) / cfg.lr)
@@ -295,10 +339,11 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
             t0 = time.time()
             net.train()
             running = []
-            bar = tqdm(range(cfg.steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
-                       leave=False)
-            for _ in bar:
-                ren, obs, t, r = prepare_batch(feed.batch(rng), slice(None), centre, diameter, net_cfg)
+            bar = progress_bar(total=cfg.steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
+                               enabled=progress and on_terminal(), leave=False)
+            for _ in range(cfg.steps_per_epoch):
+                ren, obs, t, r = (x.to(dev) for x in prepare_batch(feed.batch(rng), slice(None), centre, diameter,
+                                                                    net_cfg))
                 pt, pr = net(ren, obs)
                 loss = ((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()
                 opt.zero_grad(set_to_none=True)
@@ -307,6 +352,8 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
                 sched.step()
                 running.append(loss.item())
                 bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}")
+                bar.update(1)
+            bar.close()
             epoch += 1
             elapsed += time.time() - t0
             row = {"epoch": epoch, "train_loss": float(np.mean(running)), **evaluate_net(net, val, centre, diameter,
@@ -330,7 +377,13 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
 def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig,
             pair_cfg: PairConfig, cfg: TrainConfig, log_rows: list[dict], chunks: int, data: Path | None,
             n_fixed: int | None) -> dict:
-    """Write the weights (float16) and the model card from a training log; returns the card."""
+    """Write the weights (float16), the model card and the render mesh from a training log; returns the card."""
+    import torch
+
+    from qgait.io import write_json
+    from tracking.runtime.model_card import render_mesh_entry
+    from tracking.runtime.network import count_parameters
+
     last = log_rows[-1]
     figures = {"training_time_s": last["elapsed_s"], "epochs_completed": last["epoch"],
                "final_train_loss": last["train_loss"], "val_loss": last["val_loss"],
@@ -339,9 +392,10 @@ def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_
                "pairs_rendered": chunks * cfg.chunk_pairs if data is None else n_fixed,
                "validation": "held-out pairs from a separate seed stream, never trained on"}
     tmp = out / (WEIGHTS_NAME + ".partial")
-    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, tmp)
+    torch.save({k: v.cpu().half() if v.is_floating_point() else v.cpu() for k, v in net.state_dict().items()}, tmp)
     os.replace(tmp, out / WEIGHTS_NAME)
     card = model_card(model, mesh_flags, net_cfg, pair_cfg, cfg, figures, count_parameters(net))
+    card["render_mesh"] = render_mesh_entry(model, out)
     write_json(out / CARD_NAME, card)
     return card
 
@@ -360,8 +414,13 @@ def build_parser() -> argparse.ArgumentParser:
     """The training CLI's arguments."""
     p = argparse.ArgumentParser(prog="python -m tracking.train", description=__doc__.split("\n\n")[0])
     add_mesh_arguments(p)
-    p.add_argument("--out", required=True, type=Path, help="model folder, e.g. models/cube")
-    p.add_argument("--data", type=Path, help="train from pair shards in this folder instead of on the fly")
+    p.add_argument("--out", type=Path, help="model folder (default models/<mesh stem>)")
+    p.add_argument("--data", type=Path, help="train from pair shards in this folder (default data/<mesh stem> when "
+                   "it holds a data set, as synth_data/render.py --mesh MESH makes) instead of on the fly")
+    p.add_argument("--on-the-fly", action="store_true", help="render pairs while training even if data/<mesh stem> "
+                   "exists")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu",
+                   help="where the network trains (default cpu; auto: CUDA when torch sees one)")
     p.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
     p.add_argument("--export", action="store_true",
                    help="write weights and card from the folder's latest checkpoint (a run stopped early)")
@@ -373,7 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--crop", type=int, help="network crop in pixels")
     p.add_argument("--seed", type=int)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no step progress (a bar, on a terminal only)")
     return p
 
 
@@ -384,6 +443,12 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
 
 def export_checkpoint(out: Path) -> dict:
     """Write weights.pt and card.json from the folder's latest checkpoint (a run stopped early)."""
+    import numpy as np
+    import torch
+
+    from synth_data.training.pairs import PairConfig
+    from tracking.runtime.network import NetConfig, TrackNet
+
     ckpt_path = out / "checkpoint.pt"
     if not ckpt_path.is_file():
         raise InputError(f"{ckpt_path}: no checkpoint to export")
@@ -410,6 +475,10 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     args = build_parser().parse_args(argv)
+    require_mesh(args.mesh)  # a missing mesh is the first thing said
+    stem = mesh_stem(args.mesh)
+    out_given = args.out is not None
+    args.out = args.out if out_given else Path("models") / stem
     if args.export:
         card = export_checkpoint(args.out)
         print(f"exported {args.out / WEIGHTS_NAME} after {card['training']['epochs_completed']} epochs")
@@ -425,6 +494,20 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError(f"--lr {args.lr} must be a positive learning rate, e.g. 1e-3")
     if args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out {args.out} exists and is not a folder; give a model folder, e.g. models/cube")
+    if args.data is not None and args.on_the_fly:
+        raise InputError("--data and --on-the-fly exclude each other; give one")
+    if args.data is None and not args.on_the_fly and (Path("data") / stem / "metadata.json").is_file():
+        args.data = Path("data") / stem
+    if (args.out / CARD_NAME).is_file() and not (args.out / "checkpoint.pt").exists() and not args.resume:
+        raise InputError(f"{args.out}: holds a trained model ({CARD_NAME}, no checkpoint); "
+                         + ("give --out DIR for the new one" if not out_given else "choose a new --out")
+                         + " or delete that folder first")
+    import numpy as np
+
+    from synth_data.training.pairs import PairConfig
+    from tracking.runtime.network import NetConfig, resolve_device
+
+    dev = resolve_device(args.device)
     cfg = replace(TrainConfig(), **overrides)
     net_cfg = NetConfig() if args.crop is None else NetConfig(crop_px=args.crop)
     if net_cfg.crop_px % 16:
@@ -435,11 +518,15 @@ def main(argv: list[str] | None = None) -> int:
     pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
                           max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
     mesh_flags = {"units_flag": args.units, "scale_flag": args.scale, "size_flag": args.size}
+    source = f"{args.data} (pair shards)" if args.data else "pairs rendered on the fly"
+    print(f"training {args.out} from {source} on {dev.type}: {cfg.epochs} epochs x {cfg.steps_per_epoch} steps "
+          f"of {cfg.batch}" + (" (resuming)" if args.resume else ""), flush=True)
     card = train(model, args.out, cfg, net_cfg, pair_cfg, mesh_flags, data=args.data, resume=args.resume,
-                 progress=not args.quiet)
+                 progress=not args.quiet, device=args.device)
     t = card["training"]
-    print(f"wrote {args.out / WEIGHTS_NAME} and {args.out / CARD_NAME}: {t['training_time_s'] / 60:.1f} min, "
-          f"validation {t['val_trans_mm']:.2f} mm / {t['val_rot_deg']:.2f} deg")
+    print(f"wrote {args.out / WEIGHTS_NAME}, {args.out / CARD_NAME} and {args.out / card['render_mesh']['file']}: "
+          f"{t['training_time_s'] / 60:.1f} min, validation {t['val_trans_mm']:.2f} mm / {t['val_rot_deg']:.2f} deg")
+    print(f"next: python -m tracking.run --object {args.out} ...  (or --model {args.out})")
     return 0
 
 

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from qgait.errors import InputError
 from qgait.io import json_round_trip, write_json
+from qgait.progress import progress as progress_bar
 from synth_data.objects.model import ObjectModel
 from synth_data.training.pairs import DRAWS, PairConfig, PairMaker, stack_pairs, unstack_depth
 from synth_data.training.shards import DEFLATE, read_npz, write_npz
@@ -107,7 +107,8 @@ def generate(model: ObjectModel, out: str | Path, spec: DatasetSpec, workers: in
                                                                                 strict=True))
             if not (out / name).exists()]
     done = spec.n_pairs - sum(j[1] for j in jobs)
-    bar = tqdm(total=spec.n_pairs, initial=done, unit="pair", desc=f"pairs {model.name}", disable=not progress)
+    bar = progress_bar(total=spec.n_pairs, initial=done, unit="pair", desc=f"pairs {model.name}",
+                       every=spec.shard_size, enabled=progress)  # a terminal's bar, else a line per shard
     if workers <= 1 or len(jobs) <= 1:
         _init_worker(model, spec.cfg, spec.seed)
         for job in jobs:

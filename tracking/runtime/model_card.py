@@ -25,9 +25,8 @@ from synth_data.objects.mesh import file_sha256, load_model
 from synth_data.objects.model import ObjectModel
 from synth_data.objects.render_mesh import RENDER_MESH_NAME, read_render_mesh, write_render_mesh
 from tracking.runtime.network import NetConfig, TrackNet, resolve_device
+from tracking.runtime.resolve import CARD_NAME, WEIGHTS_NAME
 
-CARD_NAME = "card.json"
-WEIGHTS_NAME = "weights.pt"
 CARD_FORMAT = "qgait-tracker/1"
 ROTATION_GAIN_LEARNT = 0.2
 """A network has learnt rotation when its validation rotation error is at least this fraction below the
