@@ -1,5 +1,6 @@
 """Run the tracker on a camera and print the rate, latency and tracking state live.
 
+    python -m tracking.run --camera sim --scene .cache/benchmark/cube --object cube
     python -m tracking.run --camera sim --scene .cache/benchmark/cube --model models/cube
     python -m tracking.run --camera playback rec.db3 --model models/cube --init registration
     python -m tracking.run --camera realsense --model models/cube --init pose.txt --record rec.db3
@@ -8,6 +9,10 @@ The first pose comes from the scene's ground truth (``--init gt``, sim only), a 
 in metres, whitespace-separated, or our pose log: its first row), or global registration in the
 depth image (``--init registration``). Outputs in ``--out`` (default runs/track/<time>): the pose log,
 ``stream_summary.json`` (rate, latency, stages, states) and ``run_config.json``.
+
+``--object NAME`` finds the model folder (tracking.runtime.resolve: models/NAME, a builtin, a mesh file);
+``--model DIR`` overrides it. The live line is redrawn on a terminal; elsewhere (a log file, a pipe) one line is
+printed every LOG_EVERY_FRAMES frames. The arguments are parsed before numpy, torch or the renderer load.
 """
 
 from __future__ import annotations
@@ -17,13 +22,19 @@ import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from qgait.errors import InputError, run_cli
-from qgait.io import write_json
-from tracking.runtime.stream import PoseStream
-from tracking.runtime.tracker import Tracker, TrackerConfig
+from qgait.progress import on_terminal
+from tracking.runtime.resolve import tracker_inputs
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from tracking.runtime.tracker import Tracker
+
+LOG_EVERY_FRAMES = 60
+"""Frames between two status lines when the output is not a terminal (one second of a 60 Hz camera)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,8 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", nargs="+", required=True, metavar="KIND",
                    help="sim | realsense | playback FILE")
     p.add_argument("--scene", type=Path, help="BOP scene folder (--camera sim)")
-    p.add_argument("--model", type=Path, required=True, help="model folder, e.g. models/cube")
-    p.add_argument("--mesh", help="mesh file, if not the one named in the model card")
+    p.add_argument("--object", help="model name (models/NAME, e.g. bunny), builtin or mesh file; see "
+                   "tracking.runtime.resolve")
+    p.add_argument("--model", type=Path, help="model folder, e.g. models/cube (overrides --object)")
+    p.add_argument("--mesh", help="mesh file, if not the one stored in the model folder")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu",
+                   help="where the network runs (default cpu; auto: CUDA when torch sees one)")
     p.add_argument("--init", default=None, help="gt | registration | FILE (default: gt for sim, else registration)")
     p.add_argument("--serial", help="RealSense serial number (--camera realsense)")
     p.add_argument("--record", type=Path, help="also record the camera stream to this .db3 (realsense)")
@@ -52,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def read_pose_file(path: Path) -> np.ndarray:
     """A 4x4 pose (metres) from a text matrix or the first row of a pose log (InputError when malformed)."""
+    import numpy as np
+
     if not path.is_file():
         raise InputError(f"--init {path}: pose file not found")
     text = path.read_text().strip()
@@ -108,9 +125,16 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError(f"--frames {args.frames}: give at least 1 frame (or leave it out for all)")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out {args.out} exists and is not a folder; give an output folder")
+    model_dir, mesh = tracker_inputs(args.object, args.model)
+    import numpy as np
+
+    from qgait.io import write_json
+    from tracking.runtime.stream import PoseStream
+    from tracking.runtime.tracker import Tracker, TrackerConfig
+
     cfg = TrackerConfig(use_icp=not args.no_icp, use_kalman=not args.no_kalman,
-                        use_photometric=not args.no_photometric)
-    tracker = Tracker(args.model, cfg=cfg, mesh=args.mesh)
+                        use_photometric=not args.no_photometric, device=args.device)
+    tracker = Tracker(model_dir, cfg=cfg, mesh=args.mesh or mesh)
     source, gt_pose = open_camera(args)
     init = args.init or ("gt" if gt_pose is not None else "registration")
     if init == "gt":
@@ -128,18 +152,20 @@ def main(argv: list[str] | None = None) -> int:
     viz = _rerun_logger(tracker, out / "track.rrd") if args.viz else None
     last_print = [0.0]
     t0 = time.perf_counter()
+    live = on_terminal(sys.stdout)
 
     def show(est) -> None:
         now = time.monotonic()
         if viz:
             viz(est)
-        if not args.quiet and now - last_print[0] > 0.5:
+        due = now - last_print[0] > 0.5 if live else stream.stats.frames % LOG_EVERY_FRAMES == 0
+        if not args.quiet and due:
             last_print[0] = now
             lat = np.asarray(stream.stats.latencies[-120:]) * 1000
             rate = stream.stats.frames / max(time.perf_counter() - t0, 1e-9)
-            print(f"\rframe {est.frame_index:6d}  {rate:6.1f} Hz  latency {np.median(lat) if lat.size else 0:5.1f} ms "
-                  f"(p99 {np.percentile(lat, 99) if lat.size else 0:5.1f})  {est.state:9s} score {est.score:4.2f}",
-                  end="", flush=True)
+            print(f"{chr(13) if live else ''}frame {est.frame_index:6d}  {rate:6.1f} Hz  latency "
+                  f"{np.median(lat) if lat.size else 0:5.1f} ms (p99 {np.percentile(lat, 99) if lat.size else 0:5.1f})"
+                  f"  {est.state:9s} score {est.score:4.2f}", end="" if live else "\n", flush=True)
 
     frames = source.frames()
     if args.frames is not None:
@@ -152,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     stats.wall_s = time.perf_counter() - t0
     summary = stats.summary()
     write_json(out / "stream_summary.json", summary)
-    print(f"\n{summary['frames']} frames, {summary['rate_hz']:.1f} Hz, latency median "
+    print(f"{chr(10) if live else ''}{summary['frames']} frames, {summary['rate_hz']:.1f} Hz, latency median "
           f"{summary['latency_ms_median'] or 0:.1f} ms p99 {summary['latency_ms_p99'] or 0:.1f} ms, states "
           f"{summary['states']}; wrote {out}")
     if stats.error:
