@@ -27,17 +27,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
-
-from qgait.errors import run_cli
-from qgait.io import write_json
-from synth_data.objects.mesh import load_model
-from synth_data.renderer.raycast import render
-from synth_data.scene import clutter
-from synth_data.sensor.intrinsics import D415_640x480
-from synth_data.training.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED, DatasetSpec, generate
-from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs
-from synth_data.training.shards import DEFLATE, write_npz
+from qgait.errors import run_cli  # the rest is imported where used, after the arguments are parsed
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 BUNNY = SHARED_MESHES / "stanford_bunny" / "stanford-bunny.obj"
@@ -61,6 +51,9 @@ class BenchConfig:
 def _generate_once(model, cfg: BenchConfig, seed: int) -> dict:
     """One generate() run into a fresh temporary folder: total seconds, and the steady pairs per second
     measured from the shard files' modification times once every worker has finished its first shard."""
+    from synth_data.training.dataset import DatasetSpec, generate
+    from synth_data.training.pairs import PairConfig
+
     n_shards = cfg.workers * cfg.shards_per_worker
     spec = DatasetSpec(n_pairs=n_shards * cfg.shard_size, seed=seed, shard_size=cfg.shard_size,
                        cfg=PairConfig(crop_px=cfg.crop_px))
@@ -78,6 +71,8 @@ def _generate_once(model, cfg: BenchConfig, seed: int) -> dict:
 
 def pair_rate(model, cfg: BenchConfig) -> dict:
     """Pairs per second of generate() for a model: steady (start-up excluded) and raw, medians of repeats."""
+    import numpy as np
+
     runs = [_generate_once(model, cfg, cfg.seed + r) for r in range(cfg.repeats)]
     return {"pairs_per_s": float(np.median([r["pairs_per_s"] for r in runs])),
             "raw_pairs_per_s": float(np.median([r["raw_pairs_per_s"] for r in runs])), "runs": runs}
@@ -100,6 +95,12 @@ def pair_cost(model, cfg: BenchConfig, n_pairs: int = 200) -> dict:
 
 def _pair_cost(model, cfg: BenchConfig, n_pairs: int) -> dict:
     """pair_cost with OpenCV's threads already set."""
+    import numpy as np
+
+    from synth_data.training.dataset import PAIR_SHARD_LEVEL, PAIR_SHARD_STORED
+    from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs
+    from synth_data.training.shards import write_npz
+
     maker = PairMaker(model, PairConfig(crop_px=cfg.crop_px), cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     for _ in range(20):
@@ -122,6 +123,12 @@ def _pair_cost(model, cfg: BenchConfig, n_pairs: int) -> dict:
 
 def frame_time(model, cfg: BenchConfig) -> dict:
     """Milliseconds for a 640 x 480 render of the model at 0.5 m before a textured plane (median)."""
+    import numpy as np
+
+    from synth_data.renderer.raycast import render
+    from synth_data.scene import clutter
+    from synth_data.sensor.intrinsics import D415_640x480
+
     rng = np.random.default_rng(cfg.seed)
     plane = clutter.textured_plane(clutter.random_texture(rng))
     centre, radius = model.bounding_sphere
@@ -168,6 +175,10 @@ def main(argv: list[str] | None = None) -> int:
                       seed=args.seed)
     if min(cfg.repeats, cfg.workers, cfg.frames, cfg.shard_size) < 1 or cfg.shards_per_worker < 2:
         raise InputError("need --repeats, --workers, --frames, --shard-size >= 1, --shards-per-worker >= 2")
+    from qgait.io import write_json
+    from synth_data.objects.mesh import load_model
+    from synth_data.training.shards import DEFLATE
+
     objects = {"cube": load_model("cube")}
     if not args.skip_bunny:
         if not BUNNY.is_file():

@@ -48,3 +48,25 @@ def test_a_subcommand_runs_its_module(capsys):
         main(["bench-planner", "--help"])
     assert exc.value.code == 0
     assert "control.bench" in capsys.readouterr().out
+
+
+LAZY = sorted(name for name, (module, _) in SUBCOMMANDS.items() if module.split(".")[0] in ("synth_data", "tracking"))
+
+
+@pytest.mark.parametrize("name", LAZY)
+def test_data_and_tracking_subcommands_parse_before_importing_heavy_libraries(name):
+    """`qgait SUB --help` and `qgait SUB --no-such-flag` answer without numpy, torch, trimesh, open3d, cv2 or scipy."""
+    code = ("import sys\nfrom qgait.cli import main\n"
+            f"for argv in (['{name}', '--help'], ['{name}', '--no-such-flag']):\n"
+            "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+            "print([m for m in ('numpy', 'torch', 'trimesh', 'open3d', 'cv2', 'scipy', 'matplotlib', 'numba') "
+            "if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_startup_bench_names_the_commands_users_type():
+    from qgait.startup_bench import module_form
+
+    assert module_form("render", "synth_data.render")[1:] == ["synth_data/render.py"]
+    assert module_form("hand", "hand.modelq.__main__")[1:] == ["-m", "hand.modelq"]

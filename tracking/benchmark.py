@@ -16,7 +16,8 @@ Columns: ADD and ADD-S AUC (percent, up to 0.1 m, YCB-Video VOCap), mean rotatio
 the sequence's perturbations of the frames in the second after each, up to the next one, that are lost
 or off by more than 10% of the diameter in ADD, ADD-S for a symmetric object), the tracker's rate (Hz,
 frames over the summed time of its update calls) and its p99 update latency (ms). Rates depend on the
-machine: the table says which.
+machine: the table says which. Progress: a bar per object on a terminal, else a line every PROGRESS_FRAMES frames.
+The arguments are parsed before numpy, the renderer or torch are imported.
 """
 
 from __future__ import annotations
@@ -29,20 +30,18 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from qgait.errors import InputError, run_cli
-from qgait.io import atomic_write_text, write_json
-from synth_data.bop import scene as bop
-from synth_data.objects.mesh import ObjectModel, load_model
-from synth_data.sensor.intrinsics import Intrinsics
-from tracking import evaluate
-from tracking.evaluate import PoseTracker, TrackerEstimate
-from tracking.offline import scoring
-from tracking.offline.scoring import EvalConfig
-from tracking.runtime.frame import Frame
+from tracking import evaluate  # light: it imports its own heavy modules where they are used
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from synth_data.objects.model import ObjectModel
+    from tracking.evaluate import PoseTracker, TrackerEstimate
+    from tracking.offline.scoring import EvalConfig
+    from tracking.runtime.frame import Frame
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -51,6 +50,8 @@ DEFAULT_OUT = REPO / "runs" / "bench"
 DEFAULT_FRAMES = 600
 RECOVERY_WINDOW_S = 1.0
 """How long after a perturbation lost frames are counted."""
+PROGRESS_FRAMES = 100
+"""Frames between two progress lines of a scored object when the output is not a terminal."""
 
 BENCHMARK_OBJECTS: dict[str, dict[str, Any]] = {
     "cube": {"mesh": "cube", "units": None, "size": None, "symmetric": False, "seed": 101},
@@ -71,6 +72,8 @@ def load_benchmark_model(name: str) -> ObjectModel:
     """The ObjectModel of a benchmark object, loaded with the flags of BENCHMARK_OBJECTS (InputError if unknown)."""
     if name not in BENCHMARK_OBJECTS:
         raise InputError(f"unknown benchmark object {name!r}; known: {', '.join(BENCHMARK_OBJECTS)}")
+    from synth_data.objects.mesh import load_model
+
     spec = BENCHMARK_OBJECTS[name]
     return load_model(spec["mesh"], units=spec["units"], size=spec["size"], symmetric=spec["symmetric"])
 
@@ -123,6 +126,11 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
 def camera_frame(frame: Any) -> Frame:
     """The tracker's Frame (tracking.runtime.frame: index, t, rgb, depth, intrinsics) of an evaluator's scene frame
     (index, timestamp_s, rgb, depth_m, K); a frame that already is one is returned as it is."""
+    import numpy as np
+
+    from synth_data.sensor.intrinsics import Intrinsics
+    from tracking.runtime.frame import Frame
+
     if hasattr(frame, "intrinsics"):
         return frame  # type: ignore[return-value]
     h, w = frame.rgb.shape[:2]
@@ -133,16 +141,18 @@ def camera_frame(frame: Any) -> Frame:
 
 class TimedTracker:
     """A PoseTracker that hands the wrapped tracker camera frames (tracking.runtime.frame.Frame) and records the wall
-    time (s) of each of its update() calls."""
+    time (s) of each of its update() calls; ``progress`` (qgait.progress) counts the frames."""
 
-    def __init__(self, tracker: PoseTracker):
-        self.tracker = tracker
+    def __init__(self, tracker: PoseTracker, progress: Any = None):
+        self.tracker, self.progress = tracker, progress
         self.update_s: list[float] = []
         self.stages: dict[str, list[float]] = {}  # the tracker's own per-stage times (s), where it reports them
 
     def init(self, frame: Frame, T_cam_obj: np.ndarray) -> None:
         """Start the wrapped tracker (not timed)."""
         self.tracker.init(camera_frame(frame), T_cam_obj)
+        if self.progress is not None:
+            self.progress.update(1)
 
     def update(self, frame: Frame) -> TrackerEstimate:
         """The wrapped tracker's estimate for one frame, timed."""
@@ -152,6 +162,8 @@ class TimedTracker:
         self.update_s.append(time.perf_counter() - t0)
         for stage, seconds in (getattr(est, "timings", None) or {}).items():
             self.stages.setdefault(stage, []).append(seconds)
+        if self.progress is not None:
+            self.progress.update(1)
         return est
 
 
@@ -159,6 +171,7 @@ def network_inference_ms(model_dir: Path, repeats: int = 300, threads: int = 1) 
     """Median and p99 time (ms) of the bare network forward pass on one pair of crops (``threads`` torch
     threads, after a warm-up): what the issue's 3 ms inference target is about, without cropping,
     rendering or encoding."""
+    import numpy as np
     import torch
 
     from tracking.runtime.model_card import load_tracker_model
@@ -185,6 +198,8 @@ def network_inference_ms(model_dir: Path, repeats: int = 300, threads: int = 1) 
 def perturbation_starts(scene_dir: Path) -> list[int]:
     """First frames of the perturbation events in the scene's sequence_meta.json ([] if it has none); scene_dir
     may be the sequence's dataset folder."""
+    from synth_data.bop import scene as bop
+
     path = bop.scene_folder(scene_dir) / "sequence_meta.json"
     if not path.is_file():
         return []
@@ -195,6 +210,8 @@ def perturbation_starts(scene_dir: Path) -> list[int]:
 def frames_lost_after(frames: np.ndarray, failed: np.ndarray, starts: list[int], window: int) -> list[int]:
     """Per perturbation starting at frame s: how many frames in [s, s + window), cut at the next start,
     are failed (bool per frame, image ids in ``frames``)."""
+    import numpy as np
+
     out = []
     for j, s in enumerate(starts):
         end = min(s + window, starts[j + 1] if j + 1 < len(starts) else s + window)
@@ -205,13 +222,26 @@ def frames_lost_after(frames: np.ndarray, failed: np.ndarray, starts: list[int],
 def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalConfig | None = None) -> dict:
     """Run a tracker over a benchmark scene and score it; returns the table row (and writes poses.csv and
     per_frame.csv to out_dir)."""
+    import numpy as np
+
+    from qgait.io import atomic_write_text
+    from qgait.progress import progress
+    from synth_data.bop import scene as bop
+    from tracking.offline import scoring
+    from tracking.offline.scoring import EvalConfig
+
     cfg = cfg or EvalConfig()
     scene = bop.read_scene(scene_dir)
     obj_id = scoring.choose_obj_id(scene, cfg.obj_id)
     model = scoring.load_object_points(scene, obj_id, cfg)
-    timed = TimedTracker(tracker)
+    bar = progress(total=len(scoring.frames_of_object(scene, obj_id)), desc=f"{out_dir.name} tracking",
+                   unit="frame", every=PROGRESS_FRAMES, leave=False)
+    timed = TimedTracker(tracker, bar)
     out_dir.mkdir(parents=True, exist_ok=True)
-    records = evaluate.run_tracker_on_scene(timed, scene, obj_id, out_dir / "poses.csv", cfg.fps)
+    try:
+        records = evaluate.run_tracker_on_scene(timed, scene, obj_id, out_dir / "poses.csv", cfg.fps)
+    finally:
+        bar.close()
     estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
     pf = scoring.score_estimates(scene, obj_id, model, estimates, cfg)
     m = scoring.summarize(pf, model, scene.width or 640, cfg)
@@ -309,7 +339,10 @@ def same_stages(a: PoseTracker, b: PoseTracker) -> bool:
 def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = None,
         out: Path = DEFAULT_OUT, ablation: bool = False) -> dict:
     """Score every object's shipped tracker on its benchmark sequence; print the table, write out/tracker.json."""
+    from qgait.io import write_json
+    from synth_data.bop import scene as bop
     from synth_data.bop.sequence import is_complete
+    from tracking.offline.scoring import EvalConfig
 
     rows, skipped, ablation_rows = {}, {}, {}
     if not models.is_dir():

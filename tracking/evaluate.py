@@ -11,7 +11,9 @@ frame from the first ground-truth pose (``run_tracker_on_scene``), logs its pose
 The scoring (errors as bop_toolkit defines them, over the point set ``--points`` names) is
 tracking.offline.scoring's. Outputs in OUT: ``per_frame.csv`` (errors per frame), ``summary.json`` (all metrics,
 the configuration, the inputs' paths, the point set) and ``plots/{errors_over_time,accuracy_curves,trajectory}.png``;
-a table is printed. A bad input gives one ``error:`` line and exit code 2.
+a table is printed. A bad input gives one ``error:`` line and exit code 2. ``--object NAME`` runs the model folder
+that name resolves to (tracking.runtime.resolve, e.g. ``--object duck``). The arguments are parsed before numpy,
+scipy and matplotlib are imported.
 """
 
 from __future__ import annotations
@@ -21,33 +23,15 @@ import dataclasses
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-import numpy as np
+if TYPE_CHECKING:  # imported where used, so that --help and argument errors answer at once
+    import numpy as np
 
-from qgait.io import atomic_write_text, write_json
-from synth_data.bop import scene as bop
-from synth_data.bop.scene import BopFormatError, BopScene
-from synth_data.sensor.intrinsics import Intrinsics
-from tracking.offline import plots
-from tracking.offline.poselog import PoseLogWriter, PoseRecord
-from tracking.offline.scoring import (
-    POINT_SETS,
-    EvalConfig,
-    EvalInputError,
-    check_config,
-    choose_obj_id,
-    first_gt_pose,
-    frames_of_object,
-    load_config,
-    load_estimates,
-    load_object_points,
-    per_frame_csv,
-    score_estimates,
-    summarize,
-    summary_table,
-)
-from tracking.runtime.frame import Frame
+    from synth_data.bop.scene import BopScene
+    from tracking.offline.poselog import PoseRecord
+    from tracking.offline.scoring import EvalConfig
+    from tracking.runtime.frame import Frame
 
 # ------------------------------------------------------------------------------------------ tracker run
 
@@ -69,6 +53,13 @@ class PoseTracker(Protocol):
 
 def scene_frames(scene: BopScene, im_ids: list[int], fps: float) -> Iterator[Frame]:
     """The scene's frames (RGB, depth if present) in im_ids order; EvalInputError for a missing image."""
+    import numpy as np
+
+    from synth_data.bop import scene as bop
+    from synth_data.sensor.intrinsics import Intrinsics
+    from tracking.offline.scoring import EvalInputError
+    from tracking.runtime.frame import Frame
+
     for im_id in im_ids:
         rgb_path = scene.rgb_path(im_id)
         if rgb_path is None:
@@ -92,6 +83,11 @@ def run_tracker_on_scene(
     The first frame is init()'s and is logged at the ground-truth pose with state "tracking"; each
     later frame's update() is logged. Returns the records and writes them to log_path (pose log).
     """
+    import numpy as np
+
+    from tracking.offline.poselog import PoseLogWriter, PoseRecord
+    from tracking.offline.scoring import first_gt_pose, frames_of_object
+
     im_ids = frames_of_object(scene, obj_id)
     records = []
     with PoseLogWriter(log_path) as log:
@@ -110,6 +106,8 @@ def run_tracker_on_scene(
 
 def make_tracker(model_dir: Path) -> PoseTracker:
     """tracking.runtime.tracker.Tracker.from_model_dir(model_dir), imported lazily; EvalInputError if unavailable."""
+    from tracking.offline.scoring import EvalInputError
+
     if not model_dir.is_dir():
         raise EvalInputError(f"{model_dir}: model folder not found (expected models/<object>/)")
     try:
@@ -128,6 +126,21 @@ def evaluate(
     scene_dir: Path, out_dir: Path, cfg: EvalConfig, poses: Path | None = None, model_dir: Path | None = None
 ) -> dict[str, Any]:
     """Score poses (file, or a tracker run from model_dir) on a scene; write outputs; return the summary."""
+    from qgait.io import atomic_write_text, write_json
+    from synth_data.bop import scene as bop
+    from tracking.offline import plots
+    from tracking.offline.scoring import (
+        EvalInputError,
+        check_config,
+        choose_obj_id,
+        frames_of_object,
+        load_estimates,
+        load_object_points,
+        per_frame_csv,
+        score_estimates,
+        summarize,
+    )
+
     if out_dir.exists() and not out_dir.is_dir():
         raise EvalInputError(f"{out_dir}: exists and is not a folder; choose another --out")
     check_config(cfg)
@@ -206,16 +219,30 @@ def main(argv: list[str] | None = None) -> int:
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--poses", type=Path, help="BOP results CSV or pose log to score")
     src.add_argument("--model", type=Path, help="tracker model folder (models/<object>) to run and score")
+    src.add_argument("--object", help="the model folder this name resolves to (models/NAME, e.g. duck), to run and "
+                     "score")
     ap.add_argument("--out", type=Path, required=True, help="output folder")
     ap.add_argument("--obj-id", type=int, help="object id to score (default: the scene's only object)")
     ap.add_argument("--scene-id", type=int, help="scene id of the BOP results rows to use")
     ap.add_argument("--fps", type=float, help="frame rate for timestamps (default 60)")
-    ap.add_argument("--points", choices=POINT_SETS,
+    ap.add_argument("--points",  # checked with the rest of the configuration (scoring.check_config)
                     help="ADD/ADD-S points: vertices (BOP, default), file (YCB-Video points.xyz), surface samples")
     ap.add_argument("--points-file", help="x y z per line, for --points file")
     ap.add_argument("--points-units", choices=["m", "cm", "mm"], help="units of --points-file (default m)")
     ap.add_argument("--config", type=Path, help="TOML file with EvalConfig keys")
     args = ap.parse_args(argv)
+    from qgait.errors import InputError
+    from synth_data.bop.scene import BopFormatError
+    from tracking.offline.scoring import EvalConfig, load_config, summary_table
+
+    if args.object is not None:
+        from tracking.runtime.resolve import tracker_inputs
+
+        try:
+            args.model = tracker_inputs(args.object, None)[0]
+        except InputError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     try:
         cfg = load_config(args.config) if args.config else EvalConfig()
         for key in ("obj_id", "scene_id", "fps", "points", "points_file", "points_units"):

@@ -28,15 +28,14 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from qgait.errors import run_cli
-from tracking.cameras.base import CameraError
-from tracking.cameras.realsense import _rs, check_recording_path
-from tracking.cameras.scene import SceneCamera
-from tracking.runtime.frame import Frame
+
+if TYPE_CHECKING:  # imported where used: --help and argument errors answer before numpy and librealsense load
+    import numpy as np
+
+    from tracking.runtime.frame import Frame
 
 MAX_Z16 = 65535
 """Largest depth value a Z16 pixel holds, in depth units."""
@@ -54,6 +53,10 @@ class RecordConfig:
 
 def depth_to_z16(depth_m: np.ndarray, depth_units: float, where: str = "depth") -> np.ndarray:
     """Depth (H, W) in metres (0, NaN, inf or negative: no return) as uint16 in units of depth_units m."""
+    import numpy as np
+
+    from tracking.cameras.base import CameraError
+
     d = np.asarray(depth_m, dtype=np.float64)
     units = np.where(np.isfinite(d) & (d > 0), d / depth_units, 0.0)
     top = float(units.max(initial=0.0))
@@ -68,6 +71,8 @@ class _SoftwareCamera:
     ``rs.recorder`` wrapping it, kept alive here: the bag is finished when it is destroyed)."""
 
     def __init__(self, frame: Frame, depth_units: float, fps: int, name: str, serial: str) -> None:
+        from tracking.cameras.realsense import _rs
+
         rs = self.rs = _rs()
         h, w = frame.depth.shape
         self.size = (w, h)
@@ -113,6 +118,10 @@ class _SoftwareCamera:
 
     def push(self, frame: Frame) -> None:
         """Push one Frame as a depth and a colour software frame (timestamp ms, global time domain)."""
+        import numpy as np
+
+        from tracking.cameras.base import CameraError
+
         rs = self.rs
         where = f"frame {frame.index}"
         if (frame.depth.shape[1], frame.depth.shape[0]) != self.size or frame.rgb.shape != (*frame.depth.shape, 3):
@@ -144,6 +153,9 @@ def record_frames(frames: Iterable[Frame], path: str | Path, depth_units: float 
     ``Frame.t`` in wall time (for real-time playback). Written to a temporary name, then renamed; a
     CameraError (nothing written) for a bad path, no frames, or frames of different sizes.
     """
+    from tracking.cameras.base import CameraError
+    from tracking.cameras.realsense import _rs, check_recording_path
+
     path = check_recording_path(path)
     if depth_units <= 0:
         raise CameraError(f"depth units {depth_units}: must be positive (metres per Z16 step)")
@@ -210,13 +222,24 @@ def main(argv: list[str] | None = None) -> int:
                                                         {f.name for f in dataclasses.fields(RecordConfig)}))
     cli = {k: getattr(args, k) for k in ("rate_hz", "depth_units", "compress", "pace") if getattr(args, k) is not None}
     cfg = dataclasses.replace(cfg, **cli)
-    from tqdm import tqdm
+    from qgait.progress import progress
+    from tracking.cameras.realsense import _rs, check_recording_path
+    from tracking.cameras.scene import SceneCamera
 
     out = check_recording_path(args.out)
     cam = SceneCamera(args.scene, rate_hz=cfg.rate_hz)
-    n = record_frames(tqdm(cam.frames(), total=len(cam.im_ids), desc="recording", unit="frame"), out,
-                      depth_units=cfg.depth_units, fps=max(1, round(cfg.rate_hz)), compress=cfg.compress,
-                      pace=cfg.pace)
+    bar = progress(total=len(cam.im_ids), desc="recording", unit="frame", every=100)
+
+    def counted(frames):
+        for frame in frames:
+            yield frame
+            bar.update(1)
+
+    try:
+        n = record_frames(counted(cam.frames()), out, depth_units=cfg.depth_units, fps=max(1, round(cfg.rate_hz)),
+                          compress=cfg.compress, pace=cfg.pace)
+    finally:
+        bar.close()
     info = {"config": dataclasses.asdict(cfg), "scene": str(args.scene), "frames": n,
             "format": "ROS 2 bag, SQLite3 (.db3), written by librealsense " + _rs().__version__}
     from qgait.io import atomic_write_text
