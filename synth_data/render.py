@@ -27,7 +27,7 @@ if __package__ in (None, ""):  # run as a script: make the project importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 # light imports only: the arguments are parsed (and --help answered) before numpy, trimesh or the renderer load
-from qgait.errors import InputError, run_cli  # noqa: E402
+from qgait.errors import InputError, Interrupted, run_cli  # noqa: E402
 
 STANDARD_PAIRS = 40_000
 """Pairs in the standard training set (about 6 passes of tracking.train's default 14 x 300 steps of 64)."""
@@ -136,8 +136,9 @@ def main(argv: list[str] | None = None) -> int:
         raise InputError(f"--crop {args.crop} must be between 16 and 512 pixels")
     if args.out is None:
         args.out = Path("data") / (mesh_stem(args.mesh) + ("_sequence" if args.sequence else ""))
-    if args.out.exists() and not args.out.is_dir():
-        raise InputError(f"--out {args.out} exists and is not a folder")
+    from qgait import validate
+
+    validate.output_folder(args.out)
     if not args.sequence and not args.pairs and not args.preview:
         raise InputError("nothing to do: give --pairs N, --preview N or --sequence (or only --mesh for the "
                          "standard training set)")
@@ -145,7 +146,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.sequence:
         from synth_data.bop.sequence import sequence_from_args
 
-        sequence_from_args(model, args)
+        try:
+            sequence_from_args(model, args)
+        except KeyboardInterrupt:
+            raise Interrupted(f"the frames already written to {args.out} are kept; run the same command again "
+                              "to finish the sequence") from None
         return 0
     cfg = pair_config(args, STANDARD_CROP_PX if standard else None)
     if args.shard_size < 1 and args.pairs:
@@ -156,7 +161,11 @@ def main(argv: list[str] | None = None) -> int:
         from synth_data.training.dataset import DatasetSpec, generate
 
         spec = DatasetSpec(n_pairs=args.pairs, seed=args.seed, shard_size=args.shard_size, cfg=cfg)
-        meta = generate(model, args.out, spec, workers=args.workers, progress=not args.quiet)
+        try:
+            meta = generate(model, args.out, spec, workers=args.workers, progress=not args.quiet)
+        except KeyboardInterrupt:
+            raise Interrupted(f"the finished shards in {args.out} are kept; run the same command again to make "
+                              "the rest") from None
         print(f"pairs: {args.pairs} in {args.out}/ ({len(meta['shards'])} shards shard_NNNNN.npz, "
               f"{args.out / 'metadata.json'})")
         if standard:

@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from qgait import validate
 from qgait.errors import InputError, run_cli
 from tracking import evaluate  # light: it imports its own heavy modules where they are used
 
@@ -104,6 +105,7 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
 
     if frames < 1:
         raise InputError(f"--frames {frames} must be at least 1")
+    validate.output_folder(cache, "--cache")
     status = {}
     for name in _objects(objects):
         seed = BENCHMARK_OBJECTS[name]["seed"]
@@ -347,6 +349,7 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
     rows, skipped, ablation_rows = {}, {}, {}
     if not models.is_dir():
         raise InputError(f"--models {models}: folder not found (expected models/<object>/ folders)")
+    validate.output_folder(out)
     for name in _objects(objects):
         scene, model_dir = cache / name, models / name
         if not is_complete(scene):
@@ -371,6 +374,9 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
         except bop.BopFormatError as e:
             raise InputError(str(e)) from None
         print(f"{name}: scored", file=sys.stderr)
+    if not rows:
+        why = "; ".join(f"{name}: {reason}" for name, reason in skipped.items())
+        raise InputError(f"nothing to score, every object was skipped ({why}); nothing written to {out}")
     report = {
         "objects": rows,
         "ablation": ablation_rows,

@@ -52,7 +52,8 @@ class PoseTracker(Protocol):
 
 
 def scene_frames(scene: BopScene, im_ids: list[int], fps: float) -> Iterator[Frame]:
-    """The scene's frames (RGB, depth if present) in im_ids order; EvalInputError for a missing image."""
+    """The scene's frames (RGB, depth if present) in im_ids order; EvalInputError for a missing image or a depth
+    image of another size than its colour image."""
     import numpy as np
 
     from synth_data.bop import scene as bop
@@ -72,6 +73,9 @@ def scene_frames(scene: BopScene, im_ids: list[int], fps: float) -> Iterator[Fra
         h, w = rgb.shape[:2]
         depth_path = scene.depth_path(im_id)
         depth = bop.read_depth(depth_path, cam.depth_scale) if depth_path else np.zeros((h, w), np.float32)
+        if depth.shape != (h, w):
+            raise EvalInputError(f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]} but the colour image "
+                                 f"{rgb_path.parent.name}/{rgb_path.name} is {w}x{h}; depth must be aligned to colour")
         yield Frame(index=im_id, t=im_id / fps, rgb=rgb, depth=depth, intrinsics=Intrinsics.from_K(cam.K, w, h))
 
 
@@ -126,12 +130,14 @@ def evaluate(
     scene_dir: Path, out_dir: Path, cfg: EvalConfig, poses: Path | None = None, model_dir: Path | None = None
 ) -> dict[str, Any]:
     """Score poses (file, or a tracker run from model_dir) on a scene; write outputs; return the summary."""
+    from qgait import validate
     from qgait.io import atomic_write_text, write_json
     from synth_data.bop import scene as bop
     from tracking.offline import plots
     from tracking.offline.scoring import (
         EvalInputError,
         check_config,
+        check_image_sizes,
         choose_obj_id,
         frames_of_object,
         load_estimates,
@@ -141,8 +147,7 @@ def evaluate(
         summarize,
     )
 
-    if out_dir.exists() and not out_dir.is_dir():
-        raise EvalInputError(f"{out_dir}: exists and is not a folder; choose another --out")
+    validate.output_folder(out_dir)
     check_config(cfg)
     scene = bop.read_scene(scene_dir)
     obj_id = choose_obj_id(scene, cfg.obj_id)
@@ -152,13 +157,13 @@ def evaluate(
     else:
         if not model_dir.is_dir():
             raise EvalInputError(f"{model_dir}: model folder not found (expected models/<object>/)")
-        for im_id in frames_of_object(scene, obj_id):
-            if scene.rgb_path(im_id) is None:
-                raise EvalInputError(
-                    f"{scene.path / 'rgb' / bop.image_name(im_id)}: image {im_id} not found "
-                    "(a tracker run needs every annotated frame's image)"
-                )
+        check_image_sizes(scene, frames_of_object(scene, obj_id))
         tracker = make_tracker(model_dir)
+        card = getattr(getattr(tracker, "tm", None), "card", None)
+        if card is not None:
+            from tracking.runtime.model_card import check_scene_object
+
+            check_scene_object(card, model_dir, scene_dir)
         poses, kind = out_dir / "poses.csv", "poselog (tracker run)"
         records = run_tracker_on_scene(tracker, scene, obj_id, poses, cfg.fps)
         estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
@@ -231,8 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--points-units", choices=["m", "cm", "mm"], help="units of --points-file (default m)")
     ap.add_argument("--config", type=Path, help="TOML file with EvalConfig keys")
     args = ap.parse_args(argv)
-    from qgait.errors import InputError
-    from synth_data.bop.scene import BopFormatError
+    from qgait.errors import InputError, one_line
     from tracking.offline.scoring import EvalConfig, load_config, summary_table
 
     if args.object is not None:
@@ -241,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             args.model = tracker_inputs(args.object, None)[0]
         except InputError as e:
-            print(f"error: {e}", file=sys.stderr)
+            print(f"error: {one_line(e)}", file=sys.stderr)
             return 2
     try:
         cfg = load_config(args.config) if args.config else EvalConfig()
@@ -251,8 +255,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.points_file is not None and args.points is None:
             cfg.points = "file"
         summary = evaluate(args.scene, args.out, cfg, poses=args.poses, model_dir=args.model)
-    except BopFormatError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except InputError as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
         return 2
     print(summary_table(summary["metrics"]))
     print(f"wrote {args.out}/per_frame.csv, summary.json, plots/")

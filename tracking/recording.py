@@ -153,6 +153,7 @@ def record_frames(frames: Iterable[Frame], path: str | Path, depth_units: float 
     ``Frame.t`` in wall time (for real-time playback). Written to a temporary name, then renamed; a
     CameraError (nothing written) for a bad path, no frames, or frames of different sizes.
     """
+    from qgait.io import commit
     from tracking.cameras.base import CameraError
     from tracking.cameras.realsense import _rs, check_recording_path
 
@@ -182,7 +183,7 @@ def record_frames(frames: Iterable[Frame], path: str | Path, depth_units: float 
         cam.stop()
         cam = None
         gc.collect()  # the recorder (held by cam) writes and closes the bag when it is destroyed
-        os.replace(tmp, path)
+        commit(tmp, path)
     except BaseException:
         cam = None
         gc.collect()
