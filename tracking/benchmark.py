@@ -32,7 +32,6 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from qgait import validate
 from qgait.errors import InputError, run_cli
 from tracking import evaluate  # light: it imports its own heavy modules where they are used
 
@@ -105,6 +104,8 @@ def make(cache: Path = DEFAULT_CACHE, frames: int = DEFAULT_FRAMES, workers: int
 
     if frames < 1:
         raise InputError(f"--frames {frames} must be at least 1")
+    from qgait import validate
+
     validate.output_folder(cache, "--cache")
     status = {}
     for name in _objects(objects):
@@ -349,6 +350,8 @@ def run(models: Path, cache: Path = DEFAULT_CACHE, objects: list[str] | None = N
     rows, skipped, ablation_rows = {}, {}, {}
     if not models.is_dir():
         raise InputError(f"--models {models}: folder not found (expected models/<object>/ folders)")
+    from qgait import validate
+
     validate.output_folder(out)
     for name in _objects(objects):
         scene, model_dir = cache / name, models / name
