@@ -5,6 +5,7 @@ error line."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -14,11 +15,12 @@ from pathlib import Path
 import pytest
 
 from qgait.errors import InputError, run_cli
+from qgait.validate import sha256_file
 from synth_data.objects.mesh import load_model
 from synth_data.render import main
 from synth_data.training.dataset import META_NAME, PENDING_NAME, DatasetSpec, generate, iter_pairs
 from synth_data.training.pairs import PairConfig
-from synth_data.training.ray_render import FAULT_ENV, Store, begin, finish, render_shard
+from synth_data.training.ray_render import FAULT_ENV, Store, begin, finish, record, render_shard
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = DatasetSpec(n_pairs=10, seed=3, shard_size=4, cfg=PairConfig(crop_px=32))
@@ -86,12 +88,16 @@ def test_on_a_remote_store_files_arrive_whole_and_metadata_comes_last(tmp_path):
     try:
         meta, jobs = begin(store, cube, spec)
         assert [j[0] for j in jobs] == [0, 1] and store.names() == {PENDING_NAME}
-        render_shard(url, *jobs[0], cube, spec.cfg, spec.seed)
+        render_shard(url, *jobs[0], cube, spec.cfg, spec.seed)  # a run stopped before it recorded the hash
         assert store.names() == {PENDING_NAME, "shard_00000.npz"}  # no metadata.json: not a whole set yet
         store.fs.pipe_file(f"{store.root}/.shard_00001.npz.dead.tmp", b"half")  # a stopped upload
         meta, jobs = begin(store, cube, spec)  # a rerun: only the missing shard, the stale temporary gone
         assert [j[0] for j in jobs] == [1] and ".shard_00001.npz.dead.tmp" not in store.names()
-        render_shard(url, *jobs[0], cube, spec.cfg, spec.seed)
+        assert meta["shard_sha256"] == {"shard_00000.npz": sha256_file(local / "shard_00000.npz")}  # read whole
+        size, digest = render_shard(url, *jobs[0], cube, spec.cfg, spec.seed)
+        record(store, meta, jobs[0][2], digest)
+        pending = json.loads(store.read_text(PENDING_NAME))  # the pending record holds the hashes so far
+        assert pending["shard_sha256"] == {n: sha256_file(local / n) for n in pending["shards"]}
         finish(store, meta)
         assert store.names() == set(files(local))
         for name, data in files(local).items():
@@ -130,3 +136,32 @@ def test_a_url_without_ray_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error: --out memory://nowhere/cube: a URL is for --pairs with --ray")
 
+
+
+def test_a_resumed_ray_set_checks_its_shards_against_the_pending_hashes(tmp_path, capsys):
+    pytest.importorskip("fsspec")
+    cube = load_model("cube")
+    spec = DatasetSpec(n_pairs=3, seed=1, shard_size=2, cfg=PairConfig(crop_px=16))
+    store = Store(tmp_path / "begun")
+    meta, jobs = begin(store, cube, spec)
+    for job in jobs:
+        record(store, meta, job[2], render_shard(store.address, *job, cube, spec.cfg, spec.seed)[1])
+    good = (tmp_path / "begun" / "shard_00001.npz").read_bytes()
+    (tmp_path / "begun" / "shard_00001.npz").write_bytes(good[:-10])  # truncated after its hash was recorded
+    meta, jobs = begin(store, cube, spec)
+    assert [j[2] for j in jobs] == ["shard_00001.npz"] and "shard_00001.npz: corrupt or truncated" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "begun" / "shard_00001.npz").exists()
+    record(store, meta, jobs[0][2], render_shard(store.address, *jobs[0], cube, spec.cfg, spec.seed)[1])
+    finish(store, meta)
+    assert (tmp_path / "begun" / "shard_00001.npz").read_bytes() == good
+    assert [len(s["d_t"]) for s in iter_pairs(tmp_path / "begun")] == [2, 1]  # read_shard checks the hashes
+    assert not (tmp_path / "begun" / PENDING_NAME).exists()
+
+
+def test_the_standard_set_goes_to_a_local_folder_even_with_ray(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("QGAIT_STANDARD_PAIRS", "4")
+    assert run_cli(main, ["--mesh", "cube", "--ray", "--out", "memory://nowhere/cube"]) == 2  # its preview is local
+    assert capsys.readouterr().err.startswith("error: --out memory://nowhere/cube: a URL is for --pairs with --ray")
+    assert not (tmp_path / "data").exists()

@@ -59,8 +59,10 @@ SINGLE = Dist()
 """A run of one process."""
 
 
-def from_env(env: dict[str, str] | None = None) -> Dist:
-    """The rank and world size torchrun put in the environment (one rank when it did not)."""
+def from_env(env: dict[str, str] | None = None, device: str = "auto") -> Dist:
+    """The rank and world size torchrun put in the environment (one rank when it did not). Ranks run on nccl, one
+    GPU a rank, where CUDA is there and ``device`` (tracking.train's --device) is not ``cpu``, else on gloo; the
+    environment variable QGAIT_DIST_BACKEND overrides the choice."""
     env = os.environ if env is None else env
     try:
         world = int(env.get("WORLD_SIZE", "1"))
@@ -69,7 +71,7 @@ def from_env(env: dict[str, str] | None = None) -> Dist:
         raise InputError("WORLD_SIZE, RANK and LOCAL_RANK must be integers (as torchrun sets them)") from None
     if world <= 1:
         return SINGLE
-    backend = env.get("QGAIT_DIST_BACKEND") or ("nccl" if torch.cuda.is_available() else "gloo")
+    backend = env.get("QGAIT_DIST_BACKEND") or ("nccl" if device != "cpu" and torch.cuda.is_available() else "gloo")
     return Dist(rank=rank, world=world, local_rank=local_rank, backend=backend)
 
 
@@ -101,6 +103,19 @@ def broadcast(dist: Dist, value: object) -> object:
     box = [value]
     td.broadcast_object_list(box, src=0)
     return box[0]
+
+
+def first_error(dist: Dist, message: str | None) -> str | None:
+    """The first of the ranks' error messages (None where a rank found none), the same on every rank, so that all
+    ranks stop together when one of them finds bad input (a corrupt shard it alone reads) instead of the others
+    waiting for it."""
+    if dist.backend is None:
+        return message
+    import torch.distributed as td
+
+    found: list[str | None] = [None] * dist.world
+    td.all_gather_object(found, message)
+    return next((m for m in found if m is not None), None)
 
 
 def all_reduce(dist: Dist, value: float, op: str = "sum") -> float:
@@ -223,7 +238,7 @@ class ShardSplit:
     of each global batch drawn as the single process draws it, the pairs that lie in them."""
 
     def __init__(self, folder: Path, meta: dict, n_val: int, batch: int, dist: Dist):
-        from synth_data.training.shards import read_npz
+        from synth_data.training.dataset import read_shard
 
         self.dist, self.batch_size, self.n_val = dist, batch, n_val
         self.size, self.n = int(meta["shard_size"]), int(meta["n_pairs"])
@@ -232,9 +247,7 @@ class ShardSplit:
         parts = []
         for k in owned_shards(len(meta["shards"]), dist):
             path = folder / meta["shards"][k]
-            if not path.is_file():
-                raise InputError(f"{path}: shard missing; rerun the render command to finish the data set")
-            part = read_npz(path)
+            part = read_shard(folder, meta["shards"][k], meta)  # checked against the metadata's sha256
             if len(part["d_t"]) != sizes[k]:
                 raise InputError(f"{path}: holds {len(part['d_t'])} pairs, the metadata says {sizes[k]}; "
                                  "render the data set again")
@@ -257,13 +270,10 @@ class ShardSplit:
 
 
 def load_validation(folder: Path, meta: dict, n_val: int) -> dict[str, np.ndarray]:
-    """The first ``n_val`` pairs of a shard data set (the held-out pairs), reading only the shards they lie in."""
-    from synth_data.training.shards import read_npz
+    """The first ``n_val`` pairs of a shard data set (the held-out pairs), reading (and checking, as
+    synth_data.training.dataset.read_shard does) only the shards they lie in."""
+    from synth_data.training.dataset import read_shard
 
     size = int(meta["shard_size"])
-    parts = []
-    for name in meta["shards"][:-(-n_val // size)]:
-        if not (folder / name).is_file():
-            raise InputError(f"{folder / name}: shard missing; rerun the render command to finish the data set")
-        parts.append(read_npz(folder / name))
+    parts = [read_shard(folder, name, meta) for name in meta["shards"][:-(-n_val // size)]]
     return {k: np.concatenate([p[k] for p in parts])[:n_val] for k in parts[0]}

@@ -1,5 +1,6 @@
-"""Train a tracker for one object on synthetic pairs (CPU).
+"""Train a tracker for one object on synthetic pairs (CPU, or a CUDA GPU with --device).
 
+    python -m tracking.train --mesh bunny.obj        # into models/bunny, from data/bunny when it exists
     python -m tracking.train --mesh cube --out models/cube
     python -m tracking.train --mesh ../shared/meshes/lm_duck/duck.ply --units mm --out models/lm_duck
     python -m tracking.train --data data/bunny_pairs --mesh bunny.obj --out models/bunny
@@ -10,15 +11,32 @@ On-the-fly mode renders fresh pairs in ``--workers`` background processes while 
 each chunk of pairs seeded from (seed, chunk index) so a run is reproducible and resumable; ``--data``
 trains from shards made by synth_data/render.py. Adam with a cosine learning-rate schedule, a held-out
 validation set drawn from a separate seed stream, a checkpoint every epoch, a log of train and
-validation loss (train_log.csv), the configuration used (train_config.json), and the model card.
+validation loss (train_log.csv), the configuration used (train_config.json), the model card, and the mesh the
+tracker renders (render_mesh.ply, so the folder works copied anywhere).
 Under torchrun the ranks train one model with DistributedDataParallel, ``--batch`` being the global batch
 (see tracking.distributed); rank 0 writes the outputs, and a checkpoint resumes under any number of ranks.
+
+Defaults: ``--out models/<mesh stem>``; ``--data data/<mesh stem>`` when that folder holds a data set (what
+``python synth_data/render.py --mesh MESH`` makes), else pairs on the fly; ``--device cpu`` (``auto``: CUDA when
+torch sees one; the device changes where the arithmetic runs, not the run's configuration, so a run may resume
+on another device; under torchrun ``cpu`` runs the ranks on gloo, ``auto`` or ``cuda`` on nccl, one GPU a rank).
+The arguments are parsed before torch, numpy or the renderer are imported.
+
+Checksums: every checkpoint is recorded in checkpoint.json with its sha256 (and the one before it, written
+before the new checkpoint takes its name, so a stop between the two writes leaves a checkpoint that still
+matches); ``--resume`` and ``--export`` refuse a checkpoint whose bytes match neither, or that torch cannot
+read, naming it. Under torchrun rank 0 writes both and, on ``--resume``, checks and reads the checkpoint and
+hands it to the other ranks, whatever the world size that wrote it. The weights' sha256 is recorded in the model
+card (model_card.tie_weights). Ctrl-C or SIGTERM keeps the last checkpoint and says how to continue
+(``--resume``) or export it.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
+import json
 import math
 import multiprocessing as mp
 import os
@@ -28,24 +46,26 @@ import time
 from collections import deque
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
-import numpy as np
-import torch
-from tqdm import tqdm
+from qgait.errors import InputError, Interrupted, run_cli
+from synth_data.render import add_mesh_arguments, mesh_stem, model_from_args, require_mesh
+from tracking.runtime.resolve import CARD_NAME, WEIGHTS_NAME
 
-from qgait.errors import InputError, run_cli
-from qgait.io import write_json
-from synth_data.objects.model import ObjectModel
-from synth_data.render import add_mesh_arguments, model_from_args
-from synth_data.training.pairs import PairConfig, PairMaker, stack_pairs, unstack_depth
-from tracking import distributed
-from tracking.distributed import SINGLE, Dist
-from tracking.runtime.model_card import CARD_FORMAT, CARD_NAME, WEIGHTS_NAME
-from tracking.runtime.network import NetConfig, TrackNet, count_parameters, encode_rgbd
+if TYPE_CHECKING:  # the heavy modules are imported where they are used, after the arguments are parsed
+    import numpy as np
+    import torch
+
+    from synth_data.objects.model import ObjectModel
+    from synth_data.training.pairs import PairConfig
+    from tracking.distributed import Dist
+    from tracking.runtime.network import NetConfig, TrackNet
 
 VAL_STREAM = 1_000_000
 """Chunk indices from here on are the validation stream (never used for training)."""
+CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_RECORD = "checkpoint.json"
+"""The checkpoint's record: its sha256, the previous checkpoint's, and the epoch it holds."""
 
 
 @dataclass(frozen=True)
@@ -71,14 +91,26 @@ class TrainConfig:
 _GEN: dict = {}
 
 
-def _init_generator(model: ObjectModel, pair_cfg: PairConfig, seed: int) -> None:
-    """Per-process pair maker (render caches live in the process)."""
+def _init_generator(model: ObjectModel, pair_cfg: PairConfig, seed: int, pool: bool = False) -> None:
+    """Per-process pair maker (render caches live in the process); a pool's worker leaves Ctrl-C to the parent."""
+    if pool:
+        from qgait.errors import worker_ignores_interrupt
+
+        worker_ignores_interrupt()
+    import torch
+
+    from synth_data.training.pairs import PairMaker
+
     torch.set_num_threads(1)
     _GEN["maker"] = PairMaker(model, pair_cfg, seed)
 
 
 def _make_chunk(job: tuple[int, int, int]) -> dict[str, np.ndarray]:
     """Pairs of chunk ``index`` (size, seed): stacked arrays, depth as uint16 tenths of a millimetre."""
+    import numpy as np
+
+    from synth_data.training.pairs import stack_pairs
+
     index, size, seed = job
     rng = np.random.default_rng([seed, index])
     return stack_pairs([_GEN["maker"].make(rng) for _ in range(size)])
@@ -87,6 +119,13 @@ def _make_chunk(job: tuple[int, int, int]) -> dict[str, np.ndarray]:
 def prepare_batch(chunk: dict[str, np.ndarray], idx: np.ndarray, model_centre: np.ndarray, diameter: float,
                   net_cfg: NetConfig) -> tuple[torch.Tensor, ...]:
     """Network inputs and normalized targets for pairs ``idx`` of a chunk (resampled to the net's crop)."""
+    import cv2
+    import numpy as np
+    import torch
+
+    from synth_data.training.pairs import unstack_depth
+    from tracking.runtime.network import encode_rgbd
+
     T_A = chunk["T_A"][idx].astype(np.float64)
     depth_centre = np.einsum("nij,j->ni", T_A[:, :3, :3], model_centre)[:, 2] + T_A[:, 2, 3]
     out = []
@@ -103,15 +142,16 @@ def prepare_batch(chunk: dict[str, np.ndarray], idx: np.ndarray, model_centre: n
 
 
 def load_shards(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
-    """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm)."""
-    from synth_data.training.shards import read_npz
+    """Metadata and all pairs of a shard data set in memory (depth kept as uint16 tenths of a mm), each shard
+    checked against the sha256 the metadata records (synth_data.training.dataset.read_shard)."""
+    import numpy as np
 
-    meta = _shard_metadata(folder)
-    chunks = []
-    for name in meta["shards"]:
-        if not (folder / name).is_file():
-            raise InputError(f"{folder / name}: shard missing; rerun the render command to finish the data set")
-        chunks.append(read_npz(folder / name))
+    from synth_data.training.dataset import read_meta, read_shard
+
+    meta = read_meta(folder)
+    chunks = [read_shard(folder, name, meta) for name in meta["shards"]]
+    if not chunks:
+        raise InputError(f"{folder / 'metadata.json'}: the data set lists no shards; render pairs into it")
     return meta, {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
 
 
@@ -124,7 +164,12 @@ def take(arrays: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray
 
 def evaluate_net(net: TrackNet, val: dict[str, np.ndarray], centre: np.ndarray, diameter: float,
                  cfg: NetConfig) -> dict[str, float]:
-    """Validation loss and the mean translation (mm) and rotation (deg) error of the predicted correction."""
+    """Validation loss and the mean translation (mm) and rotation (deg) error of the predicted correction (on the
+    network's device)."""
+    import numpy as np
+    import torch
+    from scipy.spatial.transform import Rotation
+
     net.eval()
     device = next(net.parameters()).device
     losses, t_err, r_err = [], [], []
@@ -135,8 +180,6 @@ def evaluate_net(net: TrackNet, val: dict[str, np.ndarray], centre: np.ndarray, 
             pt, pr = (x.cpu() for x in net(ren.to(device), obs.to(device)))
             losses.append(float(((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()) * len(idx))
             t_err.append(torch.linalg.norm((pt - t) * cfg.max_translation_m, dim=1).numpy())
-            from scipy.spatial.transform import Rotation
-
             R_pred = Rotation.from_rotvec((pr * cfg.max_rotation_rad).numpy())
             R_true = Rotation.from_rotvec((r * cfg.max_rotation_rad).numpy())
             r_err.append(np.degrees((R_pred * R_true.inv()).magnitude()))
@@ -152,7 +195,10 @@ class PairFeed:
     its own chunks (every ``world``-th index from ``first_chunk`` + its rank) and draws ``batch // world`` pairs."""
 
     def __init__(self, model: ObjectModel, pair_cfg: PairConfig, cfg: TrainConfig, first_chunk: int,
-                 fixed: dict[str, np.ndarray] | None = None, dist: Dist = SINGLE):
+                 fixed: dict[str, np.ndarray] | None = None, dist: Dist | None = None):
+        from tracking.distributed import SINGLE
+
+        dist = SINGLE if dist is None else dist
         self.cfg, self.fixed, self.next_chunk = cfg, fixed, first_chunk
         self.batch_size, self.chunks = cfg.batch // dist.world, iter(range(first_chunk + dist.rank, VAL_STREAM,
                                                                           dist.world))
@@ -160,7 +206,8 @@ class PairFeed:
         self.pool = self.results = None
         if fixed is None:
             ctx = mp.get_context("spawn")
-            self.pool = ctx.Pool(cfg.workers, initializer=_init_generator, initargs=(model, pair_cfg, cfg.seed))
+            self.pool = ctx.Pool(cfg.workers, initializer=_init_generator, initargs=(model, pair_cfg, cfg.seed,
+                                                                                     True))
             jobs = ((k, cfg.chunk_pairs, cfg.seed) for k in range(first_chunk + dist.rank, VAL_STREAM, dist.world))
             self.results = self.pool.imap(_make_chunk, jobs)
 
@@ -177,6 +224,8 @@ class PairFeed:
 
     def batch(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A random batch of pairs."""
+        import numpy as np
+
         if self.fixed is not None:
             return take(self.fixed, rng.integers(0, len(self.fixed["d_t"]), self.batch_size))
         self._pull(block=not self.buffer)
@@ -208,6 +257,8 @@ def portable_source(source: str) -> str:
 def model_card(model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig, pair_cfg: PairConfig,
                cfg: TrainConfig, figures: dict, n_params: int) -> dict:
     """The model card written next to the weights."""
+    from tracking.runtime.model_card import CARD_FORMAT
+
     return {
         "format": CARD_FORMAT,
         "object": model.name,
@@ -242,12 +293,66 @@ def cosine_lr(step: int, total: int, lr: float, lr_min: float) -> float:
     return lr_min + (lr - lr_min) * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
-def _read_checkpoint(ckpt_path: Path, out: Path, run_config: dict, resume: bool) -> dict | str | None:
-    """The checkpoint to resume from (None for a fresh run), or the message of the InputError to raise."""
+def save_checkpoint(out: Path, state: dict) -> None:
+    """Write ``state`` to out/checkpoint.pt atomically, recording its sha256 in out/checkpoint.json first (with
+    the previous checkpoint's, which the file under the name still is until the rename). Rank 0 alone calls it."""
+    import torch
+
+    from qgait import validate
+    from qgait.io import atomic_write, write_json
+
+    ckpt_path, record_path = out / CHECKPOINT_NAME, out / CHECKPOINT_RECORD
+    previous = validate.sha256_file(ckpt_path) if ckpt_path.is_file() else None
+
+    def write(tmp: Path) -> None:
+        torch.save(state, tmp)
+        write_json(record_path, {"file": CHECKPOINT_NAME, "sha256": validate.sha256_file(tmp),
+                                 "previous_sha256": previous, "epoch": state["epoch"]})
+
+    atomic_write(ckpt_path, write)
+
+
+def load_checkpoint(out: Path) -> dict:
+    """The folder's checkpoint, its bytes checked against checkpoint.json (InputError naming it when it is
+    missing, does not match its record, or cannot be read). A checkpoint of any world size (``world_size``, 1
+    when absent) resumes under any other: it holds the single model's state."""
+    import torch
+
+    from qgait import validate
+
+    ckpt_path, record_path = out / CHECKPOINT_NAME, out / CHECKPOINT_RECORD
+    fix = (f"delete {ckpt_path} and {record_path.name} to train again from the start (without --resume), or "
+           "restore the file")
+    validate.input_file(ckpt_path, "checkpoint", "run without --resume to train from the start")
+    if record_path.is_file():
+        try:
+            record = json.loads(record_path.read_text())
+            hashes = [h for h in (record["sha256"], record.get("previous_sha256")) if isinstance(h, str)]
+        except (ValueError, KeyError, TypeError):
+            raise InputError(f"{record_path}: not a checkpoint record; {fix}") from None
+        validate.check_sha256(ckpt_path, hashes, record_path, fix)
+    try:
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a truncated zip, a foreign pickle: torch raises many types
+        raise InputError(f"{ckpt_path}: cannot read the checkpoint ({type(exc).__name__}; truncated or "
+                         f"corrupt); {fix}") from None
+    needed = {"net", "opt", "sched", "epoch", "next_chunk", "elapsed", "log", "run_config"}
+    if not isinstance(ckpt, dict) or not needed <= set(ckpt):
+        raise InputError(f"{ckpt_path}: not a tracking.train checkpoint (entries missing); {fix}")
+    return ckpt
+
+
+def _read_checkpoint(out: Path, run_config: dict, resume: bool) -> dict | str | None:
+    """The checkpoint to resume from (None for a fresh run), or the message of the InputError to raise (rank 0
+    reads it and hands the result to every rank, which raise alike)."""
+    ckpt_path = out / CHECKPOINT_NAME
     if resume:
         if not ckpt_path.is_file():
             return f"{ckpt_path}: no checkpoint to resume from; run without --resume"
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        try:
+            ckpt = load_checkpoint(out)
+        except InputError as exc:
+            return str(exc)
         if not same_run(ckpt["run_config"], run_config):
             return (f"{ckpt_path}: the checkpoint was made with another configuration; use the same "
                     f"flags as before (only --epochs may change; see {out / 'train_config.json'}) or a new --out")
@@ -259,25 +364,38 @@ def _read_checkpoint(ckpt_path: Path, out: Path, run_config: dict, resume: bool)
 
 def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
           mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True,
-          dist: Dist = SINGLE) -> dict | None:
-    """Train (or resume) a tracker for ``model`` into ``out``; returns the model card (None on ranks other than
-    0 of a run of several, ``dist``: they train and rank 0 writes)."""
+          device: str = "cpu", dist: Dist | None = None) -> dict | None:
+    """Train (or resume) a tracker for ``model`` into ``out`` on ``device`` (cpu, cuda, auto); returns the model
+    card (None on ranks other than 0 of a run of several, ``dist``: they train and rank 0 writes; each rank then
+    trains on its own device, ``dist.device``). Step progress is a bar on a terminal only; every epoch prints one
+    flushed line."""
+    import numpy as np
+    import torch
+
+    from qgait.io import write_json
+    from qgait.progress import on_terminal
+    from qgait.progress import progress as progress_bar
+    from tracking import distributed
+    from tracking.runtime.network import TrackNet, resolve_device
+
+    dist = distributed.SINGLE if dist is None else dist
     distributed.check_batch(cfg.batch, dist)
+    dev = resolve_device(device) if dist.backend is None else dist.device
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
-    ckpt_path = out / "checkpoint.pt"
+    ckpt_path = out / CHECKPOINT_NAME
     run_config = {"train": asdict(cfg), "network": net_cfg.to_dict(), "pairs": pair_cfg.to_dict(),
                   "mesh": {"source": portable_source(model.source), "sha256": model.sha256,
                            "symmetric": model.symmetric, **mesh_flags},
                   "data": str(data) if data else None}
-    net = TrackNet(net_cfg)
+    net = TrackNet(net_cfg).to(dev)
     module = distributed.wrap(net, dist)  # net itself in one process
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     total = cfg.epochs * cfg.steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: cosine_lr(step, total, cfg.lr, cfg.lr_min) / cfg.lr)
     epoch, next_chunk, elapsed, log_rows = 0, 0, 0.0, []
     # rank 0 reads the checkpoint and the others get it from rank 0 (their disks need not hold the folder)
-    ckpt = distributed.broadcast(dist, _read_checkpoint(ckpt_path, out, run_config, resume) if dist.main else None)
+    ckpt = distributed.broadcast(dist, _read_checkpoint(out, run_config, resume) if dist.main else None)
     if isinstance(ckpt, str):
         raise InputError(ckpt)
     if ckpt is not None:
@@ -296,7 +414,9 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
         if dist.world == 1:
             meta, arrays = load_shards(data)
         else:
-            meta = _shard_metadata(data)
+            from synth_data.training.dataset import read_meta
+
+            meta = read_meta(data)  # each rank reads (and checks) only its own shards
         if meta["object"]["sha256"] != model.sha256:
             raise InputError(f"{data}: the pairs were made from another mesh (sha256 differs from {model.source})")
         n_pairs = meta["n_pairs"] if dist.world > 1 else len(arrays["d_t"])
@@ -304,8 +424,15 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
         if dist.world == 1:
             val, fixed = take(arrays, np.arange(n_val)), take(arrays, np.arange(n_val, len(arrays["d_t"])))
         else:
-            feed = distributed.ShardSplit(data, meta, n_val, cfg.batch, dist)
-            val = distributed.load_validation(data, meta, n_val) if dist.main else None
+            problem = None
+            try:  # each rank reads its own shards: the ranks stop together if one of them finds a bad one
+                feed = distributed.ShardSplit(data, meta, n_val, cfg.batch, dist)
+                val = distributed.load_validation(data, meta, n_val) if dist.main else None
+            except InputError as exc:
+                problem = str(exc)
+            problem = distributed.first_error(dist, problem)
+            if problem is not None:
+                raise InputError(problem)
     elif dist.main:
         _init_generator(model, pair_cfg, cfg.seed)
         n_chunks = -(-cfg.val_pairs // cfg.chunk_pairs)
@@ -321,16 +448,17 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     # a stream of its own for each rank's replay buffer
     rank_stream = [dist.rank] if dist.world > 1 and data is None else []
     rng = np.random.default_rng([cfg.seed, 99, epoch, *rank_stream])
+    saved_epoch = epoch  # the epoch the checkpoint on disk holds (0: none yet)
     try:
         while epoch < cfg.epochs:
             t0 = time.time()
             module.train()
             running = []
-            bar = tqdm(range(cfg.steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                       disable=not progress or not dist.main, leave=False)
-            for _ in bar:
-                ren, obs, t, r = (x.to(dist.device) for x in prepare_batch(feed.batch(rng), slice(None), centre,
-                                                                           diameter, net_cfg))
+            bar = progress_bar(total=cfg.steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
+                               enabled=progress and dist.main and on_terminal(), leave=False)
+            for _ in range(cfg.steps_per_epoch):
+                ren, obs, t, r = (x.to(dev) for x in prepare_batch(feed.batch(rng), slice(None), centre, diameter,
+                                                                    net_cfg))
                 pt, pr = module(ren, obs)
                 if dist.world == 1:
                     loss = ((pt - t) ** 2).mean() + ((pr - r) ** 2).mean()
@@ -344,6 +472,8 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
                 running.append(loss.item() if dist.world == 1 else
                                distributed.all_reduce(dist, loss.item()) / dist.world)
                 bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}")
+                bar.update(1)
+            bar.close()
             epoch += 1
             elapsed += time.time() - t0
             chunks = int(distributed.all_reduce(dist, feed.next_chunk, op="max"))
@@ -356,11 +486,19 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
             print(f"epoch {epoch}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
                   f"({row['val_trans_mm']:.2f} mm, {row['val_rot_deg']:.2f} deg)  {elapsed / 60:.1f} min", flush=True)
             _write_log(out / "train_log.csv", log_rows)
-            tmp = out / "checkpoint.pt.partial"
-            torch.save({"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "epoch": epoch, "next_chunk": chunks, "elapsed": elapsed, "log": log_rows,
-                        "run_config": run_config, "world_size": dist.world}, tmp)
-            os.replace(tmp, ckpt_path)
+            save_checkpoint(out, {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                                  "epoch": epoch, "next_chunk": chunks, "elapsed": elapsed, "log": log_rows,
+                                  "run_config": run_config, "world_size": dist.world})
+            saved_epoch = epoch
+    except KeyboardInterrupt:
+        if not dist.main:  # rank 0 alone writes, and says what it kept
+            raise Interrupted(f"rank {dist.rank} of {dist.world} stopped; rank 0 says what was kept in {out}") from None
+        if saved_epoch:
+            raise Interrupted(f"the checkpoint after epoch {saved_epoch} of {cfg.epochs} is kept in {ckpt_path}; to "
+                              "continue, run the same command with --resume (or write weights from it with "
+                              f"python -m tracking.train --out {out} --export)") from None
+        raise Interrupted(f"no epoch had finished, so there is no checkpoint in {out}; run the same command again "
+                          "to start over") from None
     finally:
         feed.close()
     if not dist.main:
@@ -369,22 +507,17 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
                    data, None if data is None else n_pairs - n_val, dist.world)
 
 
-def _shard_metadata(folder: Path) -> dict:
-    """The metadata of a shard data set (InputError when there is none)."""
-    import json
-
-    from synth_data.training.dataset import META_NAME, no_metadata_error
-
-    if not (folder / META_NAME).is_file():
-        raise no_metadata_error(folder)
-    return json.loads((folder / META_NAME).read_text())
-
-
 def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig,
             pair_cfg: PairConfig, cfg: TrainConfig, log_rows: list[dict], chunks: int, data: Path | None,
             n_fixed: int | None, world_size: int = 1) -> dict:
-    """Write the weights (float16) and the model card from a training log; returns the card. ``world_size``:
-    the number of ranks (processes) that trained the last epochs."""
+    """Write the weights (float16), the model card and the render mesh from a training log; returns the card.
+    ``world_size``: the number of ranks (processes) that trained the last epochs."""
+    import torch
+
+    from qgait.io import atomic_write, write_json
+    from tracking.runtime.model_card import render_mesh_entry, tie_weights
+    from tracking.runtime.network import count_parameters
+
     last = log_rows[-1]
     figures = {"training_time_s": last["elapsed_s"], "epochs_completed": last["epoch"],
                "final_train_loss": last["train_loss"], "val_loss": last["val_loss"],
@@ -393,30 +526,37 @@ def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_
                "pairs_rendered": chunks * cfg.chunk_pairs if data is None else n_fixed,
                "validation": "held-out pairs from a separate seed stream, never trained on",
                "world_size": world_size}
-    tmp = out / (WEIGHTS_NAME + ".partial")
-    torch.save({k: v.half() if v.is_floating_point() else v for k, v in net.state_dict().items()}, tmp)
-    os.replace(tmp, out / WEIGHTS_NAME)
+    half = {k: v.cpu().half() if v.is_floating_point() else v.cpu() for k, v in net.state_dict().items()}
+    atomic_write(out / WEIGHTS_NAME, lambda tmp: torch.save(half, tmp))
     card = model_card(model, mesh_flags, net_cfg, pair_cfg, cfg, figures, count_parameters(net))
+    card["render_mesh"] = render_mesh_entry(model, out)
+    card = tie_weights(card, out / WEIGHTS_NAME)
     write_json(out / CARD_NAME, card)
     return card
 
 
 def _write_log(path: Path, rows: list[dict]) -> None:
     """The training log as CSV, atomically."""
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    from qgait.io import atomic_write_text
+
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The training CLI's arguments."""
     p = argparse.ArgumentParser(prog="python -m tracking.train", description=__doc__.split("\n\n")[0])
     add_mesh_arguments(p)
-    p.add_argument("--out", required=True, type=Path, help="model folder, e.g. models/cube")
-    p.add_argument("--data", type=Path, help="train from pair shards in this folder instead of on the fly")
+    p.add_argument("--out", type=Path, help="model folder (default models/<mesh stem>)")
+    p.add_argument("--data", type=Path, help="train from pair shards in this folder (default data/<mesh stem> when "
+                   "it holds a data set, as synth_data/render.py --mesh MESH makes) instead of on the fly")
+    p.add_argument("--on-the-fly", action="store_true", help="render pairs while training even if data/<mesh stem> "
+                   "exists")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu",
+                   help="where the network trains (default cpu; auto: CUDA when torch sees one)")
     p.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
     p.add_argument("--export", action="store_true",
                    help="write weights and card from the folder's latest checkpoint (a run stopped early)")
@@ -428,7 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--crop", type=int, help="network crop in pixels")
     p.add_argument("--seed", type=int)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no step progress (a bar, on a terminal only)")
     return p
 
 
@@ -439,10 +579,15 @@ def _exit_on_sigterm(signum: int, frame: object) -> None:
 
 def export_checkpoint(out: Path) -> dict:
     """Write weights.pt and card.json from the folder's latest checkpoint (a run stopped early)."""
-    ckpt_path = out / "checkpoint.pt"
+    import numpy as np
+
+    from synth_data.training.pairs import PairConfig
+    from tracking.runtime.network import NetConfig, TrackNet
+
+    ckpt_path = out / CHECKPOINT_NAME
     if not ckpt_path.is_file():
         raise InputError(f"{ckpt_path}: no checkpoint to export")
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(out)
     rc = ckpt["run_config"]
     cfg, net_cfg = TrainConfig(**rc["train"]), NetConfig(**rc["network"])
     pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
@@ -466,7 +611,13 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     args = build_parser().parse_args(argv)
+    require_mesh(args.mesh)  # a missing mesh is the first thing said
+    stem = mesh_stem(args.mesh)
+    out_given = args.out is not None
+    args.out = args.out if out_given else Path("models") / stem
     if args.export:
+        from tracking import distributed
+
         if not distributed.from_env().main:
             return 0
         card = export_checkpoint(args.out)
@@ -481,8 +632,23 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--{flag} {value} is out of range (at least {0 if key == 'seed' else 1})")
     if args.lr is not None and not args.lr > 0:
         raise InputError(f"--lr {args.lr} must be a positive learning rate, e.g. 1e-3")
-    if args.out.exists() and not args.out.is_dir():
-        raise InputError(f"--out {args.out} exists and is not a folder; give a model folder, e.g. models/cube")
+    from qgait import validate
+
+    validate.output_folder(args.out)
+    if args.data is not None and args.on_the_fly:
+        raise InputError("--data and --on-the-fly exclude each other; give one")
+    if args.data is None and not args.on_the_fly and (Path("data") / stem / "metadata.json").is_file():
+        args.data = Path("data") / stem
+    if (args.out / CARD_NAME).is_file() and not (args.out / CHECKPOINT_NAME).exists() and not args.resume:
+        raise InputError(f"{args.out}: holds a trained model ({CARD_NAME}, no checkpoint); "
+                         + ("give --out DIR for the new one" if not out_given else "choose a new --out")
+                         + " or delete that folder first")
+    import numpy as np
+
+    from synth_data.training.pairs import PairConfig
+    from tracking.runtime.network import NetConfig, resolve_device
+
+    dev = resolve_device(args.device)
     cfg = replace(TrainConfig(), **overrides)
     net_cfg = NetConfig() if args.crop is None else NetConfig(crop_px=args.crop)
     if net_cfg.crop_px % 16:
@@ -493,18 +659,26 @@ def main(argv: list[str] | None = None) -> int:
     pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
                           max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
     mesh_flags = {"units_flag": args.units, "scale_flag": args.scale, "size_flag": args.size}
-    dist = distributed.from_env()  # several ranks under torchrun, else one
+    from tracking import distributed
+
+    dist = distributed.from_env(device=args.device)  # several ranks under torchrun, else one
+    if dist.main:
+        source = f"{args.data} (pair shards)" if args.data else "pairs rendered on the fly"
+        ranks = f" on {dist.world} ranks ({dist.backend})" if dist.world > 1 else f" on {dev.type}"
+        print(f"training {args.out} from {source}{ranks}: {cfg.epochs} epochs x {cfg.steps_per_epoch} steps "
+              f"of {cfg.batch}" + (" (resuming)" if args.resume else ""), flush=True)
     distributed.init(dist)
     try:
         card = train(model, args.out, cfg, net_cfg, pair_cfg, mesh_flags, data=args.data, resume=args.resume,
-                     progress=not args.quiet, dist=dist)
+                     progress=not args.quiet, device=args.device, dist=dist)
     finally:
         distributed.shutdown(dist)
     if card is None:  # a rank other than 0: it trained, rank 0 wrote
         return 0
     t = card["training"]
-    print(f"wrote {args.out / WEIGHTS_NAME} and {args.out / CARD_NAME}: {t['training_time_s'] / 60:.1f} min, "
-          f"validation {t['val_trans_mm']:.2f} mm / {t['val_rot_deg']:.2f} deg")
+    print(f"wrote {args.out / WEIGHTS_NAME}, {args.out / CARD_NAME} and {args.out / card['render_mesh']['file']}: "
+          f"{t['training_time_s'] / 60:.1f} min, validation {t['val_trans_mm']:.2f} mm / {t['val_rot_deg']:.2f} deg")
+    print(f"next: python -m tracking.run --object {args.out} ...  (or --model {args.out})")
     return 0
 
 
