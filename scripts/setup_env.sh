@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets up .venv on a fresh machine: the system library libusb-1.0 (open3d and pyrealsense2 load it),
-# a CPU build of torch pinned so pip takes it from local disk, then the project with its test extras.
+# a CPU build of torch pinned so pip takes it from local disk, then the project with its test and cluster extras
+# (Ray, so the distributed rendering tests run rather than skip).
 set -euo pipefail
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
@@ -24,5 +25,5 @@ fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # torch first, pinned: an unpinned torch pulls a multi-GB CUDA build.
 "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-"$VENV/bin/python" -m pip install -q -e ".[test]"
+"$VENV/bin/python" -m pip install -q -e ".[test,cluster]"
 echo "setup: $VENV ready"
