@@ -258,3 +258,69 @@ def test_small_tilt_is_finished_by_a_z_turn_alone():
     assert [r.mode for r in rot] == ["rot_z"] * 3
     assert rot[0].step == pytest.approx(-math.radians(10.0))
     assert sum(r.step for r in rot) == pytest.approx(-0.5, abs=1e-6)
+
+
+class _SaturatedSqueezeHand(FakeHand):
+    """The fake hand with its squeeze at the end of its travel: trans_z moves nothing and measures 0 m."""
+
+    def mode_action(self, action):
+        if action.mode != "trans_z":
+            return super().mode_action(action)
+        self.actions.append(action)
+        self.clock.wait(0.3)
+        return HandOutcome(action.mode, float(action.step), 0.0, 0.3)
+
+
+def _saturated_scenario(seed, z_off, goal_z_off, cfg=CFG):
+    quiet = FakeHandConfig(drift_rot_frac=0.0, drift_rot_abs=0.0, drift_trans=0.0, slip_prob=0.0)
+    c = np.array(cfg.T_center)
+    T0, Tg = np.eye(4), np.eye(4)
+    T0[:3, 3] = c + [0.0, 0.0, z_off]  # off centre along z by more than tau_T: recovery wants to squeeze
+    Tg[:3, :3] = R_x(0.8) @ Rotation_z(1.2)
+    Tg[:3, 3] = T0[:3, 3] + [0.0, 0.0, goal_z_off]
+    clock = SimClock()
+    world = FakeWorld(T0)
+    hand = _SaturatedSqueezeHand(world, clock, np.random.default_rng([seed, 1]), quiet)
+    tracker = FakeTracker(world, clock, np.random.default_rng([seed, 2]))
+    return ObjectControl(tracker, hand, clock, cfg), world, hand, Tg
+
+
+def Rotation_z(a):
+    from control.core.rotations import R_z
+    return R_z(a)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_saturated_squeeze_is_not_repeated_the_rotation_goes_on(seed):
+    # recovery toward T_center along z is impossible (trans_z achieves 0 mm): after saturate_n such actions the
+    # controller rotates instead of repeating the squeeze until the stall guard (80 actions)
+    ctrl, world, hand, Tg = _saturated_scenario(seed, z_off=0.008, goal_z_off=0.0)
+    res = ctrl.run(Tg)
+    assert res.status == "reached", res.reason
+    assert _true_ok(world, Tg)
+    n_z = sum(a.mode == "trans_z" for a in hand.actions)
+    # at most saturate_n tries per block of saturate_block actions
+    assert n_z <= CFG.saturate_n * (1 + res.n_actions // CFG.saturate_block)
+    run = longest = 0
+    for a in hand.actions:
+        run = run + 1 if a.mode == "trans_z" else 0
+        longest = max(longest, run)
+    assert longest <= CFG.saturate_n
+    assert res.saturations and res.saturations[0][1] == "trans_z"
+
+
+@pytest.mark.timeout(60)
+def test_a_saturated_final_translation_ends_stalled_at_once_naming_the_mode():
+    ctrl, world, hand, Tg = _saturated_scenario(3, z_off=0.0, goal_z_off=-0.008)
+    res = ctrl.run(Tg)
+    assert res.status == "stalled" and "trans_z" in res.reason and "saturated" in res.reason
+    assert geodesic_angle(world.T_hand_obj[:3, :3], Tg[:3, :3]) <= CFG.tau_R  # the rotation was done
+    assert res.n_actions < CFG.stall_window // 2
+
+
+def test_a_dropped_object_ends_the_run_dropped():
+    ctrl, world, hand, _, Tg = _scenario(6)
+    ctrl.dropped = lambda: len(hand.actions) >= 4
+    res = ctrl.run(Tg)
+    assert res.status == "dropped" and res.n_actions == 4 and "left the hand" in res.reason

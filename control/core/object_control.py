@@ -31,11 +31,24 @@ z-finish also removes the analytic planner's ill-conditioning near theta = 0 (ps
 undetermined). With the fake hand and tracker of control.loop.fakes (2 deg / 1.5 mm noise, 0.7-1.3 gain, 5 %
 cross-axis drift, 2 % slips) the defaults reach the goal in 1,000 of 1,000 seeded runs (median 28 actions).
 
+Saturated modes (not in the paper): a mode whose actions achieve nothing (the hand measures less than
+``saturate_frac`` of the commanded step, e.g. the squeeze at the end of its travel, a pushing finger at its limit)
+``saturate_n`` times in a row in one direction is *saturated* in that direction for the next ``saturate_block``
+actions, and ObjectControl does not command it there: a recovery along a saturated axis moves along the other
+controllable axis if that one is off centre, else it is given up (the rotation goes on from where the object
+is, and the workspace centre is not pursued along that axis until the block ends); a rotation whose planned
+segment is saturated takes the plan's next segment in another mode (a replan from the new pose follows), or,
+when none remains, the other decomposition of the same rotation (theta of opposite sign); a final translation
+with every useful axis saturated ends the run ``stalled`` at once, naming the mode. Without this a saturated
+squeeze was repeated until the stall guard (80 actions achieving 0 mm). The hand's measurement decides (the
+tracker's observation when the hand reports none), so tracker noise cannot saturate a mode.
+
 Guard rails (not in the paper): at most ``max_actions`` actions and ``max_seconds`` of clock time
 (``timeout``); no new best in any progress measure for ``stall_window`` consecutive actions (``stalled``);
 no pose, or only poses that are lost, older than ``max_pose_age_s`` or not newer than the end of the last action
-(``lost_tracking``); the hand reporting a fault (``hand_fault``). Every wait for a pose is bounded, so ``run``
-always returns.
+(``lost_tracking``); the hand reporting a fault (``hand_fault``); the ``dropped`` check given to the
+constructor (a simulated world's: the object left the hand) saying so after an action (``dropped``). Every wait
+for a pose is bounded, so ``run`` always returns.
 
 Ports (control.core.ports): the pose source's sample times are on the same ``clock`` (qgait.clock.Clock) that
 ObjectControl reads and waits on; the hand blocks until its action is done and reports what it measured, which
@@ -46,6 +59,7 @@ waiting on the clock for a fresh pose.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,11 +68,11 @@ from scipy.spatial.transform import Rotation
 from control.core.ports import UNUSABLE_POSE_STATES, Hand, PoseSource
 from control.core.rotations import geodesic_angle, rotvec_between
 from control.core.so3plan import DEFAULT_COSTS, PlannerCosts, PlanningError, RotationPlan, so3_plan, zxz_solutions
-from control.core.translation import translation_step, yz_translation_error
+from control.core.translation import CONTROLLABLE_AXES, translation_step, yz_translation_error
 from hand.modelq.modes import ModeAction
 from qgait.clock import Clock
 
-STATUSES = ("reached", "stalled", "timeout", "lost_tracking", "hand_fault")
+STATUSES = ("reached", "stalled", "timeout", "lost_tracking", "hand_fault", "dropped")
 
 
 @dataclass(frozen=True)
@@ -73,7 +87,9 @@ class ObjectControlConfig:
     recovery phase returns to; ``min_step_R``: plan segments smaller than this are skipped when a later one is
     larger. ``switch_margin_s``: hysteresis (s of predicted execution time) before the analytic planner
     abandons the decomposition it was following; ``stall_eps_R``/``stall_eps_T``: the smallest improvement
-    counted as progress.
+    counted as progress. ``saturate_n``/``saturate_frac``/``saturate_block``: a mode direction whose last
+    ``saturate_n`` actions each achieved less than ``saturate_frac`` of their step is not commanded for the
+    next ``saturate_block`` actions (see the module docstring).
     """
 
     rho: float = 0.035
@@ -96,6 +112,9 @@ class ObjectControlConfig:
     max_actions: int = 500
     max_seconds: float = 900.0
     stall_window: int = 80
+    saturate_n: int = 3
+    saturate_frac: float = 0.2
+    saturate_block: int = 12
     stall_eps_R: float = math.radians(1.0)
     stall_eps_T: float = 0.0005
     max_pose_age_s: float = 0.25
@@ -119,7 +138,9 @@ class ObjectControlConfig:
         if not self.rho <= self.rho_hold < self.goal_margin * self.tau_R:
             raise ValueError(f"ObjectControlConfig needs rho ({self.rho}) <= rho_hold ({self.rho_hold}) < "
                              f"goal_margin * tau_R ({self.goal_margin * self.tau_R}) to converge")
-        for name in ("max_actions", "stall_window", "n_obs", "n_confirm"):
+        if not 0.0 <= self.saturate_frac < 1.0:
+            raise ValueError(f"ObjectControlConfig.saturate_frac must be in [0, 1), got {self.saturate_frac!r}")
+        for name in ("max_actions", "stall_window", "n_obs", "n_confirm", "saturate_n", "saturate_block"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ObjectControlConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         if len(self.T_center) != 3:
@@ -150,7 +171,8 @@ class ActionRecord:
 @dataclass(frozen=True)
 class ControlResult:
     """Outcome of :meth:`ObjectControl.run`: ``status`` in STATUSES, a human-readable ``reason``, the action
-    log, the elapsed clock time (s), the last observed pose and its distances to the goal."""
+    log, the elapsed clock time (s), the last observed pose and its distances to the goal; ``saturations``: each
+    time a mode direction was found saturated, (action index, mode, sign)."""
 
     status: str
     reason: str
@@ -161,6 +183,7 @@ class ControlResult:
     dist_T: float = math.nan
     sigma_R: float = math.nan
     n_plan_fallbacks: int = 0
+    saturations: tuple[tuple[int, str, float], ...] = ()
 
     @property
     def n_actions(self) -> int:
@@ -185,6 +208,38 @@ class _Progress:
         self.since = 0 if improved else self.since + 1
 
 
+class _Saturation:
+    """Which mode directions are saturated: ``n`` ineffective actions in a row (each achieving less than ``frac``
+    of its step) block that (mode, sign) for the next ``block`` actions."""
+
+    def __init__(self, n: int, frac: float, block: int) -> None:
+        self.n, self.frac, self.block = int(n), float(frac), int(block)
+        self.count: dict[tuple[str, float], int] = {}
+        self.until: dict[tuple[str, float], int] = {}
+        self.events: list[tuple[int, str, float]] = []
+
+    @staticmethod
+    def key(action: ModeAction) -> tuple[str, float]:
+        return action.mode, math.copysign(1.0, action.step)
+
+    def note(self, index: int, action: ModeAction, achieved: float, observed: float) -> None:
+        """Record action ``index``: the hand's ``achieved`` (signed; NaN: none, the ``observed`` is used)."""
+        k = self.key(action)
+        moved = float(achieved) * k[1] if math.isfinite(achieved) else float(observed)
+        if abs(action.step) > 0.0 and moved < self.frac * abs(action.step):
+            self.count[k] = self.count.get(k, 0) + 1
+        else:
+            self.count[k] = 0
+        if self.count[k] >= self.n:
+            self.until[k] = index + 1 + self.block
+            self.count[k] = 0
+            self.events.append((index, k[0], k[1]))
+
+    def blocked(self, mode: str, sign: float, index: int) -> bool:
+        """Whether ``mode`` in direction ``sign`` is saturated at action ``index``."""
+        return self.until.get((mode, math.copysign(1.0, sign)), -1) > index
+
+
 class _NoPoseError(Exception):
     """Raised inside ObjectControl when no usable pose arrives in time; carries the reason."""
 
@@ -194,8 +249,11 @@ class ObjectControl:
     (qgait.clock: a WallClock on hardware, a SimClock in simulation and tests, so nothing sleeps there)."""
 
     def __init__(self, pose_source: PoseSource, hand: Hand, clock: Clock,
-                 config: ObjectControlConfig = ObjectControlConfig(), costs: PlannerCosts = DEFAULT_COSTS) -> None:
+                 config: ObjectControlConfig = ObjectControlConfig(), costs: PlannerCosts = DEFAULT_COSTS,
+                 dropped: Callable[[], bool] | None = None) -> None:
         self.source, self.hand, self.clock, self.cfg, self.costs = pose_source, hand, clock, config, costs
+        self.dropped = dropped
+        self.saturation = _Saturation(config.saturate_n, config.saturate_frac, config.saturate_block)
 
     # -------------------------------------------------------------------------------------------- poses
     def _pose(self, newer_than: float) -> tuple[float, np.ndarray]:
@@ -266,18 +324,42 @@ class ObjectControl:
                         switch_margin=cfg.switch_margin_s)
         return plan, cfg.planner == "search"
 
-    def _rotation_action(self, plan: RotationPlan, sigma: float) -> tuple[ModeAction | None, int]:
-        """The plan's first segment of at least ``min_step_R`` (else its largest), limited to ``sigma``.
+    def _rotation_action(self, plan: RotationPlan, sigma: float, index: int = 0) -> tuple[ModeAction | None, int]:
+        """The plan's first segment of at least ``min_step_R`` (else its largest), limited to ``sigma``, skipping
+        saturated mode directions (then the other z-x-z decomposition of the same rotation; index -1).
 
         Returns the action and the index (0 psi, 1 theta, 2 phi) of the segment it belongs to.
         """
         segs = plan.segments()
-        big = [i for i, (_, a) in enumerate(segs) if abs(a) >= self.cfg.min_step_R]
-        i = big[0] if big else max(range(3), key=lambda k: abs(segs[k][1]))
+        moving = [k for k, (_, a) in enumerate(segs) if a != 0.0]
+        free = [k for k in moving if not self.saturation.blocked(segs[k][0], segs[k][1], index)]
+        if moving and not free:  # every segment saturated: the other decomposition of the same rotation
+            psi, theta, phi = zxz_solutions(plan.compose(np.eye(3)))[1]
+            for mode, a in (("rot_z", psi), ("rot_x", theta), ("rot_z", phi)):
+                if abs(a) >= self.cfg.min_step_R and not self.saturation.blocked(mode, a, index):
+                    return ModeAction(mode, math.copysign(min(abs(a), sigma), a)), -1
+            free = moving  # nothing else to do: the stall guard decides
+        if not moving:
+            return None, 0
+        big = [k for k in free if abs(segs[k][1]) >= self.cfg.min_step_R]
+        i = big[0] if big else max(free, key=lambda k: abs(segs[k][1]))
         mode, a = segs[i]
-        if a == 0.0:
-            return None, i
         return ModeAction(mode, math.copysign(min(abs(a), sigma), a)), i
+
+    def _translation_action(self, p: np.ndarray, target: np.ndarray, tol: float,
+                            index: int) -> tuple[ModeAction | None, bool]:
+        """Alg. 2's step from ``p`` toward ``target``, along the other controllable axis when its axis is
+        saturated (if that one is off by more than ``stall_eps_T``); True when every useful axis is saturated."""
+        cfg = self.cfg
+        action = translation_step(p, target, cfg.sigma_T, tol)
+        if action is None or not self.saturation.blocked(action.mode, action.step, index):
+            return action, False
+        d = np.asarray(target, float) - np.asarray(p, float)
+        for axis, mode in CONTROLLABLE_AXES:
+            e = float(d[axis])
+            if mode != action.mode and abs(e) > cfg.stall_eps_T and not self.saturation.blocked(mode, e, index):
+                return ModeAction(mode, math.copysign(min(abs(e), cfg.sigma_T), e)), False
+        return None, True
 
     # ------------------------------------------------------------------------------------------------ run
     def run(self, T_goal: np.ndarray) -> ControlResult:
@@ -290,6 +372,7 @@ class ObjectControl:
         center = np.asarray(cfg.T_center)
         tol_R, tol_T = cfg.goal_margin * cfg.tau_R, cfg.goal_margin * cfg.tau_T
         start = self.clock.now()
+        self.saturation = _Saturation(cfg.saturate_n, cfg.saturate_frac, cfg.saturate_block)
         log: list[ActionRecord] = []
         sigma = cfg.sigma_R
         recovering = False
@@ -302,7 +385,8 @@ class ObjectControl:
             dR = float(geodesic_angle(T[:3, :3], R_g)) if T is not None else math.nan
             dT = yz_translation_error(T[:3, 3], t_g) if T is not None else math.nan
             return ControlResult(status, reason, tuple(log), self.clock.now() - start,
-                                 None if T is None else T.copy(), dR, dT, sigma, fallbacks)
+                                 None if T is None else T.copy(), dR, dT, sigma, fallbacks,
+                                 tuple(self.saturation.events))
 
         try:
             t_pose, T = self._observe(-math.inf, cfg.n_obs)
@@ -334,23 +418,31 @@ class ObjectControl:
                     return result("stalled", f"no progress in the last {cfg.stall_window} actions")
                 # choose one action
                 action = None
+                n = len(log)
                 if e_R > tol_R:
                     if recovering or e_C > cfg.tau_T:
-                        action = translation_step(p, center, cfg.sigma_T, tol_T)
+                        action, _ = self._translation_action(p, center, tol_T, n)
                         recovering = action is not None
                         phase, lim = "recover", cfg.sigma_T
                     if action is None:
-                        action, seg = self._rotation_action(plan, sigma)
+                        action, seg = self._rotation_action(plan, sigma, n)
                         phase, lim = "rotate", sigma
-                        if action is not None:  # what should be left of this plan after the action
+                        if action is not None and seg >= 0:  # what should be left of this plan after the action
                             left = [plan.psi, plan.theta, plan.phi]
                             left[seg] -= action.step
                             prefer = (left[0], left[1], left[2])
+                        elif action is not None:  # the other decomposition: the next plan starts afresh
+                            prefer = None
                 else:
                     recovering = False
                     prefer = None
-                    action = translation_step(p, t_g, cfg.sigma_T, tol_T)
+                    action, saturated = self._translation_action(p, t_g, tol_T, n)
                     phase, lim = "translate", cfg.sigma_T
+                    if saturated:
+                        blocked = translation_step(p, t_g, cfg.sigma_T, tol_T)
+                        return result("stalled", f"{blocked.mode} is saturated toward the goal position (its last "
+                                                 f"{cfg.saturate_n} actions achieved nothing) and no other "
+                                                 "translation mode can reduce the error")
                 if action is None:  # the search connected without moving: nothing useful to do
                     return result("stalled", "the planner returned an empty plan outside the tolerance")
                 t_act = self.clock.now()
@@ -360,6 +452,11 @@ class ObjectControl:
                     log.append(ActionRecord(t_act - start, action.mode, action.step, math.nan, lim, e_R, e_T, phase,
                                             float(outcome.achieved), outcome.state))
                     return result("hand_fault", f"the hand faulted during {action.mode}: {outcome.detail}")
+                if self.dropped is not None and self.dropped():
+                    log.append(ActionRecord(t_act - start, action.mode, action.step, math.nan, lim, e_R, e_T, phase,
+                                            float(outcome.achieved), outcome.state))
+                    return result("dropped", f"the object left the hand during {action.mode} "
+                                             f"(action {len(log) - 1})")
                 R_before, p_before = R, p
                 t_pose, T = self._observe(t_end - 1e-12, cfg.n_obs)
                 if action.is_rotation:
@@ -369,6 +466,7 @@ class ObjectControl:
                     sigma = min(cfg.sigma_R_max, max(cfg.sigma_R_min, sigma + cfg.lambda_ * (c - observed)))
                 else:
                     observed = float(T[action.axis, 3] - p_before[action.axis]) * math.copysign(1.0, action.step)
+                self.saturation.note(len(log), action, float(outcome.achieved), observed)
                 log.append(ActionRecord(t_act - start, action.mode, action.step, observed, lim,
                                         float(geodesic_angle(T[:3, :3], R_g)), yz_translation_error(T[:3, 3], t_g),
                                         phase, float(outcome.achieved), outcome.state))
