@@ -1,4 +1,4 @@
-"""The closed loop on simulated time: the kinematic world, the simulated camera, the tracker and ObjectControl.
+"""The closed loop on simulated time: a world (control.loop.worlds), the simulated camera, the tracker, ObjectControl.
 
     world (HandBackend) -> SimCamera (60 Hz) -> tracking.Tracker -> pose source (T_hand_obj) -> ObjectControl
         ^                                                                                          |
@@ -40,6 +40,7 @@ from control.core.translation import yz_translation_error
 from control.loop.hand import HandActionRecord, ModelQHand
 from hand.modelq.description import ModelQDescription
 from hand.modelq.executor import ModelQ
+from hand.modelq.gaits import GaitState
 from hand.worlds.kinematic import KinematicWorld
 from qgait.clock import GRID_TOLERANCE, SimClock
 from tracking.cameras.sim import SimCamera
@@ -163,19 +164,23 @@ class ClosedLoop:
     ``world`` must run on ``clock``. ``tracker`` is a ``tracking.runtime.tracker.Tracker`` and ``camera`` a
     SimCamera on the world (both needed for ``tracker = "model"``; with ``"gt"`` the camera, if given, is used only
     for its calibration ``T_cam_hand``). ``on_action(record, frame)`` is called after each action with the hand's
-    record of it and the last tracked frame (for progress).
+    record of it and the last tracked frame (for progress). ``world`` is a world of control.loop.worlds (the
+    kinematic or the clocked physics world); ``gait_state`` the gait state the hand is in (default: holding, as
+    the kinematic world starts); a world with ``dropped()`` ends the run ``dropped`` when the object leaves the
+    hand.
     """
 
     def __init__(self, world: KinematicWorld, clock: SimClock, cfg: RunnerConfig = RunnerConfig(),
                  camera: SimCamera | None = None, tracker=None,
-                 on_action: Callable[[HandActionRecord, FrameRecord | None], None] | None = None) -> None:
+                 on_action: Callable[[HandActionRecord, FrameRecord | None], None] | None = None,
+                 gait_state: GaitState | None = None) -> None:
         if cfg.tracker == "model" and (camera is None or tracker is None):
             raise ValueError("ClosedLoop: tracker='model' needs a camera and a tracker")
         if world.clock is not clock:
             raise ValueError("ClosedLoop: the world must run on the loop's clock")
         self.world, self.clock, self.cfg, self.camera, self.tracker = world, clock, cfg, camera, tracker
         self.on_action = on_action
-        self.modelq = ModelQ(world, world.description, settle=False, clock=clock)
+        self.modelq = ModelQ(world, world.description, state=gait_state, settle=False, clock=clock)
         self.hand = ModelQHand(self.modelq, on_action=self._after_action)
         self.T_cam_hand = camera.T_cam_hand if camera is not None else np.eye(4)
         self.T_hand_cam = np.linalg.inv(self.T_cam_hand)
@@ -268,7 +273,8 @@ class ClosedLoop:
         wall0 = time.perf_counter()
         self.start()
         costs = costs if costs is not None else costs_from_hand(self.world.description)
-        oc = ObjectControl(self.source, self.hand, self.clock, control_cfg, costs=costs)
+        oc = ObjectControl(self.source, self.hand, self.clock, control_cfg, costs=costs,
+                           dropped=getattr(self.world, "dropped", None))
         result = oc.run(np.asarray(T_goal, float))
         wall = time.perf_counter() - wall0
         timings = dict(self.timings, wall_s=wall,

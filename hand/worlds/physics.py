@@ -32,6 +32,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -198,9 +199,12 @@ class PhysicsWorld:
             self._ramps[a] = _Ramp(start, goal, t, t + max(span, float(duration_s or 0.0)))
             self._goals[a] = u
 
-    def wait_until_reached(self, timeout_s: float) -> bool:
+    def wait_until_reached(self, timeout_s: float, step: Callable[[float], None] | None = None) -> bool:
         """Step simulated time until every servo is at its goal (within the tolerance) or stalled; False when
-        ``timeout_s`` (simulated) passes first. Withdraws the experimenter's support once the hand holds."""
+        ``timeout_s`` (simulated) passes first. Withdraws the experimenter's support once the hand holds.
+        ``step(seconds)`` lets time pass between the checks (default :meth:`step`; a clock that steps this world
+        as it runs, control.loop.worlds)."""
+        step = self.step if step is None else step
         s = self.description.servo
         poll = self.physics.checks.poll_period_s
         deadline = self.sim_time_s + max(0.0, float(timeout_s))
@@ -223,7 +227,7 @@ class PhysicsWorld:
                 return True
             if self.sim_time_s >= deadline - 1e-12:
                 return False
-            self.step(min(poll, max(deadline - self.sim_time_s, self._dt)))
+            step(min(poll, max(deadline - self.sim_time_s, self._dt)))
 
     def read_state(self) -> HandState:
         """Each servo's Present Position (from the simulated shaft), Present Current (estimated: actuator
@@ -245,7 +249,16 @@ class PhysicsWorld:
 
     def step(self, seconds: float) -> None:
         """Advance the simulation by ``seconds`` (rounded to whole steps), servo references following their ramps."""
-        n = max(1, int(round(float(seconds) / self._dt)))
+        self.step_n(max(1, int(round(float(seconds) / self._dt))))
+
+    def step_to(self, t: float) -> None:
+        """Advance the simulation to simulated time ``t`` (s; the nearest whole step; nothing if already there)."""
+        n = int(round((float(t) - self.sim_time_s) / self._dt))
+        if n > 0:
+            self.step_n(n)
+
+    def step_n(self, n: int) -> None:
+        """Advance the simulation by ``n`` steps of the model's timestep."""
         m, d = self.model, self.data
         for _ in range(n):
             t = float(d.time) + self._dt
