@@ -4,8 +4,9 @@
                            [--seed N] [--tracker model|gt] [--max-actions N] [--config demo.toml]
                            [--set section.key=value ...]
 
-A simulated Model Q (hand.worlds.kinematic, driven by the gait library through ModelQ as the servos are) holds the
-object; a simulated D415 (tracking.cameras.sim) renders it at 60 Hz; all on one simulated clock
+A simulated Model Q (``--world kinematic``, the default and fast one: hand.worlds.kinematic; or ``--world
+physics``: the MuJoCo twin, hand.worlds.physics, through control.loop.worlds; either driven by the gait library
+through ModelQ as the servos are) holds the object; a simulated D415 (tracking.cameras.sim) renders it at 60 Hz; all on one simulated clock
 (control.loop.runner); the trained tracker (``--tracker model``, models/<object>) or the ground truth with
 1.5 mm / 2 deg noise (``--tracker gt``, no rendering) gives poses; ObjectControl reorients the object to the goal
 orientation (hand frame, extrinsic roll-pitch-yaw in degrees from ``--goal-rpy-deg``; the default, 45 0 80, is 90
@@ -48,8 +49,9 @@ from control.core.object_control import ObjectControlConfig
 from control.core.so3plan import PlannerCosts
 from control.loop import plots as demo_plots
 from control.loop.runner import ClosedLoop, LoopResult, RunnerConfig, costs_from_hand, final_errors, tracker_accuracy
+from control.loop.worlds import WORLDS, make_world, physics_start_pose
 from control.plots import plot_action_log
-from hand.worlds.kinematic import KinematicConfig, KinematicWorld
+from hand.worlds.kinematic import KinematicConfig
 from qgait.clock import SimClock
 from qgait.errors import InputError, run_cli
 from qgait.io import atomic_write_text
@@ -62,7 +64,8 @@ class DemoConfig:
     (default models/<object>; for a mesh file models/<file name without extension>), start and goal
     orientation (deg, hand frame, extrinsic x-y-z), goal position offset from the start (mm, hand frame; x is
     not controllable and left at 0), the object's centre height above the palm (m, raised if the object is
-    too big), seed, tracker kind, action limit and contact-sheet size."""
+    too big; the kinematic world's), seed, tracker kind, action limit, contact-sheet size and the world
+    (control.loop.worlds: "kinematic", the default and fast one, or "physics", the MuJoCo twin)."""
 
     object: str | None = None
     units: str | None = None
@@ -77,6 +80,7 @@ class DemoConfig:
     tracker: str = "model"
     max_actions: int = 200
     sheet_frames: int = 8
+    world: str = "kinematic"
 
     def __post_init__(self) -> None:
         for name in ("start_rpy_deg", "goal_rpy_deg", "goal_offset_mm"):
@@ -84,6 +88,8 @@ class DemoConfig:
             if len(v) != 3 or not all(math.isfinite(x) for x in v):
                 raise ValueError(f"{name} must be 3 finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
+        if self.world not in WORLDS:
+            raise ValueError(f"world must be one of {WORLDS}, got {self.world!r}")
         if self.tracker not in ("model", "gt"):
             raise ValueError(f"tracker must be 'model' or 'gt', got {self.tracker!r}")
         if int(self.max_actions) < 1:
@@ -139,7 +145,8 @@ def load_config(args: argparse.Namespace) -> dict:
             raise InputError(f"--set {text!r}: unknown section {section!r}; known: {sorted(SECTIONS)}")
         raw.setdefault(section, {})[key] = value
     flags = {"object": args.object, "units": args.units, "model": args.model, "goal_rpy_deg": args.goal_rpy_deg,
-             "seed": args.seed, "tracker": args.tracker, "max_actions": args.max_actions}
+             "seed": args.seed, "tracker": args.tracker, "max_actions": args.max_actions,
+             "world": args.world}
     raw.setdefault("demo", {}).update({k: v for k, v in flags.items() if v is not None})
     cfgs = {name: _build(cls, None, raw.get(name, {}), where) for name, cls in SECTIONS.items()}
     demo = cfgs["demo"]
@@ -187,16 +194,20 @@ def build_loop(cfgs: dict):
         model = tracker.model
     else:
         model = load_model(demo.object_name, units=demo.units, scale=demo.scale)
-    centre_obj, radius = model.bounding_sphere
-    height = max(demo.object_height_m, float(radius) + demo.palm_clearance_m)
-    T0 = pose(demo.start_rpy_deg, [0.0, 0.0, height])
-    T0[:3, 3] -= T0[:3, :3] @ centre_obj  # the object's centre at the nominal point
+    clock = SimClock()
+    if demo.world == "physics":  # the twin's own start: the experimenter holds the object at its grasp height
+        T_start = physics_start_pose(model, demo.start_rpy_deg)
+    else:
+        centre_obj, radius = model.bounding_sphere
+        height = max(demo.object_height_m, float(radius) + demo.palm_clearance_m)
+        T_start = pose(demo.start_rpy_deg, [0.0, 0.0, height])
+        T_start[:3, 3] -= T_start[:3, :3] @ centre_obj  # the object's centre at the nominal point
+    made = make_world(demo.world, model, clock, seed=demo.seed, T0=T_start, sim_cfg=cfgs["sim"])
+    world, T0 = made.world, made.T0  # on the physics world T0 is the settled grasp
     goal_xyz = T0[:3, 3] + np.array(demo.goal_offset_mm) * 1e-3 * np.array([0.0, 1.0, 1.0])
     T_goal = pose(demo.goal_rpy_deg, goal_xyz)
-    clock = SimClock()
-    world = KinematicWorld(T0, np.random.default_rng([demo.seed, 11]), clock, cfgs["sim"], centre_obj=centre_obj)
     camera = SimCamera(world, model, clock, seed=demo.seed)
-    loop = ClosedLoop(world, clock, runner, camera=camera, tracker=tracker)
+    loop = ClosedLoop(world, clock, runner, camera=camera, tracker=tracker, gait_state=made.gait_state)
     if not cfgs.pop("_T_center_given", False):  # recovery returns the object to where it started
         cfgs["object_control"] = dataclasses.replace(cfgs["object_control"], T_center=tuple(T0[:3, 3].tolist()))
     return loop, T0, T_goal, model
@@ -220,7 +231,7 @@ def _pose_cols(prefix: str, T: np.ndarray | None) -> dict:
             f"{prefix}_pitch_deg": f"{rpy[1]:.3f}", f"{prefix}_yaw_deg": f"{rpy[2]:.3f}"}
 
 
-def action_rows(res: LoopResult, world: KinematicWorld) -> list[dict]:
+def action_rows(res: LoopResult, world) -> list[dict]:
     """One row per action: the hand's record, the controller's, and the true distance to goal after it."""
     rows = []
     for i, (c, s) in enumerate(zip_longest(res.control.log, res.actions)):
@@ -273,6 +284,8 @@ def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
     return {
         "status": res.control.status,
         "reason": res.control.reason,
+        "world": cfgs["demo"].world,
+        "saturations": [{"action": i, "mode": m, "sign": sg} for i, m, sg in res.control.saturations],
         "reached_by_ground_truth": bool(true_err["rotation_deg"] <= math.degrees(oc.tau_R)
                                         and true_err["translation_yz_mm"] <= oc.tau_T * 1e3),
         "actions": res.control.n_actions,
@@ -289,7 +302,8 @@ def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
         "tracker": {"kind": cfgs["runner"].tracker,
                     "model": str(cfgs["demo"].model_dir) if cfgs["runner"].tracker == "model" else None,
                     "accuracy_vs_ground_truth": tracker_accuracy(res.frames)},
-        "time": {"simulated_s": res.sim_time_s, "wall_s": tm.get("wall_s"), "render_s": tm.get("render_s"),
+        "time": {"simulated_s": res.sim_time_s, "wall_s": tm.get("wall_s"),
+                 "simulated_s_per_wall_s": res.sim_time_s / tm["wall_s"] if tm.get("wall_s") else None, "render_s": tm.get("render_s"),
                  "track_s": tm.get("track_s"), "control_and_sim_s": tm.get("control_s"), "frames_tracked": n_frames,
                  "frames_rendered": rendered,
                  "render_ms_per_frame": tm["render_s"] / rendered * 1e3 if rendered else None,
@@ -350,6 +364,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=None, help="seed of the simulated world and camera (default 0)")
     p.add_argument("--tracker", choices=("model", "gt"), default=None,
                    help="trained tracker on rendered frames (default) or noisy ground truth without rendering")
+    p.add_argument("--world", choices=WORLDS, default=None,
+                   help="the kinematic world (default, fast) or the MuJoCo physics twin (slower, about real time)")
     p.add_argument("--max-actions", type=int, default=None, help="stop after this many actions (default 200)")
     p.add_argument("--config", type=Path, default=None, help="TOML file with [demo] [sim] [runner] "
                                                               "[object_control] [planner_costs] tables")
