@@ -1,17 +1,18 @@
 """The closed-loop demo on a simulated hand and camera (``make demo``)::
 
     python -m control.demo --out runs/demo [--object cube] [--model models/cube] [--goal-rpy-deg R P Y]
-                           [--seed N] [--tracker model|gt] [--max-actions N] [--config demo.toml]
+                           [--seed N] [--tracker model|gt] [--world kinematic|physics] [--max-actions N]
+                           [--config demo.toml]
                            [--set section.key=value ...]
 
 A simulated Model Q (``--world kinematic``, the default and fast one: hand.worlds.kinematic; or ``--world
 physics``: the MuJoCo twin, hand.worlds.physics, through control.loop.worlds; either driven by the gait library
-through ModelQ as the servos are) holds the object; a simulated D415 (tracking.cameras.sim) renders it at 60 Hz; all on one simulated clock
-(control.loop.runner); the trained tracker (``--tracker model``, models/<object>) or the ground truth with
-1.5 mm / 2 deg noise (``--tracker gt``, no rendering) gives poses; ObjectControl reorients the object to the goal
-orientation (hand frame, extrinsic roll-pitch-yaw in degrees from ``--goal-rpy-deg``; the default, 45 0 80, is 90
-degrees from the start and needs both rotation modes) and then moves it to the goal position (``goal_offset_mm``
-from the start, over y and z, the axes the hand can translate along).
+through ModelQ as the servos are) holds the object; a simulated D415 (tracking.cameras.sim) renders it at 60 Hz;
+all on one simulated clock (control.loop.runner); the trained tracker (``--tracker model``, models/<object>) or the
+ground truth with 1.5 mm / 2 deg noise (``--tracker gt``, no rendering) gives poses; ObjectControl reorients the
+object to the goal orientation (hand frame, extrinsic roll-pitch-yaw in degrees from ``--goal-rpy-deg``; the
+default, 45 0 80, is 90 degrees from the start and needs both rotation modes) and then moves it to the goal
+position (``goal_offset_mm`` from the start, over y and z, the axes the hand can translate along).
 
 Writes into ``--out``: actions.csv, trajectory.csv (every tracked frame: true and tracked pose, errors,
 state, timings), summary.json (status, actions, final rotation/translation error w.r.t. the goal by ground
@@ -303,7 +304,8 @@ def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
                     "model": str(cfgs["demo"].model_dir) if cfgs["runner"].tracker == "model" else None,
                     "accuracy_vs_ground_truth": tracker_accuracy(res.frames)},
         "time": {"simulated_s": res.sim_time_s, "wall_s": tm.get("wall_s"),
-                 "simulated_s_per_wall_s": res.sim_time_s / tm["wall_s"] if tm.get("wall_s") else None, "render_s": tm.get("render_s"),
+                 "simulated_s_per_wall_s": res.sim_time_s / tm["wall_s"] if tm.get("wall_s") else None,
+                 "render_s": tm.get("render_s"),
                  "track_s": tm.get("track_s"), "control_and_sim_s": tm.get("control_s"), "frames_tracked": n_frames,
                  "frames_rendered": rendered,
                  "render_ms_per_frame": tm["render_s"] / rendered * 1e3 if rendered else None,

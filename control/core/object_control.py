@@ -59,6 +59,7 @@ waiting on the clock for a fresh pose.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -172,7 +173,8 @@ class ActionRecord:
 class ControlResult:
     """Outcome of :meth:`ObjectControl.run`: ``status`` in STATUSES, a human-readable ``reason``, the action
     log, the elapsed clock time (s), the last observed pose and its distances to the goal; ``saturations``: each
-    time a mode direction was found saturated, (action index, mode, sign)."""
+    time a mode direction was found saturated, (action index, mode, sign); ``plan_wall_s`` the computer's time
+    (wall-clock s, not the clock's) spent planning."""
 
     status: str
     reason: str
@@ -184,6 +186,7 @@ class ControlResult:
     sigma_R: float = math.nan
     n_plan_fallbacks: int = 0
     saturations: tuple[tuple[int, str, float], ...] = ()
+    plan_wall_s: float = 0.0
 
     @property
     def n_actions(self) -> int:
@@ -378,6 +381,7 @@ class ObjectControl:
         recovering = False
         prefer: tuple[float, float, float] | None = None
         fallbacks = 0
+        plan_s = [0.0]
         progress = _Progress({"rot": cfg.stall_eps_R, "goal_T": cfg.stall_eps_T, "center": cfg.stall_eps_T})
         T = None
 
@@ -386,7 +390,7 @@ class ObjectControl:
             dT = yz_translation_error(T[:3, 3], t_g) if T is not None else math.nan
             return ControlResult(status, reason, tuple(log), self.clock.now() - start,
                                  None if T is None else T.copy(), dR, dT, sigma, fallbacks,
-                                 tuple(self.saturation.events))
+                                 tuple(self.saturation.events), plan_s[0])
 
         try:
             t_pose, T = self._observe(-math.inf, cfg.n_obs)
@@ -409,7 +413,9 @@ class ObjectControl:
                 e_C = yz_translation_error(p, center)
                 plan = None
                 if e_R > tol_R:
+                    w0 = time.perf_counter()
                     plan, fb = self._plan(R, R_g, sigma, prefer)
+                    plan_s[0] += time.perf_counter() - w0
                     fallbacks += int(fb)
                 rot_left = 0.0 if plan is None else plan.total_rotation
                 progress.update({"rot": rot_left, "goal_T": e_T if e_R <= tol_R else math.inf,

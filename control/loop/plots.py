@@ -156,3 +156,68 @@ def contact_sheet(tiles: Sequence[np.ndarray], labels: Sequence[str], path: str 
                         cv2.LINE_AA)
     write_png(path, sheet)
     return Path(path)
+
+
+def plot_fig8(runs: Sequence[dict], path: str | Path, title: str, goals: Sequence[tuple[float, np.ndarray]] = (),
+              shade: int = 0) -> Path:
+    """The paper's Fig. 8: roll, pitch, yaw (deg) and x, y, z (mm, hand frame) over time (s) for one or more
+    trials, true (line) against tracked (dots), the mode spans of trial ``shade`` shaded, and the goals
+    (``(t_from, T_goal)``: each goal's values dashed from the time it was set).
+
+    Each run is a dict with ``t_true`` (N,), ``T_true`` (N, 4, 4), ``t_track`` (M,), ``T_track`` (M, 4, 4),
+    ``spans`` [(t0, t1, mode)] and ``label``.
+    """
+    fig, axes = plt.subplots(6, 1, figsize=(10, 11), sharex=True)
+    names = ("roll (x, deg)", "pitch (y, deg)", "yaw (z, deg)", "x (mm)", "y (mm)", "z (mm)")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    if runs and 0 <= shade < len(runs):
+        for ax in axes:
+            _shade_actions(ax, runs[shade]["spans"])
+    ref = None
+    for n, run in enumerate(runs):
+        c = colours[n % len(colours)]
+        T_true = np.asarray(run["T_true"])
+        if len(T_true) == 0:
+            continue
+        true = continuous_rpy(T_true[:, :3, :3])
+        if ref is None:
+            ref = true[0]
+        true = true + 360.0 * np.round((ref - true[0]) / 360.0)  # every trial on the first one's branch
+        t_true = np.asarray(run["t_true"])
+        T_track = np.asarray(run["T_track"]) if len(run["T_track"]) else np.zeros((0, 4, 4))
+        t_track = np.asarray(run["t_track"])
+        for i in range(3):
+            axes[i].plot(t_true, true[:, i], "-", color=c, lw=1.0, label=f"{run['label']} true" if i == 0 else None)
+            axes[3 + i].plot(t_true, T_true[:, i, 3] * 1e3, "-", color=c, lw=1.0)
+        if len(T_track):
+            tr = Rotation.from_matrix(T_track[:, :3, :3]).as_euler("xyz", degrees=True)
+            j = np.clip(np.searchsorted(t_true, t_track), 0, len(t_true) - 1)
+            tr = near_branch(tr, true[j])
+            for i in range(3):
+                axes[i].plot(t_track, tr[:, i], ".", color=c, ms=1.5, alpha=0.5,
+                             label=f"{run['label']} tracked" if (i == 0 and n == 0) else None)
+                axes[3 + i].plot(t_track, T_track[:, i, 3] * 1e3, ".", color=c, ms=1.5, alpha=0.5)
+    ends = [float(np.asarray(r["t_true"])[-1]) for r in runs if len(r["t_true"])]
+    t_end = max(ends) if ends else 1.0
+    first = next((r for r in runs if len(r["t_true"])), None)
+    for k, (t_from, Tg) in enumerate(goals):
+        t_to = goals[k + 1][0] if k + 1 < len(goals) else t_end
+        g = Rotation.from_matrix(np.asarray(Tg)[:3, :3]).as_euler("xyz", degrees=True)
+        if first is not None:  # on the branch of the first trial's curve where this goal ends
+            tt = np.asarray(first["t_true"])
+            rpy = continuous_rpy(np.asarray(first["T_true"])[:, :3, :3])
+            rpy = rpy + 360.0 * np.round((ref - rpy[0]) / 360.0)
+            g = near_branch(g, rpy[int(np.clip(np.searchsorted(tt, t_to) - 1, 0, len(tt) - 1))])
+        for i in range(3):
+            axes[i].plot([t_from, t_to], [g[i], g[i]], "--", color="tab:green", lw=1.0,
+                         label="goal" if (i == 0 and k == 0) else None)
+            axes[3 + i].plot([t_from, t_to], [Tg[i, 3] * 1e3] * 2, "--", color="tab:green", lw=1.0)
+    for ax, name in zip(axes, names, strict=True):
+        ax.set_ylabel(name, fontsize=8)
+        ax.grid(alpha=0.3)
+    if runs:
+        _legend_modes(axes[0], runs[shade]["spans"] if 0 <= shade < len(runs) else [])
+    axes[-1].set_xlabel("time (s, simulated)")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    return save_figure(fig, path)

@@ -200,3 +200,27 @@ def physics_start_pose(model: ObjectModel, rpy_deg) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = c - R @ body.bbox_centre_m
     return T
+
+
+def perturb(world, rotvec: np.ndarray, shift: np.ndarray) -> None:
+    """The experimenter pushes the object: turned by hand-frame ``rotvec`` (rad) about its bounding-sphere centre
+    and shifted by ``shift`` (m), at once (the paper's perturbation experiment).
+
+    On the kinematic world the push is a keyframe at the present time (the fingers hold where they are); on the
+    physics world the object is placed there at rest and the contacts push back as the simulation goes on.
+    """
+    from hand.worlds.kinematic import _moved
+
+    rotvec, shift = np.asarray(rotvec, float), np.asarray(shift, float)
+    if isinstance(world, ClockedPhysicsWorld):
+        world.physics.step_to(world.clock.now() - world.t0)
+        world.physics.set_object_pose(_moved(world.object_pose(), world.centre_obj, rotvec, shift))
+        world._record()
+        return
+    if not isinstance(world, KinematicWorld):
+        raise TypeError(f"perturb: not a world of control.loop.worlds: {type(world).__name__}")
+    with world._lock:  # the kinematic world has no push of its own: a keyframe where the pushed pose starts
+        now = world.clock.now()
+        world._cut(now)
+        T = _moved(world._poses[-1], world.centre_obj, rotvec, shift)
+        world._append(now, T, world._dict(world._actuators[-1]), world._y[-1])
