@@ -266,7 +266,7 @@ def _trial_specs(settings: Settings) -> list[tuple[str, str, dict]]:
                 out.append(("objects", f"{obj}_{i}", {"obj": obj, "R_start": R_start, "seed": settings.seed + i,
                                                       "goals": [(f"{math.degrees(angle):.0f} deg", R_goal,
                                                                  np.zeros(3))]}))
-    return out
+    return sorted(out, key=lambda spec: settings.suites.index(spec[0]))  # in the order the suites were given
 
 
 def run_suites(settings: Settings, out: Path, log=print) -> dict:
