@@ -178,6 +178,7 @@ def test_demo_without_weights_exits_2_and_says_how_to_train(tmp_path, capsys):
     (["--tracker", "gt", "--set", "nosection.key=1"], "nosection"),
     (["--tracker", "gt", "--config", "missing.toml"], "missing.toml"),
     (["--tracker", "gt", "--goal-rpy-deg", "nan", "0", "0"], "goal_rpy_deg"),
+    (["--tracker", "gt", "--world", "physics", "--object", "no_such_mesh.obj"], "no_such_mesh.obj"),
 ])
 def test_demo_bad_inputs_exit_2_with_one_line(tmp_path, capsys, argv, words):
     out = tmp_path / "out"
@@ -315,3 +316,28 @@ def test_plot_helpers_branch_and_crop():
     img = np.arange(100 * 120 * 3, dtype=np.uint32).reshape(100, 120, 3).astype(np.uint8)
     tile = crop_around(img, np.array([0.0, 0.0]), 40, 40)  # clamped into the image's top-left corner
     assert tile.shape == (40, 40, 3) and np.array_equal(tile, img[:40, :40])
+
+
+@pytest.mark.timeout(120)
+def test_demo_physics_world_with_a_flat_mesh_exits_2_naming_it(tmp_path, capsys):
+    flat = tmp_path / "flat.obj"  # a 40 mm square: no volume, no convex body for the physics world
+    flat.write_text("v 0 0 0\nv 40 0 0\nv 40 40 0\nv 0 40 0\nf 1 2 3\nf 1 3 4\n")
+    out = tmp_path / "out"
+    code, err = demo(["--out", str(out), "--tracker", "gt", "--world", "physics", "--object", str(flat),
+                      "--units", "mm"], capsys)
+    assert code == 2 and "flat.obj" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_demo_on_the_physics_world_writes_every_output_and_states_its_speed(tmp_path, capsys):
+    out = tmp_path / "out"
+    code, _ = demo(["--out", str(out), "--tracker", "gt", "--world", "physics", "--max-actions", "4",
+                    "--goal-rpy-deg", "0", "0", "30", "--quiet"], capsys)
+    assert code in (0, 1)
+    for name in ("summary.json", "actions.csv", "trajectory.csv", "run_config.json", "rpy.png", "distance.png",
+                 "contact_sheet.png", "action_log.png"):
+        assert (out / name).is_file(), name
+    s = json.loads((out / "summary.json").read_text())
+    assert s["world"] == "physics" and s["time"]["simulated_s_per_wall_s"] > 0

@@ -203,3 +203,62 @@ def _run(seed: int, noise: bool) -> np.ndarray:
 def test_the_same_seed_gives_the_same_run():
     assert np.array_equal(_run(3, noise=True), _run(3, noise=True))
     assert not np.array_equal(_run(3, noise=True), _run(4, noise=True))
+
+
+# ------------------------------------------------------------------------------- the loop's physics world
+def _clocked(seed=0):
+    from control.loop.worlds import make_world
+    from qgait.clock import SimClock
+
+    clock = SimClock()
+    return make_world("physics", load_model("cube"), clock, seed=seed), clock
+
+
+def test_the_clocked_physics_world_runs_with_the_loop_clock_and_remembers_the_past():
+    made, clock = _clocked()
+    world = made.world
+    assert not world.dropped() and not world.physics.supported  # grasped and settled, the experimenter let go
+    t_mid = clock.now()
+    T_mid = world.object_pose()
+    clock.wait(0.5)  # holding: the simulation follows the clock
+    assert abs((clock.now() - world.t0) - world.physics.sim_time_s) <= 1.0 / 120.0 + 1e-9
+    np.testing.assert_allclose(world.pose_at(t_mid)[:3, 3], T_mid[:3, 3], atol=2e-3)
+    posture = world.finger_posture()
+    assert len(posture.reach) == 4 and all(r > 0 for r in posture.reach)
+    touching = world.physics.finger_posture().touching
+    assert touching  # the fingers that touch are about one bounding radius (the pad) from the centre
+    assert min(posture.reach) < 1.6
+
+
+def test_an_opened_hand_ends_the_closed_loop_dropped():
+    from control.loop.runner import ClosedLoop, RunnerConfig
+
+    made, clock = _clocked(seed=1)
+    world = made.world
+    loop = ClosedLoop(world, clock, RunnerConfig(tracker="gt"), gait_state=made.gait_state)
+    world.send({a: 0.0 for a in world.description.actuators}, 0.05)  # the hand lets go
+    T_goal = made.T0.copy()
+    T_goal[:3, :3] = Rotation.from_euler("z", 40, degrees=True).as_matrix() @ T_goal[:3, :3]
+    res = loop.run(T_goal)
+    assert res.control.status == "dropped" and "left the hand" in res.control.reason
+    assert res.control.n_actions >= 1 and world.dropped()
+
+
+def test_perturb_moves_the_object_on_both_worlds():
+    from control.loop.worlds import make_world, perturb
+    from qgait.clock import SimClock
+
+    made, clock = _clocked(seed=2)
+    before = made.world.object_pose()
+    perturb(made.world, np.array([0.1, 0.0, 0.0]), np.zeros(3))
+    rv = Rotation.from_matrix(made.world.object_pose()[:3, :3] @ before[:3, :3].T).as_rotvec()
+    np.testing.assert_allclose(rv, [0.1, 0, 0], atol=1e-6)
+    clock2 = SimClock()
+    T0 = np.eye(4)
+    T0[2, 3] = 0.07
+    kin = make_world("kinematic", load_model("cube"), clock2, T0=T0).world
+    clock2.wait(0.1)
+    perturb(kin, np.zeros(3), np.array([0.0, 0.0, 0.004]))
+    assert kin.object_pose()[2, 3] == pytest.approx(0.074)
+    clock2.wait(0.1)
+    assert kin.pose_at(clock2.now())[2, 3] == pytest.approx(0.074)
