@@ -22,6 +22,10 @@ touches the object, or by :meth:`release_support`. Time moves only through :meth
 :meth:`wait_until_reached` and :meth:`advance`. The simulation is deterministic: the seed draws only the start
 pose noise of ``[start]`` in the physics file, and the same seed, object and commands give the same run.
 
+The closed loop (control.loop.worlds.ClockedPhysicsWorld) steps this world from its simulated clock instead: the
+camera frames and ObjectControl's waits let simulated time pass, and :meth:`wait_until_reached` takes the clock's
+wait as its ``step``.
+
 ``python -m hand.worlds.physics --bench`` measures the speed (simulated seconds per wall-clock second) on a
 grasp, rotary turns and a regrasp of the cube.
 """
