@@ -318,6 +318,12 @@ def _fmt(v, spec=".1f") -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
+def _rot_ok(r: dict, tol: ObjectControlConfig) -> bool:
+    """The true rotation within tau_R of the goal at the end, the object not dropped."""
+    e = r["final_error"]
+    return bool(e and not r["dropped"] and e["rotation_deg"] <= math.degrees(tol.tau_R))
+
+
 def _plot_suite(out: Path, suite: str, names: list[str], title: str) -> str | None:
     runs = []
     goals = []
@@ -355,8 +361,9 @@ def write_report(settings: Settings, out: Path, times: dict) -> Path:
     res = _results(out, "objects")
     if res:
         L += ["## Objects (purely rotational goals)", "",
-              "| object | final error (deg) | plan time (s) | total time (s) | successes | paper: error, plan, total, "
-              "successes |", "|---|---|---|---|---|---|"]
+              "| object | final error (deg) | plan time (s) | total time (s) | successes (rotation) | "
+              "successes (rotation and position) | paper: error, plan, total, successes |",
+              "|---|---|---|---|---|---|---|"]
         for obj in settings.objects:
             rows = [r for n, r in res if r["object"] == obj]
             if not rows:
@@ -367,9 +374,12 @@ def write_report(settings: Settings, out: Path, times: dict) -> Path:
             L.append(f"| {obj} | {_fmt(float(np.mean(errs)) if errs else None)} | "
                      f"{_fmt(float(np.mean([r['plan_wall_s'] for r in rows])))} | "
                      f"{_fmt(float(np.mean([r['sim_s'] for r in rows])))} | "
+                     f"{sum(_rot_ok(r, tol) for r in rows)}/{len(rows)} | "
                      f"{sum(r['success'] for r in rows)}/{len(rows)} | {paper} |")
-        L += ["", "Final error: mean over all trials (successes and failures) of the true rotation error at the end.",
-              ""]
+        L += ["", "Final error: mean over all trials (successes and failures) of the true rotation error at the end. "
+              "Successes (rotation): the paper's criterion for its purely rotational goals, the true rotation within "
+              "tau_R at the end and the object not dropped; (rotation and position): also ObjectControl `reached`, "
+              "the position back within tau_T of the start over y, z.", ""]
     # single
     res = _results(out, "single")
     if res:
