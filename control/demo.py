@@ -36,23 +36,20 @@ import sys
 from dataclasses import dataclass
 from itertools import zip_longest
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from control.core.object_control import ObjectControlConfig
-from control.core.so3plan import PlannerCosts
-from control.loop import plots as demo_plots
-from control.loop.runner import ClosedLoop, LoopResult, RunnerConfig, costs_from_hand, final_errors, tracker_accuracy
-from control.loop.worlds import WORLDS, make_world, physics_start_pose
-from control.plots import plot_action_log
-from hand.worlds.kinematic import KinematicConfig
 from qgait import validate
-from qgait.clock import SimClock
 from qgait.config import build_dataclass, parse_override, read_config_file
 from qgait.errors import InputError, run_cli
 from qgait.io import atomic_write_text
 
+if TYPE_CHECKING:
+    from control.loop.runner import ClosedLoop, LoopResult
+
+# The run's machinery (renderer, tracker, worlds, plots) is imported inside the functions that use it, so that
+# --help and argument errors answer before those libraries load.
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -85,6 +82,8 @@ class DemoConfig:
             if len(v) != 3 or not all(math.isfinite(x) for x in v):
                 raise ValueError(f"{name} must be 3 finite numbers, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
+        from control.loop.worlds import WORLDS
+
         if self.world not in WORLDS:
             raise ValueError(f"world must be one of {WORLDS}, got {self.world!r}")
         if self.tracker not in ("model", "gt"):
@@ -105,27 +104,35 @@ class DemoConfig:
         return self.object or "cube"
 
 
-SECTIONS = {"demo": DemoConfig, "sim": KinematicConfig, "runner": RunnerConfig, "object_control": ObjectControlConfig,
-            "planner_costs": PlannerCosts}
+def config_sections() -> dict[str, type]:
+    """The tables a demo config may hold, each with its dataclass."""
+    from control.core.object_control import ObjectControlConfig
+    from control.core.so3plan import PlannerCosts
+    from control.loop.runner import RunnerConfig
+    from hand.worlds.kinematic import KinematicConfig
+
+    return {"demo": DemoConfig, "sim": KinematicConfig, "runner": RunnerConfig,
+            "object_control": ObjectControlConfig, "planner_costs": PlannerCosts}
 
 
 def load_config(args: argparse.Namespace) -> dict:
     """The run's configs: defaults, then --config's tables, then --set overrides, then the demo flags; each
     layer read by qgait.config.build_dataclass (every key and type checked) and blamed by name in its errors:
     the file for its tables, ``--set`` for overrides, the flag itself for a flag."""
+    sections = config_sections()
     raw: dict[str, dict] = read_config_file(args.config) if args.config is not None else {}
     where = str(args.config) if args.config is not None else "defaults"
-    unknown = sorted(set(raw) - set(SECTIONS))
+    unknown = sorted(set(raw) - set(sections))
     if unknown:
-        raise InputError(f"{where}: unknown table(s) {unknown}; known: {sorted(SECTIONS)}")
+        raise InputError(f"{where}: unknown table(s) {unknown}; known: {sorted(sections)}")
     overrides: dict[str, dict] = {}
     for text in args.set or []:
         section, key, value = parse_override(text)
-        if section not in SECTIONS:
-            raise InputError(f"--set {text!r}: unknown section {section!r}; known: {sorted(SECTIONS)}")
+        if section not in sections:
+            raise InputError(f"--set {text!r}: unknown section {section!r}; known: {sorted(sections)}")
         overrides.setdefault(section, {})[key] = value
     cfgs = {}
-    for name, cls in SECTIONS.items():
+    for name, cls in sections.items():
         cfg = build_dataclass(cls, raw.get(name, {}), source=where, section=name)
         if name in overrides:
             cfg = build_dataclass(cls, overrides[name], source="--set", section=name, base=cfg)
@@ -155,6 +162,8 @@ def load_config(args: argparse.Namespace) -> dict:
 
 def pose(rpy_deg, xyz_m) -> np.ndarray:
     """A 4x4 pose from extrinsic x-y-z angles (deg) and a position (m)."""
+    from scipy.spatial.transform import Rotation
+
     T = np.eye(4)
     T[:3, :3] = Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
     T[:3, 3] = xyz_m
@@ -166,28 +175,38 @@ def build_loop(cfgs: dict):
 
     InputError (exit 2) for an unknown object or, with the model tracker, a missing or mismatched model.
     """
+    from control.loop.runner import ClosedLoop
+    from control.loop.worlds import make_world, physics_start_pose
+    from qgait.clock import SimClock
     from synth_data.objects.mesh import load_model
-    from synth_data.scene.motion import SequenceConfig
+    from synth_data.sensor.camera import load_camera
     from tracking.cameras.sim import SimCamera
+    from tracking.runtime.model_card import load_object_for_card, read_card
+    from tracking.runtime.resolve import resolve_object, tracker_inputs
 
     demo, runner = cfgs["demo"], cfgs["runner"]
     tracker = None
     if runner.tracker == "model":
-        weights = demo.model_dir / "weights.pt"
+        model_dir, mesh = tracker_inputs(demo.object_name, demo.model)
+        weights = model_dir / "weights.pt"
         if not weights.is_file():
             raise InputError(f"{weights}: no trained tracker; run `python -m tracking.train --mesh {demo.object_name} "
-                             f"--out {demo.model_dir}` first, or use --tracker gt")
+                             f"--out {model_dir}` first, or use --tracker gt")
         import open3d as o3d
 
         from tracking.runtime.tracker import Tracker
 
         # registration while the track is lost would flood the terminal with Open3D's correspondence warnings
         o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-        # the object as the model card describes it (units, scale), checked against the card's sha256
-        tracker = Tracker(demo.model_dir, SequenceConfig().intrinsics, mesh=demo.object)
+        # the object as the model folder stores it (its render mesh), or the mesh given, checked against the card
+        tracker = Tracker(model_dir, load_camera().intrinsics, mesh=mesh)
         model = tracker.model
     else:
-        model = load_model(demo.object_name, units=demo.units, scale=demo.scale)
+        resolved = resolve_object(demo.object_name)
+        if resolved.kind == "model" and resolved.model_dir is not None:  # a model folder: the object it stores
+            model = load_object_for_card(read_card(resolved.model_dir), resolved.model_dir)
+        else:
+            model = load_model(resolved.mesh or demo.object_name, units=demo.units, scale=demo.scale)
     clock = SimClock()
     if demo.world == "physics":  # the twin's own start: the experimenter holds the object at its grasp height
         T_start = physics_start_pose(model, demo.start_rpy_deg)
@@ -217,6 +236,8 @@ def _csv(rows: list[dict]) -> str:
 
 
 def _pose_cols(prefix: str, T: np.ndarray | None) -> dict:
+    from scipy.spatial.transform import Rotation
+
     if T is None:
         return {f"{prefix}_{k}": "" for k in ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")}
     rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
@@ -227,6 +248,8 @@ def _pose_cols(prefix: str, T: np.ndarray | None) -> dict:
 
 def action_rows(res: LoopResult, world) -> list[dict]:
     """One row per action: the hand's record, the controller's, and the true distance to goal after it."""
+    from control.loop.runner import final_errors
+
     rows = []
     for i, (c, s) in enumerate(zip_longest(res.control.log, res.actions)):
         row = {"index": i}
@@ -248,6 +271,8 @@ def action_rows(res: LoopResult, world) -> list[dict]:
 
 def trajectory_rows(res: LoopResult) -> list[dict]:
     """One row per tracked frame: time, action, state, true and tracked pose, errors, timings."""
+    from control.loop.runner import final_errors
+
     rows = []
     for f in res.frames:
         row = {"index": f.index, "t_s": f"{f.t:.4f}", "action": f.action, "state": f.state,
@@ -267,6 +292,8 @@ def trajectory_rows(res: LoopResult) -> list[dict]:
 
 def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
     """The run's figures (see the module docstring)."""
+    from control.loop.runner import final_errors, tracker_accuracy
+
     oc = cfgs["object_control"]
     true_err = final_errors(res.T_final_true, res.T_goal)
     n_frames = len(res.frames)
@@ -308,6 +335,10 @@ def summary(res: LoopResult, cfgs: dict, T0: np.ndarray) -> dict:
 
 def write_plots(res: LoopResult, loop: ClosedLoop, model, cfgs: dict, out: Path, title: str) -> list[Path]:
     """distance.png, rpy.png, action_log.png and contact_sheet.png."""
+    from control.loop import plots as demo_plots
+    from control.loop.runner import final_errors
+    from control.plots import plot_action_log
+
     world, oc = loop.world, cfgs["object_control"]
     by_time = {round(t, 9): T for t, T in res.trajectory}
     by_time.update({round(f.t, 9): f.T_true for f in res.frames})
@@ -359,7 +390,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=None, help="seed of the simulated world and camera (default 0)")
     p.add_argument("--tracker", choices=("model", "gt"), default=None,
                    help="trained tracker on rendered frames (default) or noisy ground truth without rendering")
-    p.add_argument("--world", choices=WORLDS, default=None,
+    p.add_argument("--world", default=None,
                    help="the kinematic world (default, fast) or the MuJoCo physics twin (slower, about real time)")
     p.add_argument("--max-actions", type=int, default=None, help="stop after this many actions (default 200)")
     p.add_argument("--config", type=Path, default=None, help="TOML file with [demo] [sim] [runner] "
@@ -372,6 +403,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     """Run the demo; returns 0 when the goal was reached (by ground truth), 1 when not, 2 on a bad input."""
     args = _parse_args(argv)
+    from control.loop.runner import costs_from_hand, final_errors
+
     cfgs = load_config(args)
     out: Path = args.out
     validate.output_folder(out)

@@ -13,14 +13,10 @@ import math
 import sys
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from control.core.object_control import ControlResult, ObjectControlConfig  # noqa: E402
-from qgait.io import save_figure  # noqa: E402
+from control.core.object_control import ControlResult, ObjectControlConfig
+from qgait.io import save_figure
 
 _MODE_STYLE = {"rot_x": ("o", "tab:red"), "rot_z": ("s", "tab:blue"), "trans_y": ("^", "tab:green"),
                "trans_z": ("v", "tab:purple")}
@@ -29,6 +25,11 @@ _MODE_STYLE = {"rot_x": ("o", "tab:red"), "rot_z": ("s", "tab:blue"), "trans_y":
 def plot_action_log(result: ControlResult, config: ObjectControlConfig, path: str | Path,
                     title: str | None = None) -> Path:
     """Render ``result.log`` to a PNG at ``path`` (written atomically) and return the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     log = result.log
     k = np.arange(1, len(log) + 1)
     dR = np.degrees([r.dist_R for r in log])

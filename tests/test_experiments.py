@@ -9,18 +9,19 @@ import numpy as np
 import pytest
 
 from control import experiments
+from control.loop import experiments as suites
 from synth_data.objects.mesh import load_model
 
 
 def test_each_face_is_shown_to_the_camera_upright():
     letters = load_model("cube").info["letters"]
-    T = experiments.T_cam_hand()
+    T = suites.T_cam_hand()
     for k, spec in letters.items():
-        R_cam_obj = T[:3, :3] @ experiments.face_rotation(k, letters, T)
+        R_cam_obj = T[:3, :3] @ suites.face_rotation(k, letters, T)
         np.testing.assert_allclose(R_cam_obj @ np.asarray(spec["normal"], float), [0, 0, -1], atol=1e-12)  # toward
         np.testing.assert_allclose(R_cam_obj @ np.asarray(spec["up"], float), [0, -1, 0], atol=1e-12)  # image up
-    with pytest.raises(experiments.InputError):
-        experiments.face_rotation("Q", letters, T)
+    with pytest.raises(suites.InputError):
+        suites.face_rotation("Q", letters, T)
 
 
 @pytest.mark.timeout(300)
