@@ -418,15 +418,17 @@ def main(argv: list[str] | None = None) -> int:
     if not args.quiet:
         print(f"demo: {model.name}, tracker {cfgs['runner'].tracker}, goal rpy "
               f"{cfgs['demo'].goal_rpy_deg} deg ({final_errors(T0, T_goal)['rotation_deg']:.1f} deg away)", flush=True)
-    from tqdm import tqdm
+    from qgait.progress import progress as progress_bar
 
-    with tqdm(total=cfgs["demo"].max_actions, unit="action", desc="closed loop", disable=args.quiet) as bar:
+    # a bar on a terminal; in a log one plain line every 10 actions
+    with progress_bar(total=cfgs["demo"].max_actions, unit="action", desc="closed loop", every=10,
+                      enabled=not args.quiet) as bar:
         def progress(rec, frame) -> None:
-            bar.update(1)
             if frame is not None:
                 err = final_errors(frame.T_true, T_goal)
-                bar.set_postfix_str(f"{rec.action.mode} | to goal {err['rotation_deg']:.1f} deg "
-                                    f"{err['translation_yz_mm']:.1f} mm | tracker {frame.state}")
+                bar.set_postfix(mode=rec.action.mode, to_goal=f"{err['rotation_deg']:.1f} deg "
+                                f"{err['translation_yz_mm']:.1f} mm", tracker=frame.state)
+            bar.update(1)
 
         loop.on_action = progress
         res = loop.run(T_goal, cfgs["object_control"], costs)
