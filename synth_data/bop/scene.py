@@ -619,13 +619,16 @@ def depth_units(depth_m: np.ndarray, depth_scale: float, path: Path | str = "dep
 
 def write_depth(path: Path | str, depth_m: np.ndarray, depth_scale: float) -> Path:
     """Write depth (metres; NaN, inf and <= 0 mean no measurement) as a BOP uint16 PNG in depth_scale mm."""
-    import cv2
+    return _write_image(path, depth_units(depth_m, depth_scale, path), "depth image")
 
-    im = depth_units(depth_m, depth_scale, path)
+
+def _write_image(path: Path | str, im: np.ndarray, what: str) -> Path:
+    """Write an image array with OpenCV (format by the suffix) atomically; OSError naming ``what`` if it fails."""
+    import cv2
 
     def _write(p: Path) -> None:
         if not cv2.imwrite(str(p), im):
-            raise OSError(f"{path}: cannot write depth image")
+            raise OSError(f"{path}: cannot write {what}")
 
     return atomic_write(path, _write)
 
@@ -645,26 +648,12 @@ def write_rgb(path: Path | str, rgb: np.ndarray) -> Path:
     """Write a uint8 RGB (H, W, 3) image (PNG or JPEG by the suffix), atomically."""
     import cv2
 
-    im = cv2.cvtColor(np.asarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR)
-
-    def _write(p: Path) -> None:
-        if not cv2.imwrite(str(p), im):
-            raise OSError(f"{path}: cannot write image")
-
-    return atomic_write(path, _write)
+    return _write_image(path, cv2.cvtColor(np.asarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR), "image")
 
 
 def write_mask(path: Path | str, mask: np.ndarray) -> Path:
     """Write a boolean mask (H, W) as BOP does: an 8-bit PNG, 255 inside, 0 outside, atomically."""
-    import cv2
-
-    im = np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8)
-
-    def _write(p: Path) -> None:
-        if not cv2.imwrite(str(p), im):
-            raise OSError(f"{path}: cannot write mask")
-
-    return atomic_write(path, _write)
+    return _write_image(path, np.where(np.asarray(mask, dtype=bool), 255, 0).astype(np.uint8), "mask")
 
 
 def read_mask(path: Path | str) -> np.ndarray:
