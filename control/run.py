@@ -482,7 +482,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     if not args.keepalive_s > 0:
         raise InputError(f"--keepalive-s {args.keepalive_s}: give a positive number of seconds")
     ns = argparse.Namespace(config=args.config, set=args.set, object=args.object, units=args.units, model=args.model,
-                            goal_rpy_deg=None, seed=args.seed, tracker=tracker_kind, max_actions=args.max_actions)
+                            goal_rpy_deg=None, seed=args.seed, tracker=tracker_kind, max_actions=args.max_actions,
+                            world="kinematic")  # the emulator drives the kinematic world
     cfgs = demo.load_config(ns)
     dcfg, oc = cfgs["demo"], cfgs["object_control"]
     params_path = Path(args.params) if args.params else DEFAULT_PARAMS_PATH
