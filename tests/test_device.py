@@ -33,6 +33,7 @@ def test_tracker_on_auto_gives_the_cpu_estimates_on_a_machine_without_cuda(model
     from synth_data.renderer.raycast import Light, render
     from synth_data.sensor.intrinsics import D415_640x480
     from tracking.runtime.frame import Frame
+    from tracking.runtime.icp import open3d_single_thread
     from tracking.runtime.tracker import Tracker, TrackerConfig
 
     T = np.eye(4)
@@ -44,9 +45,10 @@ def test_tracker_on_auto_gives_the_cpu_estimates_on_a_machine_without_cuda(model
         r = render(cube, T_k, D415_640x480, light=Light(), nthreads=1)
         frames.append(Frame(index=k, t=k / 60, rgb=r.rgb, depth=r.depth, intrinsics=D415_640x480))
     poses = {}
-    for device in ("cpu", "auto"):
-        tracker = Tracker(model_dir, cfg=TrackerConfig(device=device))
-        tracker.init(frames[0], T)
-        poses[device] = [tracker.update(f).T_cam_obj for f in frames[1:]]
+    with open3d_single_thread():  # Open3D's parallel ICP sums differ run to run in the last bits
+        for device in ("cpu", "auto"):
+            tracker = Tracker(model_dir, cfg=TrackerConfig(device=device))
+            tracker.init(frames[0], T)
+            poses[device] = [tracker.update(f).T_cam_obj for f in frames[1:]]
     for a, b in zip(poses["cpu"], poses["auto"], strict=True):
         assert np.array_equal(a, b)
