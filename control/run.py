@@ -545,7 +545,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     if camera_kind == "sim":
         from tracking.cameras.sim import SimCamera
 
-        camera = SimCamera(world, model, world.clock, seed=dcfg.seed)
+        # the wall-clock camera: only the changing window rendered, in its own thread, a frame ahead of the tracker
+        camera = SimCamera(world, model, world.clock, seed=dcfg.seed, realtime=tracker_kind == "model")
         T_cam_hand = camera.T_cam_hand
         fps = camera.fps_hz
         frame_times_on_clock = True
@@ -585,7 +586,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     hand_ref: list = [None]
 
     def on_estimate(est) -> None:
-        cpu.report_own("tracker thread (camera + tracker)")
+        cpu.report_own("tracker thread" if camera_kind == "sim" and tracker_kind == "model" else
+                       "tracker thread (frames + tracker)")
         T_hand = np.linalg.inv(T_cam_hand) @ est.T_cam_obj
         T_true = world.pose_at(est.t) if (world is not None and camera_kind == "sim") else T_hand
         active = hand_ref[0].active if hand_ref[0] is not None else -1
@@ -701,6 +703,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                     results = loop.run_goals([g[1] for g in goals], oc, costs, on_goal=on_goal)
                 finally:  # the keep-alive stops before the driver's close() applies the safe state
                     cpu_s = cpu.read()  # before the threads end
+                    if getattr(camera, "rendered", 0) and camera.realtime:
+                        cpu_s["sim camera thread (render)"] = camera.render_cpu_s
                     for timer in injected:
                         timer.cancel()
                     bus.stop()
@@ -714,6 +718,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
         finally:
             if cpu_s is None:
                 cpu_s = cpu.read()
+            if getattr(camera, "rendered", 0) and camera.realtime:  # rendered in its own thread
+                render_cpu[0] = camera.render_cpu_s
             if bus is not None:
                 bus.stop()
             if backend is not None:
@@ -886,6 +892,10 @@ def realtime_figures(stats, camera, ages: list[float], bus, cpu_s: dict[str, flo
         "render_cpu_s": render_cpu_s,
         "cpu_s": cpu_s,
         "cpu_share_of_one_core": {k: v / wall for k, v in cpu_s.items()} if wall > 0 else {},
+        "cpu_ms_per_frame": {k: v * 1e3 / frames for k, v in cpu_s.items()} if frames else {},
+        "frames_rendered": int(getattr(camera, "rendered", 0) or 0),
+        "render_cpu_ms_per_frame": (render_cpu_s * 1e3 / camera.rendered
+                                    if getattr(camera, "rendered", 0) else None),
         "stream_error": stats.error if stats is not None else None,
     }
 

@@ -19,12 +19,24 @@ palm rotary, a pushing finger's contact rolled about hand x with the object it p
 with the scene's light, white balance, blur and exposure drift, per-frame noise seeded from (seed, frame index).
 ``hand_scene.render_frame(setup, k)`` reads frame k's pose and finger contacts as ``setup.<field>[k]``; this
 module hands it a one-frame Setup whose per-frame fields answer for frame k alone.
+
+``realtime=True`` (control.run's wall-clock dry run) renders through synth_data.scene.window_frame instead: only the
+window of the image that can change (object and fingers, with a margin) is ray cast and noised, the rest is one of
+a few noisy renditions of the static layer made at start (a real-time approximation, stated there), a frame in a
+few ms of CPU instead of ~75. Each frame then shows the world at its own grid time (``pose_at`` / ``posture_at``
+where the world has them), and :meth:`SimCamera.frames` renders in its own thread ("sim-camera"), one frame ahead
+of the reader: as soon as the reader has taken a frame, the next grid frame is rendered (at its time, or at once
+when its time has passed) and waits in a one-frame slot, so rendering overlaps tracking; a grid time passed
+while the reader was busy is dropped (counted in ``stats``). ``render_cpu_s`` / ``rendered`` are the render
+thread's CPU time (s) and frame count. The simulated-time path (``realtime`` False) is unchanged.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Protocol
@@ -36,6 +48,7 @@ from qgait.clock import GRID_TOLERANCE, Clock
 from synth_data.objects.mesh import ObjectModel
 from synth_data.scene.hand_scene import Setup, make_setup, render_frame
 from synth_data.scene.motion import SequenceConfig
+from synth_data.scene.window_frame import BANK_SIZE, make_static_bank, render_window_frame
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.cameras.base import FrameStats, _Closing
 from tracking.runtime.frame import Frame
@@ -104,7 +117,7 @@ class SimCamera(_Closing):
     """A FrameSource on a simulated world (see the module docstring); frames at ``cfg.fps_hz`` on ``clock``."""
 
     def __init__(self, world: WorldView, model: ObjectModel, clock: Clock, cfg: SequenceConfig | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, realtime: bool = False, bank_size: int = BANK_SIZE) -> None:
         cfg = dataclasses.replace(cfg or SequenceConfig(), n_frames=1)
         self.world, self.model, self.clock, self.cfg, self.seed = world, model, clock, cfg, int(seed)
         self.setup: Setup = make_setup(model, cfg, self.seed)
@@ -113,6 +126,12 @@ class SimCamera(_Closing):
         self.stats = FrameStats()
         self.last_truth: SimTruth | None = None
         self._closed = False
+        self.realtime = bool(realtime)
+        self.bank = make_static_bank(self.setup, bank_size) if self.realtime else None
+        self.render_cpu_s = 0.0
+        self.rendered = 0
+        self.render_thread: threading.Thread | None = None
+        self.render_error: str | None = None
 
     @property
     def T_cam_hand(self) -> np.ndarray:
@@ -151,7 +170,10 @@ class SimCamera(_Closing):
             contact_dirs=_FrameField(k, contact_directions(self.rest, posture)),
             contact_reach=_FrameField(k, np.asarray(posture.reach, float)),
             rotary=_FrameField(k, np.float64(posture.rotary_rad)))
-        f = render_frame(one, k)
+        t0 = time.thread_time()
+        f = render_window_frame(one, k, self.bank) if self.realtime else render_frame(one, k)
+        self.render_cpu_s += time.thread_time() - t0
+        self.rendered += 1
         t = self.time_of(k)
         truth = SimTruth(k, t, np.asarray(f["T_cam_obj"], float).copy(), T_hand_obj.copy(),
                          float(f["info"].visib_fract))
@@ -162,14 +184,26 @@ class SimCamera(_Closing):
         if self._closed:
             raise RuntimeError("SimCamera: closed")
         k = self.index_now()
-        frame, truth = self.render_state(k, self.world.object_pose(), self.world.finger_posture())
+        frame, truth = self._render(k)
         self.last_truth = truth
         self.stats.note(k)
         return frame
 
+    def _render(self, k: int) -> tuple[Frame, SimTruth]:
+        """Frame k: the world now, or (``realtime``, a world with ``pose_at``) the world at the frame's time."""
+        w = self.world
+        if self.realtime and hasattr(w, "pose_at") and hasattr(w, "posture_at"):
+            t = self.time_of(k)
+            return self.render_state(k, w.pose_at(t), w.posture_at(t))
+        return self.render_state(k, w.object_pose(), w.finger_posture())
+
     def frames(self) -> Iterator[Frame]:
         """Frames at the camera's rate on the clock, each the world's state at its grid time; a grid time the
-        clock has passed before the frame could be taken is dropped (counted in ``stats``)."""
+        clock has passed before the frame could be taken is dropped (counted in ``stats``). ``realtime``: rendered
+        one frame ahead in a thread (module docstring)."""
+        if self.realtime:
+            yield from self._frames_ahead()
+            return
         k = self.index_now()
         while not self._closed:
             wait = self.time_of(k) - self.clock.now()
@@ -178,6 +212,56 @@ class SimCamera(_Closing):
             k = max(k, self.index_now())
             yield self.capture()
             k += 1
+
+    def _frames_ahead(self) -> Iterator[Frame]:
+        slot: list = []  # at most one rendered (frame, truth) not yet taken
+        cond = threading.Condition()
+        ended = threading.Event()
+
+        def produce() -> None:
+            k = self.index_now()
+            try:
+                while not self._closed:
+                    with cond:
+                        while slot and not self._closed:
+                            cond.wait(0.05)
+                    if self._closed:
+                        break
+                    k = max(k, self.index_now())
+                    wait = self.time_of(k) - self.clock.now()
+                    if wait > 0:
+                        self.clock.wait(wait)
+                    item = self._render(k)
+                    with cond:
+                        slot.append(item)
+                        cond.notify_all()
+                    k += 1
+            except Exception as exc:  # the reader ends with it
+                self.render_error = f"{type(exc).__name__}: {exc}"
+            finally:
+                ended.set()
+                with cond:
+                    cond.notify_all()
+
+        self.render_thread = threading.Thread(target=produce, name="sim-camera", daemon=True)
+        self.render_thread.start()
+        try:
+            while not self._closed:
+                with cond:
+                    while not slot and not ended.is_set():
+                        cond.wait(0.05)
+                    if not slot:
+                        break
+                    frame, truth = slot.pop()
+                    cond.notify_all()
+                self.last_truth = truth
+                self.stats.note(frame.index)
+                yield frame
+            if self.render_error is not None:
+                raise RuntimeError(f"SimCamera: rendering failed: {self.render_error}")
+        finally:
+            self._closed = True
+            self.render_thread.join(timeout=5.0)
 
     def close(self) -> None:
         """Stop the frames; safe to call twice."""
