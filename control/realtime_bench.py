@@ -8,6 +8,12 @@
    stopped by SIGTERM after ``--seconds`` s (or when it ends): frames tracked per second, frames dropped of the
    camera's 60 Hz grid, the pose age when the controller first reads each estimate, bus reads per second inside
    the driver's waits, and the CPU time of each thread as a share of one core.
+3. Load-independent figures: the CPU time per frame (ms) of the camera's render thread and of the tracker thread,
+   the other threads' CPU share (per second of run, whatever the frame rate), and the frame rate those imply on
+   ``os.cpu_count()`` idle cores: the lesser of one frame per the slower of the two threads (each runs on one core
+   at a time) and the cores left by the other threads over the two threads' CPU per frame. CPU time measured on a
+   loaded machine runs somewhat higher than on an idle one (shared caches), and contention for the GIL between the
+   threads is not in it, so this is an upper estimate of the idle rate.
 
 Targets (issue 14): >= 60 frames/s with <= 1 % dropped; pose age p99 <= 35 ms; the bus's poll rate as in the idle
 loop. Prints a markdown table with the machine's load (os.getloadavg, CPU count) and writes ``bench.json``.
@@ -58,12 +64,28 @@ def idle_bus(actions: int, baud: int | None) -> dict:
             "controller_cpu_share": (time.thread_time() - cpu0) / wall}
 
 
-def full_loop(tracker: str, seconds: float, baud: int | None, out: Path, max_pose_age_s: float) -> dict:
+def implied_rate(rt: dict, cores: int) -> dict:
+    """The per-frame CPU costs (ms) of the frame-rate-bound threads, the other threads' CPU share, and the frame
+    rate (Hz) they imply on ``cores`` idle cores (see the module docstring)."""
+    per_frame = rt.get("cpu_ms_per_frame") or {}
+    share = rt.get("cpu_share_of_one_core") or {}
+    framed = {k: v for k, v in per_frame.items() if k.startswith(("tracker thread", "sim camera thread"))}
+    others = sum(v for k, v in share.items() if k not in framed)
+    if not framed:
+        return {"framed_ms": {}, "others_share": others, "implied_hz": None}
+    bound_thread = 1e3 / max(framed.values())
+    bound_cpu = max(cores - others, 0.0) * 1e3 / sum(framed.values())
+    return {"framed_ms": framed, "others_share": others, "implied_hz": min(bound_thread, bound_cpu),
+            "bound_by_slowest_thread_hz": bound_thread, "bound_by_cores_hz": bound_cpu}
+
+
+def full_loop(tracker: str, seconds: float, baud: int | None, out: Path, max_pose_age_s: float | None) -> dict:
     """One control.run dry run, stopped by SIGTERM after ``seconds``; its summary's real-time figures."""
     from control import run
 
-    argv = ["--camera", "sim", "--emulator", "--tracker", tracker, "--goal", "B", "--out", str(out), "--quiet",
-            "--set", f"object_control.max_pose_age_s={max_pose_age_s}"]
+    argv = ["--camera", "sim", "--emulator", "--tracker", tracker, "--goal", "B", "--out", str(out), "--quiet"]
+    if max_pose_age_s is not None:
+        argv += ["--set", f"object_control.max_pose_age_s={max_pose_age_s}"]
     if baud:
         argv += ["--baud", str(baud)]
     timer = threading.Timer(seconds, lambda: os.kill(os.getpid(), signal.SIGTERM))
@@ -90,16 +112,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracker", nargs="+", default=["model", "gt"], choices=("model", "gt"))
     p.add_argument("--baud", type=int, default=None, help="bus baud rate (default: the parameter file's)")
     p.add_argument("--idle-actions", type=int, default=6)
-    p.add_argument("--max-pose-age-s", type=float, default=1.0,
-                   help="ObjectControl's stale-pose limit during the benchmark (default 1.0 s, so a slow tracker "
-                        "still runs the whole time; the run's own default is 0.25 s)")
+    p.add_argument("--max-pose-age-s", type=float, default=None,
+                   help="ObjectControl's stale-pose limit during the benchmark (default: the run's own, 0.25 s)")
     p.add_argument("--out", type=Path, default=Path("runs/rt_bench"))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     result = {"cpus": os.cpu_count(), "load_start": os.getloadavg(), "idle": idle_bus(args.idle_actions, args.baud),
               "runs": []}
     for tr in args.tracker:
-        result["runs"].append(full_loop(tr, args.seconds, args.baud, args.out / tr, args.max_pose_age_s))
+        r = full_loop(tr, args.seconds, args.baud, args.out / tr, args.max_pose_age_s)
+        r["implied"] = implied_rate(r, result["cpus"])
+        result["runs"].append(r)
     result["load_end"] = os.getloadavg()
     (args.out / "bench.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
     idle = result["idle"]
@@ -118,7 +141,14 @@ def main(argv: list[str] | None = None) -> int:
         render = r["render_cpu_s"]
         print(f"| {r['tracker']} | {r['wall_s']:.0f} ({r['ended_by']}) | {r['actions']} | {r['frames_per_s']:.1f} | "
               f"{r['dropped_fraction'] * 100:.1f} % | {_fmt(age.get('median'), '.0f')} / {_fmt(age.get('p99'), '.0f')} "
-              f"| {_fmt(r['bus_polls_per_s_in_motion'])} | {cpu}; of it rendering {render:.1f} s CPU |")
+              f"| {_fmt(r['bus_polls_per_s_in_motion'])} | {cpu}; rendering {render:.1f} s CPU |")
+    print("\n| tracker | CPU ms per frame (load-independent) | other threads, share of a core | implied frame rate on "
+          f"{result['cpus']} idle cores |")
+    print("|---|---|---|---|")
+    for r in result["runs"]:
+        im = r["implied"]
+        framed = ", ".join(f"{k} {v:.1f}" for k, v in sorted(im["framed_ms"].items())) or "-"
+        print(f"| {r['tracker']} | {framed} | {im['others_share']:.2f} | {_fmt(im['implied_hz'], '.0f')} Hz |")
     print(f"\nwrote {args.out / 'bench.json'}")
     return 0
 

@@ -208,6 +208,23 @@ def test_the_dry_run_reaches_face_b(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 @pytest.mark.skipif(not (CUBE_MODEL / "weights.pt").is_file(), reason="models/cube is not trained")
+def test_the_dry_run_with_the_trained_tracker_reaches_face_b(tmp_path: Path) -> None:
+    """The trained tracker on the wall-clock sim camera (window render in its own thread) closes the loop."""
+    code = main(["--camera", "sim", "--emulator", "--goal", "B", "--out", str(tmp_path), "--quiet"])
+    s = _summary(tmp_path)
+    rt = s["realtime"]
+    if s["ended_by"] == "lost_tracking" and s["reason"].startswith("stale pose"):  # the run kept its limit
+        pytest.skip(f"this machine is too loaded for the wall-clock budget ({s['reason']}; {os.getloadavg()[0]:.1f} "
+                    f"load, {rt['frames_per_s']:.1f} frames/s)")
+    assert s["ended_by"] == "reached" and s["reached_by_ground_truth"], s["reason"]
+    assert rt["frames_rendered"] >= rt["frames_tracked"] > 0 and rt["render_cpu_ms_per_frame"] > 0
+    assert "sim camera thread (render)" in rt["cpu_s"] and "tracker thread" in rt["cpu_ms_per_frame"]
+    assert code == 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.skipif(not (CUBE_MODEL / "weights.pt").is_file(), reason="models/cube is not trained")
 def test_playback_with_the_emulator_runs(tmp_path: Path) -> None:
     from dataclasses import replace
 

@@ -138,6 +138,19 @@ class StaticBank:
     rgb: np.ndarray
     depth: np.ndarray
     gain: float
+    _exposed: dict | None = None
+
+    def exposed_rgb(self, b: int, table: np.ndarray) -> np.ndarray:
+        """A new copy of rendition ``b`` through the 8-bit ``table`` (cv2.LUT), the last result per rendition kept
+        (the slow exposure drift changes the table only every few frames)."""
+        if self._exposed is None:
+            self._exposed = {}
+        key = table.tobytes()
+        hit = self._exposed.get(b)
+        if hit is None or hit[0] != key:
+            hit = (key, cv2.LUT(self.rgb[b], table))
+            self._exposed[b] = hit
+        return hit[1].copy()
 
 
 def make_static_bank(setup: Setup, size: int = BANK_SIZE) -> StaticBank:
@@ -238,7 +251,7 @@ def render_window_frame(setup: Setup, k: int, bank: StaticBank) -> dict:
     noisy_d = noisy_depth(depth, normals, wcam, rng, cfg.sensor, fast_noise=True)
     noisy_c = noisy_rgb(_balanced(setup, rgb), rng, frame_sensor(setup, gain), fast_noise=True)
     out_depth = bank.depth[b].copy()
-    out_rgb = cv2.LUT(bank.rgb[b], exposure_table(gain / bank.gain, setup.gamma))
+    out_rgb = bank.exposed_rgb(b, exposure_table(gain / bank.gain, setup.gamma))
     # the window's outer ring of ``pad`` px (where it is not the image border) keeps the bank's pixels: there the
     # window's blur and edge tests would see its border, not the image around it
     inner = (win[0] + (pad if win[0] > 0 else 0), win[1] - (pad if win[1] < cam.width else 0),
