@@ -90,12 +90,16 @@ def full_loop(tracker: str, seconds: float, baud: int | None, out: Path, max_pos
         argv += ["--baud", str(baud)]
     timer = threading.Timer(seconds, lambda: os.kill(os.getpid(), signal.SIGTERM))
     timer.daemon = True
+    # the run handles SIGTERM while its loop runs; one that comes before or after (the run already ended and is
+    # writing its folder) is ignored here rather than killing the benchmark
+    old = signal.signal(signal.SIGTERM, lambda *_: None)
     timer.start()
     load0 = os.getloadavg()
     try:
         run.main(argv)
     finally:
         timer.cancel()
+        signal.signal(signal.SIGTERM, old)
     s = json.loads((out / "summary.json").read_text())
     return {"tracker": tracker, "ended_by": s["ended_by"], "actions": s["actions"], "wall_s": s["time"]["wall_s"],
             "load_before": load0,

@@ -25,9 +25,10 @@ window of the image that can change (object and fingers, with a margin) is ray c
 a few noisy renditions of the static layer made at start (a real-time approximation, stated there), a frame in a
 few ms of CPU instead of ~75. Each frame then shows the world at its own grid time (``pose_at`` / ``posture_at``
 where the world has them), and :meth:`SimCamera.frames` renders in its own thread ("sim-camera"), one frame ahead
-of the reader: as soon as the reader has taken a frame, the next grid frame is rendered (at its time, or at once
-when its time has passed) and waits in a one-frame slot, so rendering overlaps tracking; a grid time passed
-while the reader was busy is dropped (counted in ``stats``). ``render_cpu_s`` / ``rendered`` are the render
+of the reader: once the reader has taken a frame, the grid frame that will be ready about when the reader asks
+again (its pace and the render time measured as it runs, :class:`_Pace`) is rendered at its time and waits in a
+one-frame slot, so rendering overlaps tracking and the frame is fresh when tracked; grid times passed while the
+reader was busy are dropped (counted in ``stats``). ``render_cpu_s`` / ``rendered`` are the render
 thread's CPU time (s) and frame count. The simulated-time path (``realtime`` False) is unchanged.
 """
 
@@ -111,6 +112,41 @@ def contact_directions(rest: np.ndarray, posture: HandPosture) -> np.ndarray:
         Rx = Rotation.from_rotvec([posture.push_rad[j], 0.0, 0.0]).as_matrix()
         dirs[2 + j] = Rx @ rest[2 + j]
     return dirs
+
+
+class _Pace:
+    """When the render thread should take its next frame: the reader takes one every ``interval`` s (running mean
+    of the gaps between takes) and a render takes ``render_s`` s (running mean, wall clock), so the frame whose
+    grid time is ``LEAD`` x interval - render_s after the last take is ready about when it is asked for, neither
+    waiting in the slot (older at the tracker) nor keeping the reader waiting. Until both are known: now."""
+
+    LEAD = 0.8  # of the reader's interval: early rather than late (a late frame keeps the tracker idle)
+    ALPHA = 0.2
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.last_take: float | None = None
+        self.interval: float | None = None
+        self.render_s: float | None = None
+
+    def _mean(self, old: float | None, new: float) -> float:
+        return new if old is None else (1 - self.ALPHA) * old + self.ALPHA * new
+
+    def taken(self, now: float) -> None:
+        with self.lock:
+            if self.last_take is not None:
+                self.interval = self._mean(self.interval, now - self.last_take)
+            self.last_take = now
+
+    def rendered(self, seconds: float) -> None:
+        with self.lock:
+            self.render_s = self._mean(self.render_s, seconds)
+
+    def next_frame_time(self, now: float) -> float:
+        with self.lock:
+            if self.last_take is None or self.interval is None or self.render_s is None:
+                return now
+            return max(now, self.last_take + self.LEAD * self.interval - self.render_s)
 
 
 class SimCamera(_Closing):
@@ -217,6 +253,7 @@ class SimCamera(_Closing):
         slot: list = []  # at most one rendered (frame, truth) not yet taken
         cond = threading.Condition()
         ended = threading.Event()
+        pace = _Pace()
 
         def produce() -> None:
             k = self.index_now()
@@ -227,11 +264,15 @@ class SimCamera(_Closing):
                             cond.wait(0.05)
                     if self._closed:
                         break
-                    k = max(k, self.index_now())
+                    # just in time: the grid frame that will be ready about when the reader next asks
+                    target = pace.next_frame_time(self.clock.now())
+                    k = max(k, self.index_now(), math.floor(target * self.cfg.fps_hz + GRID_TOLERANCE))
                     wait = self.time_of(k) - self.clock.now()
                     if wait > 0:
                         self.clock.wait(wait)
+                    t0 = self.clock.now()
                     item = self._render(k)
+                    pace.rendered(self.clock.now() - t0)
                     with cond:
                         slot.append(item)
                         cond.notify_all()
@@ -253,6 +294,7 @@ class SimCamera(_Closing):
                     if not slot:
                         break
                     frame, truth = slot.pop()
+                    pace.taken(self.clock.now())
                     cond.notify_all()
                 self.last_truth = truth
                 self.stats.note(frame.index)
