@@ -180,3 +180,16 @@ def test_realtime_frames_show_the_world_at_each_grid_time(cube) -> None:
         assert cam.render_thread is not None and cam.render_thread.name == "sim-camera"
         frames.close()
     assert not cam.render_thread.is_alive()
+
+
+def test_the_render_thread_paces_itself_on_the_reader() -> None:
+    from tracking.cameras.sim import _Pace
+
+    pace = _Pace()
+    assert pace.next_frame_time(5.0) == 5.0  # nothing known yet: render now
+    for t in (0.0, 0.1, 0.2):
+        pace.taken(t)
+    pace.rendered(0.02)
+    # the reader takes a frame every 0.1 s: the next one is due at 0.3, rendered to be ready a little before
+    assert pace.next_frame_time(0.2) == pytest.approx(0.2 + _Pace.LEAD * 0.1 - 0.02)
+    assert pace.next_frame_time(0.5) == 0.5  # already late: at once
