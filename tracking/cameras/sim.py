@@ -19,12 +19,25 @@ palm rotary, a pushing finger's contact rolled about hand x with the object it p
 with the scene's light, white balance, blur and exposure drift, per-frame noise seeded from (seed, frame index).
 ``hand_scene.render_frame(setup, k)`` reads frame k's pose and finger contacts as ``setup.<field>[k]``; this
 module hands it a one-frame Setup whose per-frame fields answer for frame k alone.
+
+``realtime=True`` (control.run's wall-clock dry run) renders through synth_data.scene.window_frame instead: only the
+window of the image that can change (object and fingers, with a margin) is ray cast and noised, the rest is one of
+a few noisy renditions of the static layer made at start (a real-time approximation, stated there), a frame in a
+few ms of CPU instead of ~75. Each frame then shows the world at its own grid time (``pose_at`` / ``posture_at``
+where the world has them), and :meth:`SimCamera.frames` renders in its own thread ("sim-camera"), one frame ahead
+of the reader: once the reader has taken a frame, the grid frame that will be ready about when the reader asks
+again (its pace and the render time measured as it runs, :class:`_Pace`) is rendered at its time and waits in a
+one-frame slot, so rendering overlaps tracking and the frame is fresh when tracked; grid times passed while the
+reader was busy are dropped (counted in ``stats``). ``render_cpu_s`` / ``rendered`` are the render
+thread's CPU time (s) and frame count. The simulated-time path (``realtime`` False) is unchanged.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Protocol
@@ -36,6 +49,7 @@ from qgait.clock import GRID_TOLERANCE, Clock
 from synth_data.objects.mesh import ObjectModel
 from synth_data.scene.hand_scene import Setup, make_setup, render_frame
 from synth_data.scene.motion import SequenceConfig
+from synth_data.scene.window_frame import BANK_SIZE, make_static_bank, render_window_frame
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.cameras.base import FrameStats, _Closing
 from tracking.runtime.frame import Frame
@@ -100,11 +114,46 @@ def contact_directions(rest: np.ndarray, posture: HandPosture) -> np.ndarray:
     return dirs
 
 
+class _Pace:
+    """When the render thread should take its next frame: the reader takes one every ``interval`` s (running mean
+    of the gaps between takes) and a render takes ``render_s`` s (running mean, wall clock), so the frame whose
+    grid time is ``LEAD`` x interval - render_s after the last take is ready about when it is asked for, neither
+    waiting in the slot (older at the tracker) nor keeping the reader waiting. Until both are known: now."""
+
+    LEAD = 0.8  # of the reader's interval: early rather than late (a late frame keeps the tracker idle)
+    ALPHA = 0.2
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.last_take: float | None = None
+        self.interval: float | None = None
+        self.render_s: float | None = None
+
+    def _mean(self, old: float | None, new: float) -> float:
+        return new if old is None else (1 - self.ALPHA) * old + self.ALPHA * new
+
+    def taken(self, now: float) -> None:
+        with self.lock:
+            if self.last_take is not None:
+                self.interval = self._mean(self.interval, now - self.last_take)
+            self.last_take = now
+
+    def rendered(self, seconds: float) -> None:
+        with self.lock:
+            self.render_s = self._mean(self.render_s, seconds)
+
+    def next_frame_time(self, now: float) -> float:
+        with self.lock:
+            if self.last_take is None or self.interval is None or self.render_s is None:
+                return now
+            return max(now, self.last_take + self.LEAD * self.interval - self.render_s)
+
+
 class SimCamera(_Closing):
     """A FrameSource on a simulated world (see the module docstring); frames at ``cfg.fps_hz`` on ``clock``."""
 
     def __init__(self, world: WorldView, model: ObjectModel, clock: Clock, cfg: SequenceConfig | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, realtime: bool = False, bank_size: int = BANK_SIZE) -> None:
         cfg = dataclasses.replace(cfg or SequenceConfig(), n_frames=1)
         self.world, self.model, self.clock, self.cfg, self.seed = world, model, clock, cfg, int(seed)
         self.setup: Setup = make_setup(model, cfg, self.seed)
@@ -113,6 +162,12 @@ class SimCamera(_Closing):
         self.stats = FrameStats()
         self.last_truth: SimTruth | None = None
         self._closed = False
+        self.realtime = bool(realtime)
+        self.bank = make_static_bank(self.setup, bank_size) if self.realtime else None
+        self.render_cpu_s = 0.0
+        self.rendered = 0
+        self.render_thread: threading.Thread | None = None
+        self.render_error: str | None = None
 
     @property
     def T_cam_hand(self) -> np.ndarray:
@@ -151,7 +206,10 @@ class SimCamera(_Closing):
             contact_dirs=_FrameField(k, contact_directions(self.rest, posture)),
             contact_reach=_FrameField(k, np.asarray(posture.reach, float)),
             rotary=_FrameField(k, np.float64(posture.rotary_rad)))
-        f = render_frame(one, k)
+        t0 = time.thread_time()
+        f = render_window_frame(one, k, self.bank) if self.realtime else render_frame(one, k)
+        self.render_cpu_s += time.thread_time() - t0
+        self.rendered += 1
         t = self.time_of(k)
         truth = SimTruth(k, t, np.asarray(f["T_cam_obj"], float).copy(), T_hand_obj.copy(),
                          float(f["info"].visib_fract))
@@ -162,14 +220,26 @@ class SimCamera(_Closing):
         if self._closed:
             raise RuntimeError("SimCamera: closed")
         k = self.index_now()
-        frame, truth = self.render_state(k, self.world.object_pose(), self.world.finger_posture())
+        frame, truth = self._render(k)
         self.last_truth = truth
         self.stats.note(k)
         return frame
 
+    def _render(self, k: int) -> tuple[Frame, SimTruth]:
+        """Frame k: the world now, or (``realtime``, a world with ``pose_at``) the world at the frame's time."""
+        w = self.world
+        if self.realtime and hasattr(w, "pose_at") and hasattr(w, "posture_at"):
+            t = self.time_of(k)
+            return self.render_state(k, w.pose_at(t), w.posture_at(t))
+        return self.render_state(k, w.object_pose(), w.finger_posture())
+
     def frames(self) -> Iterator[Frame]:
         """Frames at the camera's rate on the clock, each the world's state at its grid time; a grid time the
-        clock has passed before the frame could be taken is dropped (counted in ``stats``)."""
+        clock has passed before the frame could be taken is dropped (counted in ``stats``). ``realtime``: rendered
+        one frame ahead in a thread (module docstring)."""
+        if self.realtime:
+            yield from self._frames_ahead()
+            return
         k = self.index_now()
         while not self._closed:
             wait = self.time_of(k) - self.clock.now()
@@ -178,6 +248,62 @@ class SimCamera(_Closing):
             k = max(k, self.index_now())
             yield self.capture()
             k += 1
+
+    def _frames_ahead(self) -> Iterator[Frame]:
+        slot: list = []  # at most one rendered (frame, truth) not yet taken
+        cond = threading.Condition()
+        ended = threading.Event()
+        pace = _Pace()
+
+        def produce() -> None:
+            k = self.index_now()
+            try:
+                while not self._closed:
+                    with cond:
+                        while slot and not self._closed:
+                            cond.wait(0.05)
+                    if self._closed:
+                        break
+                    # just in time: the grid frame that will be ready about when the reader next asks
+                    target = pace.next_frame_time(self.clock.now())
+                    k = max(k, self.index_now(), math.floor(target * self.cfg.fps_hz + GRID_TOLERANCE))
+                    wait = self.time_of(k) - self.clock.now()
+                    if wait > 0:
+                        self.clock.wait(wait)
+                    t0 = self.clock.now()
+                    item = self._render(k)
+                    pace.rendered(self.clock.now() - t0)
+                    with cond:
+                        slot.append(item)
+                        cond.notify_all()
+                    k += 1
+            except Exception as exc:  # the reader ends with it
+                self.render_error = f"{type(exc).__name__}: {exc}"
+            finally:
+                ended.set()
+                with cond:
+                    cond.notify_all()
+
+        self.render_thread = threading.Thread(target=produce, name="sim-camera", daemon=True)
+        self.render_thread.start()
+        try:
+            while not self._closed:
+                with cond:
+                    while not slot and not ended.is_set():
+                        cond.wait(0.05)
+                    if not slot:
+                        break
+                    frame, truth = slot.pop()
+                    pace.taken(self.clock.now())
+                    cond.notify_all()
+                self.last_truth = truth
+                self.stats.note(frame.index)
+                yield frame
+            if self.render_error is not None:
+                raise RuntimeError(f"SimCamera: rendering failed: {self.render_error}")
+        finally:
+            self._closed = True
+            self.render_thread.join(timeout=5.0)
 
     def close(self) -> None:
         """Stop the frames; safe to call twice."""
