@@ -20,6 +20,7 @@ import trimesh
 from qgait import validate
 from qgait.errors import InputError
 from synth_data.objects import procedural
+from synth_data.objects.cao import read_cao
 from synth_data.objects.model import ObjectModel
 
 UNIT_FACTORS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -28,7 +29,7 @@ UNIT_FACTORS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 PLAUSIBLE_EXTENT_M = (0.01, 0.5)
 """Largest extent (metres) accepted without an explicit units/scale/size flag."""
 
-MESH_SUFFIXES = {".obj", ".ply", ".stl", ".gltf", ".glb", ".off"}
+MESH_SUFFIXES = {".obj", ".ply", ".stl", ".gltf", ".glb", ".off", ".cao"}
 
 DEFAULT_COLOUR = (0.7, 0.7, 0.7)
 """Plain colour (linear RGB in [0, 1]) of a mesh that carries none."""
@@ -121,6 +122,15 @@ def _read_parts(path: Path) -> list[trimesh.Trimesh]:
     return parts
 
 
+def _read_cao_parts(path: Path) -> list[trimesh.Trimesh]:
+    """The one plain-coloured part of a ViSP .cao model; a closed model is turned to face outwards."""
+    vertices, faces = read_cao(path)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    if mesh.is_watertight and mesh.volume < 0:
+        mesh = trimesh.Trimesh(vertices, faces[:, ::-1].copy(), process=False)
+    return [mesh]
+
+
 def resolve_scale(extent: float, units: str | None, scale: float | None, size: float | None,
                   source: str) -> tuple[float, str]:
     """Metres per source unit and the units label, from the flags and the raw largest extent.
@@ -163,7 +173,7 @@ def resolve_scale(extent: float, units: str | None, scale: float | None, size: f
 
 def load_mesh(path: str | Path, units: str | None = None, scale: float | None = None,
               size: float | None = None, symmetric: bool = False) -> ObjectModel:
-    """Load a mesh file (OBJ, PLY, STL, OFF, glTF/GLB; multi-part scenes merged) into metres.
+    """Load a mesh file (OBJ, PLY, STL, OFF, glTF/GLB, ViSP .cao; multi-part scenes merged) into metres.
 
     Raises InputError for a missing or unreadable file, no faces, NaN vertices, a degenerate size, an
     implausible size with no units/scale/size flag, or one outside 2 mm - 1 m after the flags.
@@ -179,7 +189,7 @@ def load_mesh(path: str | Path, units: str | None = None, scale: float | None = 
                          f"{', '.join(sorted(MESH_SUFFIXES))}")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: the file is empty; give a mesh with faces")
-    parts = _read_parts(path)
+    parts = _read_cao_parts(path) if path.suffix.lower() == ".cao" else _read_parts(path)
     model = _merge_parts(parts, name=path.stem)
     if not np.all(np.isfinite(model.vertices)):
         bad = int((~np.isfinite(model.vertices)).any(axis=1).sum())
