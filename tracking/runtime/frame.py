@@ -1,13 +1,19 @@
-"""The unit of data between a camera and the tracker: one aligned RGB-D frame with its timestamp, and its crops."""
+"""The unit of data between a camera and the tracker: one aligned RGB-D frame with its timestamp, and its crops.
+
+Crops are square windows sized in metres at the object, resampled to the network's resolution by
+synth_data.sensor.resample (``bilinear`` or ``area``, as the model card names).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from synth_data.sensor.intrinsics import Intrinsics
+from synth_data.sensor.resample import CROP_SCHEMES, LEGACY_SCHEME, resample_crop
+
+__all__ = ["CROP_SCHEMES", "LEGACY_SCHEME", "Frame", "crop_frame", "resample_crop"]
 
 
 @dataclass
@@ -26,14 +32,8 @@ class Frame:
     intrinsics: Intrinsics
 
 
-def crop_frame(frame: Frame, window: tuple[float, float, float], out_px: int) -> tuple[np.ndarray, np.ndarray]:
-    """The square window (x0, y0, side) of a frame resampled to out_px: RGB bilinear, depth nearest."""
-    x0, y0, side = window
-    s = side / out_px
-    M = np.array([[s, 0.0, x0 + 0.5 * s - 0.5], [0.0, s, y0 + 0.5 * s - 0.5]])
-    flags = cv2.WARP_INVERSE_MAP
-    rgb = cv2.warpAffine(frame.rgb, M, (out_px, out_px), flags=cv2.INTER_LINEAR | flags,
-                         borderMode=cv2.BORDER_CONSTANT)
-    depth = cv2.warpAffine(frame.depth, M, (out_px, out_px), flags=cv2.INTER_NEAREST | flags,
-                           borderMode=cv2.BORDER_CONSTANT)
-    return rgb, depth
+def crop_frame(frame: Frame, window: tuple[float, float, float], out_px: int,
+               scheme: str = LEGACY_SCHEME) -> tuple[np.ndarray, np.ndarray]:
+    """The square window (x0, y0, side) of a frame resampled to out_px by ``scheme`` (default ``bilinear``: RGB
+    bilinear, depth nearest, as the models trained before the schemes had names expect)."""
+    return resample_crop(frame.rgb, frame.depth, window, out_px, scheme)

@@ -30,6 +30,7 @@ from qgait.io import write_json
 from synth_data.objects.mesh import file_sha256, load_model
 from synth_data.objects.model import ObjectModel
 from synth_data.objects.render_mesh import RENDER_MESH_NAME, read_render_mesh, write_render_mesh
+from tracking.runtime.frame import CROP_SCHEMES, LEGACY_SCHEME
 from tracking.runtime.network import NetConfig, TrackNet, resolve_device
 from tracking.runtime.resolve import CARD_NAME, WEIGHTS_NAME
 
@@ -49,6 +50,17 @@ class TrackerModel:
     card: dict
     folder: Path
 
+    @property
+    def crop_scheme(self) -> str:
+        """How the network's crops are resampled (tracking.runtime.frame.CROP_SCHEMES): the card's ``crop``
+        entry, ``bilinear`` for a card without one (models trained before the schemes had names)."""
+        return crop_scheme(self.card)
+
+
+def crop_scheme(card: dict) -> str:
+    """The crop resampling scheme a card's network was trained with (``bilinear`` when the card names none)."""
+    return card.get("crop", {}).get("scheme", LEGACY_SCHEME)
+
 
 def read_card(folder: str | Path) -> dict:
     """The model card of a model folder (InputError when missing or malformed)."""
@@ -66,6 +78,10 @@ def read_card(folder: str | Path) -> dict:
     for key in ("format", "mesh", "network"):
         if key not in card:
             raise InputError(f"{path}: missing entry {key!r}; this is not a qgait tracker card")
+    scheme = card.get("crop", {}).get("scheme", LEGACY_SCHEME) if isinstance(card.get("crop", {}), dict) else None
+    if scheme not in CROP_SCHEMES:
+        raise InputError(f"{path}: the crop scheme {scheme!r} is not one of {', '.join(CROP_SCHEMES)}; "
+                         "retrain or restore the card")
     return card
 
 

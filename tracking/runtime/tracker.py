@@ -248,7 +248,7 @@ class Tracker:
         crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
         t0 = time.perf_counter()
         ren = render(self.model, T, crop_cam, light=self.light, nthreads=1)
-        obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px)
+        obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px, self.tm.crop_scheme)
         t1 = time.perf_counter()
         z_centre = (T[:3, :3] @ self.centre + T[:3, 3])[2]
         x_ren = torch.from_numpy(encode_rgbd(ren.rgb, ren.depth, z_centre, self.model.diameter)).to(self.device)
@@ -286,7 +286,7 @@ class Tracker:
         cfg = self.tm.cfg
         window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
         crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
-        obs_rgb, _ = crop_frame(frame, window, cfg.crop_px)
+        obs_rgb, _ = crop_frame(frame, window, cfg.crop_px, self.tm.crop_scheme)
 
         def appearance(T_candidate: np.ndarray) -> float:
             ren = render(self.model, T_candidate, crop_cam, light=self.light, nthreads=1)
