@@ -3,7 +3,18 @@
 A pair is what the tracker sees in one step: an observed RGB-D crop of the object at pose B (with
 clutter, fingers, lighting changes and D415 noise) and a clean rendering at pose A = B perturbed
 (direction uniform on the sphere, magnitude |N(0, max)| truncated at max), both cropped with the same
-window computed from pose A. The labels are B relative to A in the camera frame:
+window computed from pose A.
+
+Two options make pairs camera-independent (the defaults keep the pairs every earlier data set holds, and their
+metadata, which names neither option):
+
+- ``crop_scheme="area"``: the observed crop is rendered at the camera's own resolution over the window (at most
+  ``supersample`` x the crop, at least 8 px), the sensor noise is applied there, and it is resampled to the crop by
+  synth_data.sensor.resample's ``area`` scheme, as the tracker resamples a real frame; ``bilinear`` renders it at the
+  crop's resolution directly.
+- ``camera_range``: each pair draws its colour camera, distance and depth profile from a
+  synth_data.sensor.profiles.CameraRange (synth_data/sensor/camera_range.toml) instead of the fixed
+  ``intrinsics``, ``distance_m`` and ``sensor``. The labels are B relative to A in the camera frame:
 ``d_t = t_B - t_A`` (metres) and ``d_rot = rotvec(R_B R_A^T)`` (radians), so that
 ``R_B = Rot(d_rot) R_A`` and ``t_B = t_A + d_t``.
 """
@@ -21,6 +32,8 @@ from synth_data.scene import clutter
 from synth_data.sensor import kernels as noise_kernels
 from synth_data.sensor.d415 import D415Model, noisy_depth, noisy_rgb
 from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
+from synth_data.sensor.profiles import CameraRange, camera_range_from_dict
+from synth_data.sensor.resample import resample_crop
 from synth_data.vec3 import norm3, random_rotation, rotvec_matrix
 
 DRAWS = 3
@@ -49,12 +62,32 @@ class PairConfig:
     light_ambient: tuple[float, float] = (0.15, 0.55)
     intrinsics: Intrinsics = D415_640x480
     sensor: D415Model = field(default_factory=D415Model)
+    crop_scheme: str = "bilinear"  # how the observed crop is made (see the module's docstring)
+    supersample: int = 2  # crop_scheme "area": the observed crop is rendered at most this x crop_px
+    camera_range: CameraRange | None = None  # None: the fixed intrinsics, distance_m and sensor
 
     def to_dict(self) -> dict:
-        """JSON-able form (recorded in metadata and model cards)."""
-        d = asdict(self)
+        """JSON-able form (recorded in metadata and model cards); the camera-independence options appear only
+        when set, so a configuration without them reads as every earlier data set's metadata does."""
+        d = asdict(replace(self, camera_range=None))
         d["intrinsics"] = asdict(self.intrinsics)
+        if self.crop_scheme == "bilinear":
+            for key in ("crop_scheme", "supersample"):
+                d.pop(key)
+        d.pop("camera_range")
+        if self.camera_range is not None:
+            d["camera_range"] = self.camera_range.to_dict()
         return d
+
+
+def pair_config_from_dict(data: dict) -> PairConfig:
+    """The PairConfig of a ``to_dict`` form (a data set's metadata or a run's configuration)."""
+    d = dict(data)
+    d["intrinsics"] = Intrinsics(**d["intrinsics"])
+    d["sensor"] = D415Model(**{k: tuple(v) if isinstance(v, list) else v for k, v in d["sensor"].items()})
+    if d.get("camera_range") is not None:
+        d["camera_range"] = camera_range_from_dict(d["camera_range"])
+    return PairConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def sample_perturbation(rng: np.random.Generator, max_translation: float,
@@ -89,10 +122,12 @@ def relative_labels(T_A: np.ndarray, T_B: np.ndarray) -> tuple[np.ndarray, np.nd
     return d_t, d_rot
 
 
-def sample_object_pose(model: ObjectModel, cfg: PairConfig, rng: np.random.Generator) -> np.ndarray:
-    """A random T_cam_obj: any orientation, centre at 0.3-0.8 m projecting near the image centre."""
-    cam = cfg.intrinsics
-    z = rng.uniform(*cfg.distance_m)
+def sample_object_pose(model: ObjectModel, cfg: PairConfig, rng: np.random.Generator,
+                       cam: Intrinsics | None = None) -> np.ndarray:
+    """A random T_cam_obj: any orientation, centre at ``distance_m`` (the camera range's when it has one)
+    projecting near the centre of the image of ``cam`` (default: the configuration's intrinsics)."""
+    cam = cfg.intrinsics if cam is None else cam
+    z = rng.uniform(*(cfg.distance_m if cfg.camera_range is None else cfg.camera_range.distance_m))
     lo, hi = 0.5 - cfg.centre_region / 2, 0.5 + cfg.centre_region / 2
     u, v = rng.uniform(lo, hi) * cam.width, rng.uniform(lo, hi) * cam.height
     centre_cam = np.array([(u - cam.cx) / cam.fx * z, (v - cam.cy) / cam.fy * z, z])
@@ -131,12 +166,22 @@ class PairMaker:
         """One pair: obs_rgb, obs_depth (metres), ren_rgb, ren_depth (metres), d_t, d_rot, T_A, T_B, window
         (x0, y0, side in full-image pixels), obs_object_px (pixels of the object visible)."""
         cfg, model = self.cfg, self.model
-        T_B = sample_object_pose(model, cfg, rng)
+        cam, sensor, profile = cfg.intrinsics, cfg.sensor, None
+        if cfg.camera_range is not None:
+            cam = cfg.camera_range.sample_intrinsics(rng)
+        T_B = sample_object_pose(model, cfg, rng, cam)
         d_t, d_rot = sample_perturbation(rng, cfg.max_translation_m, np.radians(cfg.max_rotation_deg))
         T_A = perturb_pose(T_B, -d_t, -d_rot)  # so that perturb_pose(T_A, d_t, d_rot) == T_B, as labelled
         centre, _ = model.bounding_sphere
-        window = crop_window(T_A, centre, model.diameter, cfg.intrinsics, cfg.crop_margin)
-        crop_cam = cfg.intrinsics.crop(*window, cfg.crop_px)
+        window = crop_window(T_A, centre, model.diameter, cam, cfg.crop_margin)
+        crop_cam = cam.crop(*window, cfg.crop_px)
+        if cfg.camera_range is not None:
+            nearest = float((T_B[:3, :3] @ centre + T_B[:3, 3])[2]) - model.diameter / 2
+            profile, sensor = cfg.camera_range.sample_profile(rng, nearest)
+        obs_px = cfg.crop_px
+        if cfg.crop_scheme == "area":  # the camera's own resolution over the window, within bounds
+            obs_px = int(min(max(8, round(window[2])), cfg.supersample * cfg.crop_px))
+        obs_cam = cam.crop(*window, obs_px)
 
         centre_B = T_B[:3, :3] @ centre + T_B[:3, 3]
         radius = model.diameter / 2
@@ -150,12 +195,22 @@ class PairMaker:
         if rng.random() < cfg.background_prob:
             models.append(self.backgrounds[int(rng.integers(len(self.backgrounds)))])
             poses.append(clutter.background_pose(centre_B[2] + radius, rng))
-        obs = render(models, poses, crop_cam, light=random_light(cfg, rng), nthreads=1)
+        obs = render(models, poses, obs_cam, light=random_light(cfg, rng), nthreads=1)
         ren = render(model, T_A, crop_cam, light=self.render_light, nthreads=1)
-        pixel_scale = crop_cam.fx / cfg.intrinsics.fx
+        pixel_scale = obs_cam.fx / cam.fx
+        obs_rgb = noisy_rgb(obs.rgb, rng, sensor, pixel_scale, fast_noise=True)
+        obs_depth = noisy_depth(obs.depth, obs.normals, obs_cam, rng, sensor, fast_noise=True)
+        object_px = np.count_nonzero(obs.mask == 1)
+        if cfg.crop_scheme == "area":  # resampled as the tracker resamples a frame's window
+            obs_rgb, obs_depth = resample_crop(obs_rgb, obs_depth, (0.0, 0.0, float(obs_px)), cfg.crop_px, "area")
+            object_px = round(object_px * (cfg.crop_px / obs_px) ** 2)
+        extra = {}
+        if cfg.camera_range is not None:
+            extra = {"camera": np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height], np.float32),
+                     "profile": np.int8([p[0] for p in cfg.camera_range.profiles].index(profile))}
         return {
-            "obs_rgb": noisy_rgb(obs.rgb, rng, cfg.sensor, pixel_scale, fast_noise=True),
-            "obs_depth": noisy_depth(obs.depth, obs.normals, crop_cam, rng, cfg.sensor, fast_noise=True),
+            "obs_rgb": obs_rgb,
+            "obs_depth": obs_depth,
             "ren_rgb": ren.rgb,
             "ren_depth": ren.depth,
             "d_t": d_t.astype(np.float32),
@@ -163,7 +218,8 @@ class PairMaker:
             "T_A": T_A.astype(np.float32),
             "T_B": T_B.astype(np.float32),
             "window": np.asarray(window, np.float32),
-            "obs_object_px": np.int32(np.count_nonzero(obs.mask == 1)),
+            "obs_object_px": np.int32(object_px),
+            **extra,
         }
 
 
