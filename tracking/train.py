@@ -84,6 +84,23 @@ class TrainConfig:
     workers: int = 1  # pair-rendering processes
     threads: int = 1  # torch threads for the optimizer
     seed: int = 0
+    budget_min: float = 45.0  # wall-clock budget in minutes (0: none): epochs are planned to fit, at most ``epochs``
+
+
+MEASURE_STEPS = 20
+"""The step rate is measured over this many steps (after WARM_STEPS) before the epochs are planned."""
+WARM_STEPS = 2
+"""Steps left out of the rate measurement (the first batches wait for the renderers and warm the kernels)."""
+
+
+def plan_epochs(budget_s: float, elapsed_s: float, done: int, epoch_s: float, most: int) -> int:
+    """How many epochs a run can finish in its budget: the ``done`` ones plus as many more of ``epoch_s`` seconds as
+    fit in what is left of ``budget_s`` after ``elapsed_s``, at least ``done`` + 1 when none is done (a model is
+    always made) and at most ``most``."""
+    if not math.isfinite(budget_s) or epoch_s <= 0:
+        return most
+    more = int(max(budget_s - elapsed_s, 0.0) // epoch_s)
+    return int(min(max(done + more, done, 1), most))
 
 
 # ----------------------------------------------------------------------------------------------- data
@@ -272,17 +289,20 @@ def model_card(model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig, pair_cf
                         "depth": "(z - z_centre_A) / diameter, clipped to +-1.5, no return = +1.5",
                         "rgb": "value / 255 - 0.5"},
         "pairs": pair_cfg.to_dict(),
+        "crop": {"scheme": pair_cfg.crop_scheme, "margin": pair_cfg.crop_margin,
+                 "window": "square, margin x diameter at the depth of the object's centre at the previous pose, "
+                           "resampled to the network's crop by synth_data.sensor.resample"},
         "sensor_model": pair_cfg.sensor.to_dict(),
         "training": {**asdict(cfg), **figures},
     }
 
 
 def same_run(a: dict, b: dict) -> bool:
-    """Whether two run configurations describe the same training apart from its length (``epochs``), so that
-    one can resume the other."""
+    """Whether two run configurations describe the same training apart from its length (``epochs``,
+    ``budget_min``), so that one can resume the other."""
 
     def strip(c: dict) -> dict:
-        return {**c, "train": {k: v for k, v in c["train"].items() if k != "epochs"}}
+        return {**c, "train": {k: v for k, v in c["train"].items() if k not in ("epochs", "budget_min")}}
 
     return strip(a) == strip(b)
 
@@ -364,11 +384,18 @@ def _read_checkpoint(out: Path, run_config: dict, resume: bool) -> dict | str | 
 
 def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, pair_cfg: PairConfig,
           mesh_flags: dict, data: Path | None = None, resume: bool = False, progress: bool = True,
-          device: str = "cpu", dist: Dist | None = None) -> dict | None:
+          device: str = "cpu", dist: Dist | None = None, clock=time.monotonic) -> dict | None:
     """Train (or resume) a tracker for ``model`` into ``out`` on ``device`` (cpu, cuda, auto); returns the model
     card (None on ranks other than 0 of a run of several, ``dist``: they train and rank 0 writes; each rank then
     trains on its own device, ``dist.device``). Step progress is a bar on a terminal only; every epoch prints one
-    flushed line."""
+    flushed line.
+
+    Budget (``cfg.budget_min`` > 0): the step rate is measured over the first MEASURE_STEPS steps, the epochs are
+    planned to fit the budget (at most ``cfg.epochs``; the cosine schedule runs over the planned steps) and planned
+    again after each epoch from its measured wall time (validation and checkpoint included); a run whose clock
+    (``clock``, seconds, monotonic) reaches the budget mid-epoch evaluates and checkpoints that partial epoch and
+    stops. The weights written are those of the epoch with the lowest validation loss. A resumed run counts the
+    time already spent against the budget."""
     import numpy as np
     import torch
 
@@ -391,9 +418,12 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     net = TrackNet(net_cfg).to(dev)
     module = distributed.wrap(net, dist)  # net itself in one process
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    total = cfg.epochs * cfg.steps_per_epoch
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: cosine_lr(step, total, cfg.lr, cfg.lr_min) / cfg.lr)
-    epoch, next_chunk, elapsed, log_rows = 0, 0, 0.0, []
+    budget_s = cfg.budget_min * 60.0 if cfg.budget_min > 0 else math.inf
+    plan = {"budget_min": cfg.budget_min, "planned_epochs": cfg.epochs, "step_s": None, "epoch_s": None,
+            "steps_ran": 0, "stopped": None, "plans": []}
+    total = [cfg.epochs * cfg.steps_per_epoch]  # the schedule's length, changed when the epochs are planned
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: cosine_lr(step, total[0], cfg.lr, cfg.lr_min) / cfg.lr)
+    epoch, next_chunk, elapsed, log_rows, best = 0, 0, 0.0, [], None
     # rank 0 reads the checkpoint and the others get it from rank 0 (their disks need not hold the folder)
     ckpt = distributed.broadcast(dist, _read_checkpoint(out, run_config, resume) if dist.main else None)
     if isinstance(ckpt, str):
@@ -404,9 +434,15 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
         # the schedule is a function of the step count and the run's length: a run extended by --epochs
         # follows the cosine of its new length from the step it stopped at (the rate rises back onto it)
         sched.last_epoch = ckpt["sched"]["last_epoch"]
-        for group in opt.param_groups:
-            group["lr"] = cosine_lr(sched.last_epoch, total, cfg.lr, cfg.lr_min)
         epoch, next_chunk, elapsed, log_rows = ckpt["epoch"], ckpt["next_chunk"], ckpt["elapsed"], ckpt["log"]
+        best = ckpt.get("best")
+        plan = {**plan, **{k: v for k, v in ckpt.get("plan", {}).items() if k in ("step_s", "epoch_s", "steps_ran",
+                                                                                     "plans")}}
+        if plan["epoch_s"]:  # planned again from the rate the earlier run measured, against what is left
+            plan["planned_epochs"] = plan_epochs(budget_s, elapsed, epoch, plan["epoch_s"], cfg.epochs)
+        total[0] = max(plan["planned_epochs"], epoch) * cfg.steps_per_epoch
+        for group in opt.param_groups:
+            group["lr"] = cosine_lr(sched.last_epoch, total[0], cfg.lr, cfg.lr_min)
 
     centre, diameter = model.bounding_sphere[0], model.diameter
     fixed = feed = val = None
@@ -449,13 +485,29 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
     rank_stream = [dist.rank] if dist.world > 1 and data is None else []
     rng = np.random.default_rng([cfg.seed, 99, epoch, *rank_stream])
     saved_epoch = epoch  # the epoch the checkpoint on disk holds (0: none yet)
+    start, start_elapsed = clock(), elapsed
+    steps_here, warm_t, epoch_walls, reserve = 0, None, [], 0.0
+
+    def now_elapsed() -> float:
+        return start_elapsed + (clock() - start)
+
+    def replan(epoch_s: float) -> None:
+        planned = plan_epochs(budget_s, now_elapsed(), epoch, epoch_s, cfg.epochs)
+        if planned != plan["planned_epochs"] or not plan["plans"]:
+            plan["plans"].append({"after_steps": plan["steps_ran"], "epoch_s": round(epoch_s, 3), "epochs": planned})
+        plan["planned_epochs"] = planned
+        total[0] = max(planned, epoch + 1) * cfg.steps_per_epoch
+        for group in opt.param_groups:
+            group["lr"] = cosine_lr(sched.last_epoch, total[0], cfg.lr, cfg.lr_min)
+
     try:
-        while epoch < cfg.epochs:
-            t0 = time.time()
+        while epoch < plan["planned_epochs"]:
+            t_epoch = clock()
             module.train()
             running = []
-            bar = progress_bar(total=cfg.steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step",
-                               enabled=progress and dist.main and on_terminal(), leave=False)
+            bar = progress_bar(total=cfg.steps_per_epoch, desc=f"epoch {epoch + 1}/{plan['planned_epochs']}",
+                               unit="step", enabled=progress and dist.main and on_terminal(), leave=False)
+            out_of_time, t_step = False, t_epoch
             for _ in range(cfg.steps_per_epoch):
                 ren, obs, t, r = (x.to(dev) for x in prepare_batch(feed.batch(rng), slice(None), centre, diameter,
                                                                     net_cfg))
@@ -473,23 +525,56 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
                                distributed.all_reduce(dist, loss.item()) / dist.world)
                 bar.set_postfix(loss=f"{np.mean(running[-50:]):.4f}")
                 bar.update(1)
+                steps_here += 1
+                plan["steps_ran"] += 1
+                t_before, t_step = t_step, clock()
+                if steps_here == WARM_STEPS:
+                    warm_t = t_step
+                elif warm_t is not None and steps_here == WARM_STEPS + MEASURE_STEPS and plan["epoch_s"] is None:
+                    plan["step_s"] = (t_step - warm_t) / MEASURE_STEPS
+                    # until an epoch has measured it, validation and the checkpoint are taken to cost a step per
+                    # batch of validation pairs (a forward pass is about a third of a step; the write the rest)
+                    reserve = reserve or plan["step_s"] * max(1.0, cfg.val_pairs / cfg.batch)
+                    replan(plan["step_s"] * cfg.steps_per_epoch + reserve)
+                if math.isfinite(budget_s):  # no step is begun that would end past the budget less the reserve
+                    late = start_elapsed + (t_step - start) + (t_step - t_before) + reserve >= budget_s
+                    # the ranks stop together: the slowest clock decides
+                    if distributed.all_reduce(dist, float(late), op="max") > 0:
+                        out_of_time = True
+                        break
             bar.close()
             epoch += 1
-            elapsed += time.time() - t0
             chunks = int(distributed.all_reduce(dist, feed.next_chunk, op="max"))
             if not dist.main:
+                if out_of_time:
+                    break
                 continue
-            row = {"epoch": epoch, "train_loss": float(np.mean(running)), **evaluate_net(net, val, centre, diameter,
-                                                                                          net_cfg),
-                   "lr": sched.get_last_lr()[0], "elapsed_s": elapsed, "chunks_rendered": chunks}
+            t_eval = clock()
+            row = {"epoch": epoch, "steps": len(running), "train_loss": float(np.mean(running)),
+                   **evaluate_net(net, val, centre, diameter, net_cfg),
+                   "lr": sched.get_last_lr()[0], "elapsed_s": now_elapsed(), "chunks_rendered": chunks}
             log_rows.append(row)
+            if best is None or row["val_loss"] < best["val_loss"]:
+                best = {"epoch": epoch, "val_loss": row["val_loss"],
+                        "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}}
+            elapsed = row["elapsed_s"]
             print(f"epoch {epoch}: train {row['train_loss']:.4f}  val {row['val_loss']:.4f}  "
                   f"({row['val_trans_mm']:.2f} mm, {row['val_rot_deg']:.2f} deg)  {elapsed / 60:.1f} min", flush=True)
             _write_log(out / "train_log.csv", log_rows)
+            if out_of_time:
+                plan["stopped"] = "budget"
             save_checkpoint(out, {"net": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                                   "epoch": epoch, "next_chunk": chunks, "elapsed": elapsed, "log": log_rows,
-                                  "run_config": run_config, "world_size": dist.world})
+                                  "run_config": run_config, "world_size": dist.world, "best": best, "plan": plan})
             saved_epoch = epoch
+            t_end = clock()
+            reserve = t_end - t_eval  # validation and checkpoint: kept free at the end of the budget
+            if not out_of_time and len(running) == cfg.steps_per_epoch:
+                epoch_walls.append(t_end - t_epoch)
+                plan["epoch_s"] = float(np.mean(epoch_walls))
+                replan(plan["epoch_s"])
+            if out_of_time:
+                break
     except KeyboardInterrupt:
         if not dist.main:  # rank 0 alone writes, and says what it kept
             raise Interrupted(f"rank {dist.rank} of {dist.world} stopped; rank 0 says what was kept in {out}") from None
@@ -503,15 +588,20 @@ def train(model: ObjectModel, out: Path, cfg: TrainConfig, net_cfg: NetConfig, p
         feed.close()
     if not dist.main:
         return None
+    if plan["stopped"] is None:
+        plan["stopped"] = "epochs"
+    if best is not None:
+        net.load_state_dict(best["net"])
     return _finish(out, net, model, mesh_flags, net_cfg, pair_cfg, cfg, log_rows, log_rows[-1]["chunks_rendered"],
-                   data, None if data is None else n_pairs - n_val, dist.world)
+                   data, None if data is None else n_pairs - n_val, dist.world, best, plan)
 
 
 def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_cfg: NetConfig,
             pair_cfg: PairConfig, cfg: TrainConfig, log_rows: list[dict], chunks: int, data: Path | None,
-            n_fixed: int | None, world_size: int = 1) -> dict:
-    """Write the weights (float16), the model card and the render mesh from a training log; returns the card.
-    ``world_size``: the number of ranks (processes) that trained the last epochs."""
+            n_fixed: int | None, world_size: int = 1, best: dict | None = None, plan: dict | None = None) -> dict:
+    """Write the weights (float16; ``net`` as given, the best epoch's when the caller loaded them), the model card
+    and the render mesh from a training log; returns the card. ``world_size``: the number of ranks (processes)
+    that trained the last epochs; ``best``: the epoch whose weights these are; ``plan``: the budget's record."""
     import torch
 
     from qgait.io import atomic_write, write_json
@@ -519,13 +609,21 @@ def _finish(out: Path, net: TrackNet, model: ObjectModel, mesh_flags: dict, net_
     from tracking.runtime.network import count_parameters
 
     last = log_rows[-1]
+    chosen = next((r for r in log_rows if best is not None and r["epoch"] == best["epoch"]), last)
+    steps_ran = sum(int(r.get("steps", cfg.steps_per_epoch)) for r in log_rows)
     figures = {"training_time_s": last["elapsed_s"], "epochs_completed": last["epoch"],
-               "final_train_loss": last["train_loss"], "val_loss": last["val_loss"],
-               "val_trans_mm": last["val_trans_mm"], "val_rot_deg": last["val_rot_deg"],
-               "pairs_seen": last["epoch"] * cfg.steps_per_epoch * cfg.batch,
+               "final_train_loss": last["train_loss"], "val_loss": chosen["val_loss"],
+               "val_trans_mm": chosen["val_trans_mm"], "val_rot_deg": chosen["val_rot_deg"],
+               "weights_epoch": chosen["epoch"],
+               "pairs_seen": steps_ran * cfg.batch,
                "pairs_rendered": chunks * cfg.chunk_pairs if data is None else n_fixed,
                "validation": "held-out pairs from a separate seed stream, never trained on",
                "world_size": world_size}
+    if plan is not None:
+        figures["budget"] = {"budget_min": cfg.budget_min, "planned_epochs": plan["planned_epochs"],
+                             "most_epochs": cfg.epochs, "epochs_ran": last["epoch"], "steps_ran": steps_ran,
+                             "minutes": last["elapsed_s"] / 60.0, "step_s": plan["step_s"], "epoch_s": plan["epoch_s"],
+                             "stopped": plan["stopped"], "plans": plan["plans"]}
     half = {k: v.cpu().half() if v.is_floating_point() else v.cpu() for k, v in net.state_dict().items()}
     atomic_write(out / WEIGHTS_NAME, lambda tmp: torch.save(half, tmp))
     card = model_card(model, mesh_flags, net_cfg, pair_cfg, cfg, figures, count_parameters(net))
@@ -567,6 +665,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, help="pair-rendering processes")
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--crop", type=int, help="network crop in pixels")
+    p.add_argument("--budget-min", type=float, default=45.0,
+                   help="wall-clock budget in minutes (default 45; 0: none): the epochs are planned from the measured "
+                   "step rate to fit it (at most --epochs) and the run stops on time with the best epoch's weights")
+    p.add_argument("--crop-scheme", choices=["area", "bilinear"], default="area",
+                   help="how crops are resampled to the network (default area: the same input at any focal length; "
+                   "bilinear: the scheme of the models trained before it, e.g. models/cube)")
+    p.add_argument("--cameras", choices=["range", "d415"], default="range",
+                   help="pairs over the range of real cameras in synth_data/sensor/camera_range.toml (default), or "
+                   "the D415 of synth_data/sensor/d415_camera.toml alone at 0.3-0.8 m (the earlier models' pairs)")
+    p.add_argument("--plain-colour", help="plain colour R,G,B (0-1, linear) given to every face, for a mesh that "
+                   "carries none, e.g. 0.35,0.38,0.27")
     p.add_argument("--seed", type=int)
     p.add_argument("--quiet", action="store_true", help="no step progress (a bar, on a terminal only)")
     return p
@@ -581,7 +690,7 @@ def export_checkpoint(out: Path) -> dict:
     """Write weights.pt and card.json from the folder's latest checkpoint (a run stopped early)."""
     import numpy as np
 
-    from synth_data.training.pairs import PairConfig
+    from synth_data.training.pairs import pair_config_from_dict
     from tracking.runtime.network import NetConfig, TrackNet
 
     ckpt_path = out / CHECKPOINT_NAME
@@ -590,21 +699,30 @@ def export_checkpoint(out: Path) -> dict:
     ckpt = load_checkpoint(out)
     rc = ckpt["run_config"]
     cfg, net_cfg = TrainConfig(**rc["train"]), NetConfig(**rc["network"])
-    pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
-                          max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
-    if rc["pairs"] != pair_cfg.to_dict():
+    try:
+        pair_cfg = pair_config_from_dict(rc["pairs"])
+    except (TypeError, KeyError, ValueError, InputError):
+        pair_cfg = None
+    if pair_cfg is None or rc["pairs"] != pair_cfg.to_dict():
         raise InputError(f"{ckpt_path}: made with a pair configuration this export cannot rebuild")
-    flags = {k: rc["mesh"].get(k) for k in ("units_flag", "scale_flag", "size_flag")}
+    flags = {k: rc["mesh"].get(k) for k in ("units_flag", "scale_flag", "size_flag", "colour_flag")
+             if k in rc["mesh"] or k != "colour_flag"}
     from synth_data.objects.mesh import load_model
 
     spec = rc["mesh"]
     source = spec["source"].split(":", 1)[1] if spec["source"].startswith("builtin:") else spec["source"]
     model = load_model(source, units=flags["units_flag"], scale=flags["scale_flag"], size=flags["size_flag"],
                        symmetric=bool(spec.get("symmetric", source == "sphere")))
+    if flags.get("colour_flag") is not None:
+        model.face_colour[:] = np.asarray(flags["colour_flag"], np.float32)
     net = TrackNet(net_cfg)
-    net.load_state_dict(ckpt["net"])
+    best = ckpt.get("best")
+    net.load_state_dict(best["net"] if best is not None else ckpt["net"])
+    plan = ckpt.get("plan")
+    if plan is not None and plan.get("stopped") is None:
+        plan = {**plan, "stopped": "interrupted"}
     return _finish(out, net, model, flags, net_cfg, pair_cfg, cfg, ckpt["log"], ckpt["next_chunk"], None, None,
-                   ckpt.get("world_size", 1))
+                   ckpt.get("world_size", 1), best, plan)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -626,6 +744,17 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {k: v for k, v in {"epochs": args.epochs, "steps_per_epoch": args.steps, "batch": args.batch,
                                    "lr": args.lr, "workers": args.workers, "threads": args.threads,
                                    "seed": args.seed}.items() if v is not None}
+    if not (math.isfinite(args.budget_min) and args.budget_min >= 0):
+        raise InputError(f"--budget-min {args.budget_min} must be a number of minutes, 0 for no budget")
+    colour = None
+    if args.plain_colour is not None:
+        try:
+            colour = [float(x) for x in args.plain_colour.split(",")]
+        except ValueError:
+            colour = []
+        if len(colour) != 3 or not all(0.0 <= c <= 1.0 for c in colour):
+            raise InputError(f"--plain-colour {args.plain_colour!r} must be three numbers in 0-1 separated by "
+                             "commas, e.g. 0.35,0.38,0.27")
     for key, value in overrides.items():
         if key != "lr" and value < (0 if key == "seed" else 1):
             flag = "steps" if key == "steps_per_epoch" else key
@@ -649,16 +778,25 @@ def main(argv: list[str] | None = None) -> int:
     from tracking.runtime.network import NetConfig, resolve_device
 
     dev = resolve_device(args.device)
-    cfg = replace(TrainConfig(), **overrides)
+    cfg = replace(TrainConfig(budget_min=args.budget_min), **overrides)
     net_cfg = NetConfig() if args.crop is None else NetConfig(crop_px=args.crop)
     if net_cfg.crop_px % 16:
         raise InputError(f"--crop {net_cfg.crop_px} must be a multiple of 16")
     if args.data is not None and not args.data.is_dir():
         raise InputError(f"--data {args.data}: folder not found")
     model = model_from_args(args)
-    pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
-                          max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)))
     mesh_flags = {"units_flag": args.units, "scale_flag": args.scale, "size_flag": args.size}
+    if colour is not None:
+        model.face_colour[:] = np.asarray(colour, np.float32)
+        mesh_flags["colour_flag"] = colour
+    camera_range = None
+    if args.cameras == "range":
+        from synth_data.sensor.profiles import load_camera_range
+
+        camera_range = load_camera_range()
+    pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
+                          max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)), crop_scheme=args.crop_scheme,
+                          camera_range=camera_range)
     from tracking import distributed
 
     dist = distributed.from_env(device=args.device)  # several ranks under torchrun, else one
