@@ -203,6 +203,10 @@ def test_only_mesh_trains_into_models_stem_from_data_stem(tmp_path, monkeypatch,
     assert json.loads((out / "train_config.json").read_text())["data"] == "data/tetra"
     card = json.loads((out / "card.json").read_text())
     assert card["render_mesh"]["file"] == "render_mesh.ply" and card["render_mesh"]["faces"] == 4
+    # trained from shards: the card records the data set's pairs (render.py's plain D415 configuration, whose
+    # observed crops are rendered at the crop's size: the bilinear scheme), not the on-the-fly defaults
+    meta = json.loads((tmp_path / "data" / "tetra" / "metadata.json").read_text())
+    assert card["pairs"] == meta["pair_config"] and card["crop"]["scheme"] == "bilinear"
     elsewhere = tmp_path / "far" / "tetra"
     shutil.copytree(out, elsewhere)
     (tmp_path / "tetra.obj").unlink()  # the source mesh is gone: the folder's own mesh serves

@@ -670,10 +670,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "step rate to fit it (at most --epochs) and the run stops on time with the best epoch's weights")
     p.add_argument("--crop-scheme", choices=["area", "bilinear"], default="area",
                    help="how crops are resampled to the network (default area: the same input at any focal length; "
-                   "bilinear: the scheme of the models trained before it, e.g. models/cube)")
+                   "bilinear: the scheme of the models trained before it, e.g. models/cube); with --data the data "
+                   "set's own")
     p.add_argument("--cameras", choices=["range", "d415"], default="range",
                    help="pairs over the range of real cameras in synth_data/sensor/camera_range.toml (default), or "
-                   "the D415 of synth_data/sensor/d415_camera.toml alone at 0.3-0.8 m (the earlier models' pairs)")
+                   "the D415 of synth_data/sensor/d415_camera.toml alone at 0.3-0.8 m (the earlier models' pairs); "
+                   "with --data the data set's own")
     p.add_argument("--plain-colour", help="plain colour R,G,B (0-1, linear) given to every face, for a mesh that "
                    "carries none, e.g. 0.35,0.38,0.27")
     p.add_argument("--seed", type=int)
@@ -797,6 +799,15 @@ def main(argv: list[str] | None = None) -> int:
     pair_cfg = PairConfig(crop_px=net_cfg.crop_px, max_translation_m=net_cfg.max_translation_m,
                           max_rotation_deg=float(np.degrees(net_cfg.max_rotation_rad)), crop_scheme=args.crop_scheme,
                           camera_range=camera_range)
+    if args.data is not None:  # the pairs are the data set's: its configuration (and crop scheme) goes on the card
+        from synth_data.training.dataset import read_meta
+        from synth_data.training.pairs import pair_config_from_dict
+
+        try:
+            pair_cfg = pair_config_from_dict(read_meta(args.data)["pair_config"])
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"{args.data / 'metadata.json'}: its pair_config is not one this version reads; "
+                             "render the data set again") from None
     from tracking import distributed
 
     dist = distributed.from_env(device=args.device)  # several ranks under torchrun, else one
