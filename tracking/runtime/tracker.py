@@ -11,7 +11,8 @@ Kalman filter (on the pose of the object's centre) with a Mahalanobis gate. A te
 object has its rotation aligned to the frame's colours (tracking.runtime.photometric); when its network learnt
 no rotation (its card), the network step is left out: one albedo rendering at the prediction serves
 ICP and the colour alignment, and the network's translation runs only on frames whose depth agreement
-drops. A pose the depth does not confirm for a few frames in a row makes the track ``lost``; the
+drops. A pose the depth does not confirm, or that the model's calibrated loss detector
+(tracking.runtime.confidence) says is off, for a few of the last frames makes the track ``lost``; the
 tracker then searches the workspace by global registration each frame until it finds the object
 again (``recovered``), then goes on ``tracking``.
 """
@@ -19,6 +20,7 @@ again (``recovered``), then goes on ``tracking``.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -29,6 +31,7 @@ import torch
 from synth_data.renderer.raycast import Light, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
 from synth_data.training.pairs import perturb_pose
+from tracking.runtime.confidence import load_detector, pose_features
 from tracking.runtime.frame import Frame, crop_frame
 from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 from tracking.runtime.kalman import KalmanConfig, PoseKalman
@@ -57,6 +60,9 @@ class TrackerConfig:
     icp_score_margin: float = 0.02  # ICP's pose is kept unless the depth agrees with it this much less
     min_score: float = 0.2  # depth agreement below this is a bad frame
     lost_after: int = 3  # bad frames in a row before the track is declared lost
+    lost_window: int = 5  # ... or this many bad frames among the last lost_window
+    use_loss_detector: bool = True  # a frame whose pose the model's calibrated loss detector (loss_detector.json,
+    # tracking.runtime.confidence) says is off counts as bad, and a re-initialization it rejects is not taken
     workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
     nominal_dt_s: float = 1 / 60
     threads: int = 1
@@ -81,6 +87,7 @@ class PoseEstimate:
     frame_index: int
     flags: tuple[str, ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
+    p_off: float | None = None  # the loss detector's probability that the measured pose is off (None without one)
 
 
 class Tracker:
@@ -111,6 +118,9 @@ class Tracker:
         self.last_good_T: np.ndarray | None = None
         self.bad_frames = 0
         self.typical_score: float | None = None  # running mean of the depth agreement of good frames
+        self.loss_detector = load_detector(self.tm.folder, self.model.sha256) if cfg.use_loss_detector else None
+        self.recent_bad: deque[bool] = deque(maxlen=max(1, cfg.lost_window))
+        self.p_off: float | None = None
         self.icp_cfg = replace(cfg.icp, iterations=min(cfg.icp.iterations, cfg.icp.symmetric_iterations)) \
             if self.model.symmetric else cfg.icp
         torch.set_num_threads(cfg.threads)
@@ -144,6 +154,7 @@ class Tracker:
         self.kf = PoseKalman(self._to_centre(T_cam_obj), self.cfg.kalman)
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
+        self.recent_bad.clear()
         self.typical_score = None
         self.last = PoseEstimate(frame.t, T_cam_obj, self.kf.pose_covariance(), state, score, frame.index)
         return self.last
@@ -185,15 +196,20 @@ class Tracker:
             T_out = T_meas
             self.kf.reset(self._to_centre(T_meas))
         timings["filter"] = time.perf_counter() - t0
-        if score < self.cfg.min_score:
+        off = self._off(frame, T_meas, timings)
+        if off:
+            flags += ("off",)
+        self.recent_bad.append(score < self.cfg.min_score or off)
+        if self.recent_bad[-1]:
             self.bad_frames += 1
         else:
             self.bad_frames = 0
             self.last_good_T = T_out
-        state = "lost" if self.bad_frames >= self.cfg.lost_after else "tracking"
+        lost = self.bad_frames >= self.cfg.lost_after or sum(self.recent_bad) >= self.cfg.lost_after
+        state = "lost" if lost else "tracking"
         timings["total"] = time.perf_counter() - t_start
         self.last = PoseEstimate(frame.t, T_out, self.kf.pose_covariance(), state, score, frame.index, flags,
-                                 timings)
+                                 timings, self.p_off)
         return self.last
 
     # ------------------------------------------------------------------------------------- internals
@@ -299,6 +315,18 @@ class Tracker:
         pts, _ = facing_points(self.points, self.normals, T)
         return depth_agreement(pts, frame.depth, self.intrinsics, self.cfg.score_tolerance_m)
 
+    def _off(self, frame: Frame, T: np.ndarray, timings: dict[str, float]) -> bool:
+        """Whether the model's loss detector (tracking.runtime.confidence) says pose T is off by more than its
+        calibrated bound (its probability kept in ``p_off``); False without a detector."""
+        if self.loss_detector is None:
+            return False
+        t0 = time.perf_counter()
+        pts, _ = facing_points(self.points, self.normals, T)
+        self.p_off = float(self.loss_detector.p_off(pose_features(pts, frame.depth, self.intrinsics,
+                                                                  self.loss_detector.cfg)))
+        timings["confidence"] = time.perf_counter() - t0
+        return self.p_off >= self.loss_detector.threshold
+
     def _measure(self, frame: Frame, T_prior: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, float]:
         """Network (+ICP) steps from the prior; more steps while the depth does not confirm the result."""
         if not self.use_network:
@@ -369,6 +397,7 @@ class Tracker:
                          timings: dict[str, float], t_start: float) -> PoseEstimate:
         """While lost (or with no depth), search the workspace; report recovered when found."""
         state, T_out, score = "lost", self.last.T_cam_obj, 0.0
+        self.p_off = None
         if "no_depth" not in flags:
             t0 = time.perf_counter()
             ws = self.workspace
@@ -378,13 +407,15 @@ class Tracker:
             found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
                              self.rng)
             timings["registration"] = time.perf_counter() - t0
-            if found.success:
-                state, T_out, score = "recovered", self._by_appearance(frame, found.T_cam_obj), found.agreement
+            T_found = self._by_appearance(frame, found.T_cam_obj) if found.success else None
+            if T_found is not None and not self._off(frame, T_found, timings):
+                state, T_out, score = "recovered", T_found, found.agreement
                 self.kf.reset(self._to_centre(T_out))
                 self.bad_frames = 0
+                self.recent_bad.clear()
                 self.typical_score = None
                 self.last_good_T = T_out
         timings["total"] = time.perf_counter() - t_start
         cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
-        self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings)
+        self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings, self.p_off)
         return self.last
