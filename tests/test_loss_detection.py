@@ -28,8 +28,12 @@ from synth_data.sensor.d415 import noisy_depth, noisy_rgb
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.calibrate_loss import CalibrationConfig, seed_samples
 from tracking.runtime.confidence import (
+    COLOUR_FEATURES,
     DETECTOR_NAME,
-    ConfidenceConfig,
+    FEATURES,
+    colour_features,
+    detector_from_record,
+    frame_features,
     load_detector,
     pose_error,
     pose_features,
@@ -84,10 +88,6 @@ def test_the_object_seen_through_and_a_surface_going_on_past_it_are_features():
     continues when it lies on a larger plane."""
     g = np.linspace(-0.02, 0.02, 30)
     pts = np.array([[x, y, 0.4] for x in g for y in g])
-    names = list(ConfidenceConfig.__dataclass_fields__)
-    assert "tolerance_m" in names
-    from tracking.runtime.confidence import FEATURES
-
     wall = np.full((480, 640), 0.6, np.float32)
     plane = np.full((480, 640), 0.4, np.float32)
     f_wall = dict(zip(FEATURES, pose_features(pts, wall, CAM), strict=True))
@@ -253,3 +253,35 @@ def test_features_of_facing_points_are_cheap_to_call_twice_alike():
     facing, _ = facing_points(pts, nrm, cube_pose())
     depth = np.full((480, 640), 0.6, np.float32)
     assert np.array_equal(pose_features(facing, depth, CAM), pose_features(facing, depth, CAM))
+
+
+def test_colour_features_see_the_texture_and_a_plain_surface(scene):
+    """The textured cube rendered where it is: its colours correlate; a plain grey frame with the same depth does
+    not (no spread where the texture should be)."""
+    from synth_data.objects.mesh import load_model
+    from synth_data.renderer.raycast import Light
+
+    cube = load_model("cube")
+    ren = render([cube, scene["wall"][0]], [cube_pose(), scene["wall"][1]], CAM, nthreads=1)
+    frame = Frame(0, 0.0, ren.rgb, ren.depth, CAM)
+    ncc, contrast, visible = colour_features(cube, cube_pose(), frame, CAM, Light())
+    assert ncc > 0.9 and visible > 0.9 and contrast > 0.5
+    plain = Frame(0, 0.0, np.full_like(ren.rgb, 128), ren.depth, CAM)
+    ncc, contrast, visible = colour_features(cube, cube_pose(), plain, CAM, Light())
+    assert ncc == 0.0 and contrast < 0.05 and visible > 0.9
+
+
+@needs_detector
+def test_a_detector_calibrated_with_colour_reads_the_colour_features(record, tracker_model, scene):
+    """A record over FEATURES + COLOUR_FEATURES loads as a colour detector, and the features it is given have
+    one value per name."""
+    extra = len(COLOUR_FEATURES)
+    rec = {**record, "features": list(FEATURES + COLOUR_FEATURES), "mean": record["mean"] + [0.0] * extra,
+           "scale": record["scale"] + [1.0] * extra, "w1": record["w1"] + [[0.0] * len(record["b1"])] * extra}
+    det = detector_from_record(rec)
+    assert det.colour and not tracker_model.loss_detector.colour
+    frame = make_frame(tracker_model, scene, cube_pose(), 0)
+    f = frame_features(det, tracker_model.model, tracker_model.points, tracker_model.normals, cube_pose(), frame,
+                       CAM, tracker_model.light)
+    assert f.shape == (len(FEATURES) + extra,)
+    assert det.p_off(f) == pytest.approx(tracker_model.loss_detector.p_off(f[:len(FEATURES)]))

@@ -39,10 +39,12 @@ from synth_data.scene.hand_scene import make_setup, render_frame
 from synth_data.scene.motion import SequenceConfig
 from synth_data.sensor.d415 import noisy_depth
 from tracking.runtime.confidence import (
+    COLOUR_FEATURES,
     DETECTOR_NAME,
     FEATURES,
     FORMAT,
     ConfidenceConfig,
+    colour_features,
     fit_verifier,
     is_off_label,
     mlp_forward,
@@ -80,6 +82,7 @@ class CalibrationConfig:
     off_deg: float = 20.0
     target_recall: float = 0.95
     max_false_alarm: float = 0.01
+    colour: bool = False  # also the COLOUR_FEATURES (a textured object, colour registered to depth)
     hidden: int = 16  # units of the verifier's hidden layer
     l2: float = 1e-3
 
@@ -200,7 +203,10 @@ def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: Conf
         for kind, T in hypotheses(tracker, frame, T_true, added, rng, cfg):
             pts, _ = facing_points(tracker.points, tracker.normals, T)
             t_err, r_err = pose_error(T, T_true, tracker.centre, symmetric, symmetries)
-            feats.append(pose_features(pts, frame.depth, seq.intrinsics, ccfg))
+            f = pose_features(pts, frame.depth, seq.intrinsics, ccfg)
+            if cfg.colour:
+                f = np.concatenate([f, colour_features(model, T, frame, seq.intrinsics, tracker.light, ccfg)])
+            feats.append(f)
             labels.append(is_off_label(t_err, r_err, cfg.off_m, cfg.off_deg))
             t_errs.append(t_err)
             r_errs.append(r_err)
@@ -296,7 +302,8 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
     threshold = choose_threshold(prob(splits["val"]), splits["val"]["off"], cfg)
     record = {
         "format": FORMAT, "object": tracker.tm.card.get("object"), "mesh_sha256": tracker.model.sha256,
-        "features": list(FEATURES), "mean": mean.tolist(), "scale": scale.tolist(), "w1": params[0].tolist(),
+        "features": list(FEATURES + (COLOUR_FEATURES if cfg.colour else ())),
+        "mean": mean.tolist(), "scale": scale.tolist(), "w1": params[0].tolist(),
         "b1": params[1].tolist(), "w2": params[2].tolist(), "b2": params[3], "threshold": threshold,
         "config": asdict(ccfg),
         "label": {"off_translation_m": cfg.off_m, "off_rotation_deg": cfg.off_deg, "symmetric": symmetric,
@@ -320,11 +327,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", required=True, help="model folder (card.json, weights.pt)")
     ap.add_argument("--out", required=True, help="run folder: per-seed feature caches and loss_detector.json")
     ap.add_argument("--install", action="store_true", help="also write loss_detector.json into the model folder")
+    ap.add_argument("--colour", action="store_true",
+                    help="also compare the object's colours (a textured object; colour registered to depth)")
     ap.add_argument("--seeds-per-split", type=int, default=None,
                     help="scene seeds of train (val and test get half as many); default 32 / 12 / 12")
     args = ap.parse_args(argv)
     model_dir = Path(args.model)
-    cfg = CalibrationConfig()
+    cfg = CalibrationConfig(colour=args.colour)
     if args.seeds_per_split is not None:
         n = args.seeds_per_split
         if n < 2:

@@ -119,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     if not det_path.is_file():
         raise InputError(f"{det_path}: no loss detector; calibrate one with python -m tracking.calibrate_loss")
     det = detector_from_record(json.loads(det_path.read_text()), str(det_path))
+    if det.colour:
+        raise InputError(f"{det_path}: this detector reads colour, but these frames' colour is not registered to "
+                         "their depth; give a depth-only one (python -m tracking.calibrate_loss without --colour)")
     files = sorted(frames_dir.glob("depth_image_*.bin"))
     if not files:
         raise InputError(f"{frames_dir}: no depth_image_*.bin; give the visp_cube folder")

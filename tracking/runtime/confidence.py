@@ -20,8 +20,10 @@ A small verifier on these features (one hidden layer of 16 units; weights, stand
 threshold in a small JSON beside the model's card, ``loss_detector.json``, written by python -m
 tracking.calibrate_loss) turns them into the probability that the pose is off; the threshold was chosen on
 synthetic validation frames for recall >= 95 % of wrong poses at <= 1 % false alarms on correct ones (false
-alarms first where both cannot be had). Colour is not used: depth and colour of a RealSense are not aligned
-pixel for pixel without its extrinsics, and an untextured object has none to check.
+alarms first where both cannot be had). For a textured object the detector may also read COLOUR_FEATURES
+(python -m tracking.calibrate_loss --colour): the object rendered at the pose against the frame's colours
+where the depth agrees (this needs colour registered to depth, as the simulated and aligned RealSense streams
+are; an untextured object has nothing to check).
 """
 
 from __future__ import annotations
@@ -34,7 +36,11 @@ import cv2
 import numpy as np
 
 from qgait.errors import InputError
+from synth_data.objects.model import ObjectModel
+from synth_data.renderer.raycast import Light, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
+from tracking.runtime.frame import Frame, crop_frame
+from tracking.runtime.icp import facing_points
 
 DETECTOR_NAME = "loss_detector.json"
 FORMAT = "qgait-loss-detector/1"
@@ -42,6 +48,8 @@ FEATURES = ("agree", "agree_tight", "seen_through", "in_front", "missing", "resi
             "inner_seen_through", "near_tight", "near_behind", "near_front", "ring_continues", "ring_behind",
             "ring_front", "ring_missing", "ring_continues_side", "ring_continues_tight", "ring_tight_side",
             "far_continues", "far_continues_side", "far_tight_side")
+COLOUR_FEATURES = ("colour_ncc", "colour_contrast", "colour_visible")
+"""Added for a textured object when its detector was calibrated with colour (see colour_features)."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +61,7 @@ class ConfidenceConfig:
     near_m: float = 0.03
     ring_tolerance_m: float = 0.01
     cells_across: int = 20
+    colour_crop_px: int = 48
 
 
 def _project(points: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -102,6 +111,41 @@ def pose_features(points_cam: np.ndarray, depth: np.ndarray, intrinsics: Intrins
     near_ring = grid.ring(depth, cfg.ring_tolerance_m, cfg.tight_m, 0, 2)
     far_ring = grid.ring(depth, cfg.ring_tolerance_m, cfg.tight_m, 2, 5)
     return np.array(f_obj + near_ring + [far_ring[0], far_ring[4], far_ring[6]], float)
+
+
+def colour_features(model: ObjectModel, T: np.ndarray, frame: Frame, intrinsics: Intrinsics, light: Light,
+                    cfg: ConfidenceConfig = ConfidenceConfig()) -> list[float]:
+    """COLOUR_FEATURES of a pose: the object rendered at T in a crop about it, compared with the frame's colours on
+    the pixels whose observed depth agrees with the rendering (fingers and other occluders left out): the
+    normalized cross-correlation of their grey levels, the observed grey levels' spread over the rendering's
+    (a plain surface where a textured face should be), and the fraction of the rendered pixels compared."""
+    centre = model.bounding_sphere[0]
+    window = crop_window(T, centre, model.diameter, intrinsics)
+    cam = intrinsics.crop(*window, cfg.colour_crop_px)
+    ren = render(model, T, cam, light=light, nthreads=1)
+    obs_rgb, obs_depth = crop_frame(frame, window, cfg.colour_crop_px)
+    mask = ren.mask > 0
+    vis = mask & (obs_depth > 0) & (np.abs(obs_depth - ren.depth) < cfg.tolerance_m)
+    n_mask = max(1, int(mask.sum()))
+    if vis.sum() < 20:
+        return [0.0, 0.0, float(vis.sum()) / n_mask]
+    weights = np.array([0.299, 0.587, 0.114], np.float32)
+    a = ren.rgb[vis].astype(np.float32) @ weights
+    b = obs_rgb[vis].astype(np.float32) @ weights
+    sa, sb = float(a.std()), float(b.std())
+    ncc = float(((a - a.mean()) * (b - b.mean())).mean() / (sa * sb)) if sa > 1e-3 and sb > 1e-3 else 0.0
+    return [ncc, sb / (sa + 1.0), float(vis.sum()) / n_mask]
+
+
+def frame_features(det: LossDetector, model: ObjectModel, points: np.ndarray, normals: np.ndarray, T: np.ndarray,
+                   frame: Frame, intrinsics: Intrinsics, light: Light) -> np.ndarray:
+    """The features ``det`` reads for pose T on a frame: pose_features of the model's samples (model frame, as
+    the tracker's), and colour_features when the detector was calibrated with colour."""
+    facing, _ = facing_points(points, normals, T)
+    f = pose_features(facing, frame.depth, intrinsics, det.cfg)
+    if det.colour:
+        f = np.concatenate([f, colour_features(model, T, frame, intrinsics, light, det.cfg)])
+    return f
 
 
 class _Grid:
@@ -171,6 +215,7 @@ class LossDetector:
     threshold: float
     cfg: ConfidenceConfig
     record: dict
+    colour: bool = False  # reads COLOUR_FEATURES after FEATURES
 
     def p_off(self, features: np.ndarray) -> np.ndarray | float:
         """Probability that the pose(s) (features (..., F)) are off by more than the calibration's bound."""
@@ -196,15 +241,17 @@ def mlp_forward(params: tuple[np.ndarray, np.ndarray, np.ndarray, float], x: np.
 def detector_from_record(record: dict, where: str = "loss detector") -> LossDetector:
     """A LossDetector from its JSON record (InputError naming ``where`` when malformed)."""
     try:
-        if record.get("format") != FORMAT or tuple(record["features"]) != FEATURES:
+        colour = tuple(record["features"]) == FEATURES + COLOUR_FEATURES
+        if record.get("format") != FORMAT or not (colour or tuple(record["features"]) == FEATURES):
             raise ValueError(f"format {record.get('format')!r} / features {record.get('features')!r}")
         mean, scale, b1, w2 = (np.asarray(record[k], float) for k in ("mean", "scale", "b1", "w2"))
         w1 = np.asarray(record["w1"], float)
-        f, h = len(FEATURES), len(b1)
+        f, h = len(record["features"]), len(b1)
         if not (mean.shape == scale.shape == (f,) and w1.shape == (f, h) and w2.shape == (h,)) or np.any(scale <= 0):
             raise ValueError("mean and scale need one value per feature (scale > 0), w1 features x hidden, w2 hidden")
         cfg = ConfidenceConfig(**record.get("config", {}))
-        return LossDetector(mean, scale, w1, b1, w2, float(record["b2"]), float(record["threshold"]), cfg, record)
+        return LossDetector(mean, scale, w1, b1, w2, float(record["b2"]), float(record["threshold"]), cfg, record,
+                            colour)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{where}: not a loss detector this version reads ({exc}); recalibrate with "
                          "python -m tracking.calibrate_loss") from None

@@ -31,7 +31,7 @@ import torch
 from synth_data.renderer.raycast import Light, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
 from synth_data.training.pairs import perturb_pose
-from tracking.runtime.confidence import load_detector, pose_features
+from tracking.runtime.confidence import frame_features, load_detector
 from tracking.runtime.frame import Frame, crop_frame
 from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 from tracking.runtime.kalman import KalmanConfig, PoseKalman
@@ -321,9 +321,9 @@ class Tracker:
         if self.loss_detector is None:
             return False
         t0 = time.perf_counter()
-        pts, _ = facing_points(self.points, self.normals, T)
-        self.p_off = float(self.loss_detector.p_off(pose_features(pts, frame.depth, self.intrinsics,
-                                                                  self.loss_detector.cfg)))
+        self.p_off = float(self.loss_detector.p_off(frame_features(self.loss_detector, self.model, self.points,
+                                                                   self.normals, T, frame, self.intrinsics,
+                                                                   self.light)))
         timings["confidence"] = time.perf_counter() - t0
         return self.p_off >= self.loss_detector.threshold
 
