@@ -322,6 +322,33 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
     return record
 
 
+def track_sequence(model_dir: Path, seed: int, n_frames: int) -> dict[str, dict]:
+    """Track a hand-scene sequence (seed, first n_frames, no extra clutter) from its true first pose, with and
+    without the loss detector: frames declared lost, frames flagged off, frames off by the label's bound."""
+    out = {}
+    for use in (True, False):
+        tracker = Tracker(model_dir, cfg=TrackerConfig(use_loss_detector=use))
+        seq = SequenceConfig(n_frames=max(n_frames, 2))
+        setup = make_setup(tracker.model, seq, seed)
+        syms = shape_symmetries(tracker.points, tracker.centre)
+        states, flagged, wrong = [], 0, 0
+        for k in range(n_frames):
+            raw = render_frame(setup, k)
+            frame = Frame(k, k / seq.fps_hz, raw["rgb"], raw["depth"], seq.intrinsics)
+            est = tracker.init(frame, raw["T_cam_obj"]) if k == 0 else tracker.update(frame)
+            states.append(est.state)
+            flagged += "off" in est.flags
+            t_err, r_err = pose_error(est.T_cam_obj, raw["T_cam_obj"], tracker.centre, bool(tracker.model.symmetric),
+                                      syms)
+            wrong += is_off_label(t_err, r_err)
+        out["with_detector" if use else "without"] = {
+            "frames": n_frames, "lost": states.count("lost"), "recovered": states.count("recovered"),
+            "flagged_off": flagged, "off_by_label": wrong}
+        print(f"seed {seed}, {'with' if use else 'without'} the detector: {out['with_detector' if use else 'without']}",
+              flush=True)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tracking.calibrate_loss", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True, help="model folder (card.json, weights.pt)")
@@ -331,8 +358,20 @@ def main(argv: list[str] | None = None) -> int:
                     help="also compare the object's colours (a textured object; colour registered to depth)")
     ap.add_argument("--seeds-per-split", type=int, default=None,
                     help="scene seeds of train (val and test get half as many); default 32 / 12 / 12")
+    ap.add_argument("--track-seed", type=int, default=None,
+                    help="instead: track this hand-scene sequence seed with and without the installed detector "
+                         "and write track_<seed>.json under --out")
+    ap.add_argument("--track-frames", type=int, default=300)
     args = ap.parse_args(argv)
     model_dir = Path(args.model)
+    if args.track_seed is not None:
+        used = [range(*r) for r in (CalibrationConfig().train_seeds, CalibrationConfig().val_seeds,
+                                    CalibrationConfig().test_seeds)]
+        if any(args.track_seed in r for r in used):
+            raise InputError(f"--track-seed {args.track_seed}: a calibration seed; give one outside them")
+        write_json(Path(args.out) / f"track_{args.track_seed}.json",
+                   track_sequence(model_dir, args.track_seed, args.track_frames))
+        return 0
     cfg = CalibrationConfig(colour=args.colour)
     if args.seeds_per_split is not None:
         n = args.seeds_per_split
