@@ -177,10 +177,11 @@ def test_regrasp_at_the_rotary_limit_jumps_and_rewinds():
 
 def test_pushing_finger_touches_and_rolls_with_the_object():
     world, hand, clock = make(0, QUIET)
-    assert world.posture_at(0.0).reach[2] > 1.0  # finger 3 clear at the start
+    pusher = world.params.rot_x_positive_finger  # 3 or 4: reach index pusher - 1, push index pusher - 3
+    assert world.posture_at(0.0).reach[pusher - 1] > 1.0  # the pusher clear at the start
     hand.mode_action(act("rot_x", 0.3))
     p = world.finger_posture()
-    assert p.reach[2] == 1.0 and p.push_rad[0] == pytest.approx(0.3)  # 0.3 rad of push so far
+    assert p.reach[pusher - 1] == 1.0 and p.push_rad[pusher - 3] == pytest.approx(0.3)  # 0.3 rad of push so far
 
 
 def test_same_seed_same_world_other_seed_other_world():
@@ -212,3 +213,20 @@ def test_translation_past_the_gait_range_does_nothing():
     r = hand.mode_action(act("trans_y", 0.003))
     assert r.waypoints_sent == 0 and r.achieved == 0.0
     assert clock.now() == t and np.array_equal(world.T_hand_obj, T)
+
+
+def test_push_moves_the_object_at_once_and_cuts_the_motion_under_way():
+    clock = SimClock()
+    world = KinematicWorld(np.eye(4), np.random.default_rng(0), clock, KinematicConfig())
+    world.send({2: 0.8}, 2.0)  # a rotary turn under way
+    clock.wait(0.5)
+    before = world.object_pose()
+    world.push(np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.0, 0.003]))
+    after = world.object_pose()
+    rv = Rotation.from_matrix(after[:3, :3] @ before[:3, :3].T).as_rotvec()
+    np.testing.assert_allclose(rv, [0.1, 0.0, 0.0], atol=1e-9)
+    assert after[2, 3] - before[2, 3] == pytest.approx(0.003, abs=1e-9)
+    clock.wait(2.0)
+    np.testing.assert_allclose(world.object_pose(), after, atol=1e-12)  # the cut turn does not go on
+    with pytest.raises(ValueError):
+        world.push(np.array([math.nan, 0.0, 0.0]), np.zeros(3))

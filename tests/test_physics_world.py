@@ -82,7 +82,8 @@ def test_generated_geometry_is_the_parameter_files():
     finger = hand["finger"]
     for f in hand["fingers"]:
         n = f["name"]
-        assert d.body(f"{n}_base").xpos == pytest.approx(f["base_xyz_m"], abs=1e-9)
+        lift = phys["links"]["rotary_disc_height_m"] if f["actuator"] == PAIR else 0.0  # the pair on the disc
+        assert d.body(f"{n}_base").xpos == pytest.approx(np.add(f["base_xyz_m"], [0.0, 0.0, lift]), abs=1e-9)
         prox = d.xanchor[m.joint(f"{n}_proximal").id]
         dist = d.xanchor[m.joint(f"{n}_distal").id]
         assert np.linalg.norm(dist - prox) == pytest.approx(finger["proximal_link_m"], abs=1e-9)
@@ -153,6 +154,41 @@ def test_a_rotary_command_turns_the_grasped_cube_about_hand_z():
     assert turned == pytest.approx(step, abs=0.05)
     assert turned == pytest.approx(rotary, abs=0.02)  # the pair carries the cube with the disc
     assert not world.dropped()
+
+
+def roll_of(T: np.ndarray) -> float:
+    return float(Rotation.from_matrix(T[:3, :3]).as_euler("xyz")[0])
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_rot_x_push_rolls_the_held_cube_about_hand_x_the_planned_way(sign):
+    # the pushing finger meets the cube nearer the palm than the pair's grip axis (the rotary disc lifts the pair),
+    # so its push turns the cube about x, the sign the gait library plans, by a good part of the step
+    world, hand = grasped()
+    world.advance(0.3)
+    T0 = world.object_pose()
+    for _ in range(3):
+        hand.mode_action(Action("rot_x", sign * 0.2))
+    world.advance(0.3)
+    T1 = world.object_pose()
+    rv = Rotation.from_matrix(T1[:3, :3] @ T0[:3, :3].T).as_rotvec()
+    assert sign * rv[0] > 0.4 * 0.6  # more than 40 % of the three steps (0.6 rad) ...
+    assert sign * rv[0] < 1.5 * 0.6  # ... and not wildly more
+    assert abs(rv[1]) < 0.05 and abs(rv[2]) < 0.05  # about x only
+    assert not world.dropped()
+
+
+def test_the_pair_grips_farther_from_the_palm_than_fingers_3_and_4_touch():
+    world, hand = grasped()
+    world.advance(0.3)
+    hand.mode_action(Action("rot_x", 0.05))  # finger rot_x_positive_finger engages and pushes a little
+    tips = {f.name: f for f in world.finger_posture().fingers}
+    pair = [f["name"] for f in hand_file()["fingers"] if f["actuator"] == PAIR]
+    pusher = next(f["name"] for f in hand_file()["fingers"]
+                  if f["actuator"] == hand_file()["gait"]["rot_x_positive_finger"])
+    assert tips[pusher].contact_force_n > 0.0 and all(tips[n].contact_force_n > 0.0 for n in pair)
+    lift = physics_file()["links"]["rotary_disc_height_m"]
+    assert min(tips[n].tip_m[2] for n in pair) - tips[pusher].tip_m[2] > 0.5 * lift
 
 
 def test_a_blocked_actuator_reaches_less_than_commanded_and_says_so():
@@ -242,6 +278,22 @@ def test_an_opened_hand_ends_the_closed_loop_dropped():
     res = loop.run(T_goal)
     assert res.control.status == "dropped" and "left the hand" in res.control.reason
     assert res.control.n_actions >= 1 and world.dropped()
+
+
+def test_a_drop_cuts_the_clocked_worlds_record_where_the_object_left_the_hand():
+    made, clock = _clocked(seed=1)
+    world = made.world
+    world.send({a: 0.0 for a in world.description.actuators}, 0.05)  # the hand lets go
+    clock.wait(1.5)
+    assert world.dropped() and world.dropped_at_s is not None
+    t_drop = world.dropped_at_s
+    assert world.physics.object_pose()[2, 3] > world.object_pose()[2, 3] + 0.05  # the body fell on, the record not
+    times = [t for t, _ in world.trajectory(60.0)]
+    assert times[-1] <= t_drop + 1e-9
+    margin = world.physics.physics.checks.drop_margin_m
+    tips_z = max(f.tip_m[2] for f in world.physics.finger_posture().fingers)
+    assert world.object_pose()[2, 3] < tips_z + 4 * margin + 0.1  # where it left the hand, not metres below
+    np.testing.assert_allclose(world.pose_at(clock.now()), world.object_pose())
 
 
 def test_perturb_moves_the_object_on_both_worlds():

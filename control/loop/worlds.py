@@ -30,7 +30,7 @@ from hand.modelq.backend import HandState
 from hand.modelq.executor import ModelQ
 from hand.modelq.gaits import GaitState
 from hand.worlds.contact import FingerPosture
-from hand.worlds.kinematic import KinematicConfig, KinematicWorld
+from hand.worlds.kinematic import KinematicConfig, KinematicWorld, moved_pose
 from qgait.clock import SimClock
 from synth_data.objects.mesh import ObjectModel
 
@@ -47,6 +47,8 @@ class ClockedPhysicsWorld:
         self.t0 = clock.now() - physics.sim_time_s  # clock time of the simulation's time 0
         self.log: list = []  # no drawn motions: action rows report gain 1, no slips or jumps
         self.motion_end_s = clock.now()
+        self.dropped_at_s: float | None = None  # clock time of the first tick at which the object had left the hand
+        self._drop_pose: np.ndarray | None = None
         self._times: list[float] = []
         self._poses: list[np.ndarray] = []
         self._postures: list[np.ndarray] = []
@@ -55,11 +57,20 @@ class ClockedPhysicsWorld:
 
     # --------------------------------------------------------------------------------------- the clock
     def _sync(self, k: int) -> None:
-        """Clock tick: step the simulation to the clock's time and record the state there."""
+        """Clock tick: step the simulation to the clock's time and record the state there; at the first tick at
+        which the object has left the hand the record ends (the run's trace is cut at the drop; the simulation
+        still steps, so the servos' waits end as on the hand)."""
         self.physics.step_to(self.clock.now() - self.t0)
+        if self.dropped_at_s is not None:
+            return
         self._record()
+        if self.physics.dropped():
+            self.dropped_at_s = self.clock.now()
+            self._drop_pose = self._poses[-1].copy()
 
     def _record(self) -> None:
+        if self.dropped_at_s is not None:
+            return
         t = self.clock.now()
         if self._times and t <= self._times[-1]:
             self._times.pop(), self._poses.pop(), self._postures.pop()
@@ -104,20 +115,51 @@ class ClockedPhysicsWorld:
     # -------------------------------------------------------------------------------------- WorldView
     @property
     def T_hand_obj(self) -> np.ndarray:
-        """The true object pose now (4x4, m)."""
-        return self.physics.object_pose()
+        """The true object pose now (4x4, m); after a drop, where it was when it left the hand."""
+        return self.object_pose()
 
     def object_pose(self) -> np.ndarray:
-        """The true object pose now (4x4, m)."""
+        """The true object pose now (4x4, m); after a drop, where it was when it left the hand (the world ends
+        there: where it falls to is no part of the run)."""
+        if self._drop_pose is not None:
+            return self._drop_pose.copy()
         return self.physics.object_pose()
 
     def finger_posture(self) -> FingerPosture:
-        """The finger posture now, as the simulated camera draws it."""
+        """The finger posture now, as the simulated camera draws it (after a drop: as it was then)."""
+        if self.dropped_at_s is not None:
+            return FingerPosture.from_vector(self._postures[-1])
         return self._posture_now()
 
     def dropped(self) -> bool:
-        """Whether the object has left the hand (hand.worlds.physics.PhysicsWorld.dropped)."""
-        return self.physics.dropped()
+        """Whether the object has left the hand (hand.worlds.physics.PhysicsWorld.dropped), now or at a tick since."""
+        if self.dropped_at_s is None and self.physics.dropped():
+            self.dropped_at_s = self.clock.now()
+            self._record_final()
+        return self.dropped_at_s is not None
+
+    def _record_final(self) -> None:
+        """Keep the pose at the drop (found between ticks) as the last of the record."""
+        self._drop_pose = self.physics.object_pose()
+        t = self.clock.now()
+        if self._times and t <= self._times[-1]:
+            self._times.pop(), self._poses.pop(), self._postures.pop()
+        self._times.append(t)
+        self._poses.append(self._drop_pose.copy())
+        self._postures.append(self._posture_now().as_vector())
+
+    def push(self, rotvec: np.ndarray, shift: np.ndarray) -> None:
+        """The experimenter pushes the object now: it is placed turned by hand-frame ``rotvec`` (rad) about its
+        bounding-sphere centre and shifted by ``shift`` (m), at rest; the contacts push back as the simulation
+        goes on (control.loop.worlds.perturb)."""
+        rotvec, shift = np.asarray(rotvec, float).reshape(3), np.asarray(shift, float).reshape(3)
+        if not (np.all(np.isfinite(rotvec)) and np.all(np.isfinite(shift))):
+            raise ValueError("ClockedPhysicsWorld.push: rotvec and shift must be finite 3-vectors")
+        if self.dropped_at_s is not None:
+            return
+        self.physics.step_to(self.clock.now() - self.t0)
+        self.physics.set_object_pose(moved_pose(self.physics.object_pose(), self.centre_obj, rotvec, shift))
+        self._record()
 
     def _index(self, t: float) -> int:
         return max(0, bisect.bisect_right(self._times, t + 1e-9) - 1)
@@ -130,7 +172,7 @@ class ClockedPhysicsWorld:
 
     def posture_at(self, t: float) -> FingerPosture:
         """The finger posture at the last recorded time at or before ``t`` (s)."""
-        if t >= self.clock.now() - 1e-9:
+        if t >= self.clock.now() - 1e-9 and self.dropped_at_s is None:
             return self._posture_now()
         return FingerPosture.from_vector(self._postures[self._index(t)])
 
@@ -204,23 +246,11 @@ def physics_start_pose(model: ObjectModel, rpy_deg) -> np.ndarray:
 
 def perturb(world, rotvec: np.ndarray, shift: np.ndarray) -> None:
     """The experimenter pushes the object: turned by hand-frame ``rotvec`` (rad) about its bounding-sphere centre
-    and shifted by ``shift`` (m), at once (the paper's perturbation experiment).
+    and shifted by ``shift`` (m), at once (the paper's perturbation experiment), through the world's ``push``.
 
     On the kinematic world the push is a keyframe at the present time (the fingers hold where they are); on the
     physics world the object is placed there at rest and the contacts push back as the simulation goes on.
     """
-    from hand.worlds.kinematic import _moved
-
-    rotvec, shift = np.asarray(rotvec, float), np.asarray(shift, float)
-    if isinstance(world, ClockedPhysicsWorld):
-        world.physics.step_to(world.clock.now() - world.t0)
-        world.physics.set_object_pose(_moved(world.object_pose(), world.centre_obj, rotvec, shift))
-        world._record()
-        return
-    if not isinstance(world, KinematicWorld):
+    if not isinstance(world, (ClockedPhysicsWorld, KinematicWorld)):
         raise TypeError(f"perturb: not a world of control.loop.worlds: {type(world).__name__}")
-    with world._lock:  # the kinematic world has no push of its own: a keyframe where the pushed pose starts
-        now = world.clock.now()
-        world._cut(now)
-        T = _moved(world._poses[-1], world.centre_obj, rotvec, shift)
-        world._append(now, T, world._dict(world._actuators[-1]), world._y[-1])
+    world.push(np.asarray(rotvec, float), np.asarray(shift, float))

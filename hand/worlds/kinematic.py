@@ -66,7 +66,7 @@ class MotionRecord:
     jump: bool
 
 
-def _moved(T: np.ndarray, centre_obj: np.ndarray, rotvec: np.ndarray, dcentre: np.ndarray) -> np.ndarray:
+def moved_pose(T: np.ndarray, centre_obj: np.ndarray, rotvec: np.ndarray, dcentre: np.ndarray) -> np.ndarray:
     """T_hand_obj turned by hand-frame ``rotvec`` about the object's centre and shifted by ``dcentre`` (m)."""
     R = Rotation.from_rotvec(rotvec).as_matrix() @ T[:3, :3]
     centre = T[:3, :3] @ centre_obj + T[:3, 3] + dcentre
@@ -219,7 +219,7 @@ class KinematicWorld:
             j_rv, j_t = draw_switch_jump(self.rng, self.cfg)
             rotvec, dcentre = rotvec + j_rv, dcentre + j_t
         if np.abs(rotvec).max() > 0.0 or np.abs(dcentre).max() > 0.0:
-            T = _moved(T, self.centre_obj, rotvec, dcentre)
+            T = moved_pose(T, self.centre_obj, rotvec, dcentre)
         y_b = y + m[2]
         if not (after.pair or after.finger_3 or after.finger_4):  # nothing holds it: the offsets start anew
             y_b = 0.0
@@ -228,6 +228,20 @@ class KinematicWorld:
         self.motion_end_s = t_end
         self.log.append(MotionRecord(now, duration_s, {int(i): float(v) for i, v in targets.items()},
                                      tuple(float(x) for x in m), gain, slip, jump))
+
+    def push(self, rotvec: np.ndarray, shift: np.ndarray) -> None:
+        """The experimenter pushes the object now: turned by hand-frame ``rotvec`` (rad) about its centre and shifted
+        by ``shift`` (m), at once. A motion under way is cut where it is (the fingers hold where they are then) and
+        the pushed pose is a keyframe at the present time; the next motion starts from it."""
+        rotvec, shift = np.asarray(rotvec, float).reshape(3), np.asarray(shift, float).reshape(3)
+        if not (np.all(np.isfinite(rotvec)) and np.all(np.isfinite(shift))):
+            raise ValueError("KinematicWorld.push: rotvec and shift must be finite 3-vectors")
+        with self._lock:
+            now = self.clock.now()
+            self._cut(now)
+            T = moved_pose(self._poses[-1], self.centre_obj, rotvec, shift)
+            self._append(now, T, self._dict(self._actuators[-1]), self._y[-1])
+            self.motion_end_s = max(self.motion_end_s, now)
 
     def wait_until_reached(self, timeout_s: float) -> bool:
         """Let the clock run until the last motion ends (True), or for ``timeout_s`` s if that is sooner (False)."""

@@ -85,11 +85,13 @@ class FlexureSettings:
 
 @dataclass(frozen=True)
 class LinkSettings:
-    """Link masses (kg), the proximal capsule's radius (m) and the palm plate (m)."""
+    """Link masses (kg), the proximal capsule's radius (m), the height of the rotary disc's face (the coupled pair's
+    finger bases) above the palm (m) and the palm plate (m)."""
 
     proximal_mass_kg: float = 0.020
     distal_mass_kg: float = 0.015
     proximal_radius_m: float = 0.007
+    rotary_disc_height_m: float = 0.0
     palm_half_size_m: tuple[float, float] = (0.065, 0.065)
     palm_thickness_m: float = 0.012
 
@@ -359,6 +361,7 @@ def build_mjcf(description: ModelQDescription, physics: PhysicsParams, body: Obj
     inertia = body.inertia_kgm2
     full = _f((inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]))
     hx, hy = ln.palm_half_size_m
+    disc_half = max(0.002, 0.5 * ln.rotary_disc_height_m)  # the disc reaches down to the palm
     parts = [
         f'<mujoco model={quoteattr("modelq_" + body.name)}>\n',
         '  <compiler angle="radian" autolimits="true"/>\n',
@@ -374,10 +377,11 @@ def build_mjcf(description: ModelQDescription, physics: PhysicsParams, body: Obj
         f'    <geom name="{PALM_GEOM}" type="box" pos="0 0 {-ln.palm_thickness_m / 2:.9g}" '
         f'size="{hx:.9g} {hy:.9g} {ln.palm_thickness_m / 2:.9g}" friction="{_f(ct.palm_friction)}" '
         f'condim="{ct.condim}" solref="{solref}" solimp="{_f(ct.solimp)}" contype="4" conaffinity="1"/>\n',
-        '    <body name="rotary_disc">\n',
+        f'    <body name="rotary_disc" pos="0 0 {ln.rotary_disc_height_m:.9g}">\n',
         f'      <joint name="{ROTARY_JOINT}" type="hinge" axis="0 0 1" range="{lo:.9g} {hi:.9g}" '
         f'armature="{sv.armature_kgm2 * gear ** 2:.9g}" damping="0.001"/>\n',
-        '      <geom name="rotary_disc" type="cylinder" pos="0 0 0.002" size="0.045 0.002" mass="0.05" '
+        f'      <geom name="rotary_disc" type="cylinder" pos="0 0 {0.002 - disc_half:.9g}" '
+        f'size="0.045 {disc_half:.9g}" mass="0.05" '
         'contype="0" conaffinity="0"/>\n',
     ]
     parts += [_finger_xml(f, description, physics, "      ") for f in on_disc]
