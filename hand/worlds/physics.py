@@ -65,7 +65,7 @@ from hand.worlds.mjcf import (
     spool_span_rad,
     tip_site_name,
 )
-from qgait.errors import run_cli
+from qgait.errors import InputError, run_cli
 from synth_data.objects.mesh import ObjectModel, load_model
 
 
@@ -416,14 +416,86 @@ def bench(obj: str = "cube", seconds: float = 0.0, units: str | None = None) -> 
             "dropped": world.dropped()}
 
 
+#: the step of each mode in the mode table (rad for rotations, m for translations)
+MODE_TABLE_STEPS = {"rot_x": math.radians(10.0), "rot_z": math.radians(10.0), "trans_y": 0.004, "trans_z": 0.004}
+
+
+def mode_table(obj: str = "cube", seeds: int = 3, steps: int = 3, units: str | None = None,
+               noise_m: float = 0.001, noise_rad: float = 0.02) -> list[dict]:
+    """What each mode achieves on the twin: for every mode and sign, ``steps`` actions of MODE_TABLE_STEPS from a
+    settled grasp, ``seeds`` start poses (seeded noise of ``noise_m`` / ``noise_rad`` per axis); the achieved motion
+    of each action from the simulated object pose (rotation vector about the mode's hand axis, or the bounding-box
+    centre's shift along it), as a fraction of the planned step. One row per mode and sign: planned step, fraction
+    mean / sd / min over the actions, motion off the mode's axis (mm, mean) and drops."""
+    import dataclasses
+
+    from hand.modelq.executor import ModelQ
+    from hand.modelq.modes import MODE_AXIS, ModeAction
+
+    model = load_model(obj, units=units)
+    base = load_physics_params()
+    physics = dataclasses.replace(base, start=dataclasses.replace(base.start, pose_noise_m=noise_m,
+                                                                  pose_noise_rad=noise_rad))
+    rows = []
+    for mode, step in MODE_TABLE_STEPS.items():
+        axis = MODE_AXIS[mode]
+        for sign in (1.0, -1.0):
+            fractions, off_axis, drops = [], [], 0
+            for seed in range(seeds):
+                world = PhysicsWorld(model, seed=seed, physics=physics)
+                hand = ModelQ(world, world.description, settle=False)
+                hand.grasp()
+                world.advance(0.5)
+                for _ in range(steps):
+                    T0 = world.object_pose()
+                    c0 = T0[:3, :3] @ world.body.bbox_centre_m + T0[:3, 3]
+                    result = hand.mode_action(ModeAction(mode, sign * step))
+                    world.advance(0.3)
+                    if world.dropped():
+                        drops += 1
+                        break
+                    T1 = world.object_pose()
+                    dc = T1[:3, :3] @ world.body.bbox_centre_m + T1[:3, 3] - c0
+                    if mode.startswith("rot"):
+                        achieved = Rotation.from_matrix(T1[:3, :3] @ T0[:3, :3].T).as_rotvec()[axis]
+                        off = float(np.linalg.norm(dc))
+                    else:
+                        achieved = dc[axis]
+                        off = float(np.linalg.norm(np.delete(dc, axis)))
+                    fractions.append(float(achieved) / result.planned if abs(result.planned) > 1e-12 else math.nan)
+                    off_axis.append(off * 1e3)
+            f = np.array(fractions, float)
+            rows.append({"object": obj, "mode": mode, "planned": sign * step, "n": int(f.size),
+                         "mean": float(np.nanmean(f)) if f.size else math.nan,
+                         "sd": float(np.nanstd(f)) if f.size else math.nan,
+                         "min": float(np.nanmin(f)) if f.size else math.nan,
+                         "off_axis_mm": float(np.mean(off_axis)) if off_axis else math.nan, "drops": drops})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m hand.worlds.physics --bench [--object cube]``: print the twin's speed."""
+    """``python -m hand.worlds.physics --bench [--object cube]``: print the twin's speed; ``--modes``: the mode
+    table (what each mode achieves of its planned step)."""
     p = argparse.ArgumentParser(prog="python -m hand.worlds.physics", description=__doc__.split("\n\n")[0])
     p.add_argument("--bench", action="store_true", help="measure simulated seconds per wall-clock second")
     p.add_argument("--object", default="cube", help="builtin object name or mesh path (default: cube)")
     p.add_argument("--units", choices=("m", "cm", "mm"), default=None, help="the mesh file's units")
     p.add_argument("--hold-s", type=float, default=0.0, help="extra simulated seconds of holding in the bench")
+    p.add_argument("--modes", action="store_true", help="the mode table: each mode's achieved fraction of its step")
+    p.add_argument("--seeds", type=int, default=3, help="start poses of the mode table (default 3)")
+    p.add_argument("--steps", type=int, default=3, help="actions per mode, sign and seed (default 3)")
     args = p.parse_args(argv)
+    if args.modes:
+        if args.seeds < 1 or args.steps < 1:
+            raise InputError(f"--seeds {args.seeds} and --steps {args.steps} must be at least 1")
+        print("| object | mode | planned step | achieved / planned: mean | sd | min | actions | off-axis motion (mm) "
+              "| drops |\n|---|---|---|---|---|---|---|---|---|")
+        for r in mode_table(args.object, args.seeds, args.steps, args.units):
+            unit = f"{math.degrees(r['planned']):+.0f} deg" if r["mode"].startswith("rot") else \
+                f"{r['planned'] * 1e3:+.0f} mm"
+            print(f"| {r['object']} | {r['mode']} | {unit} | {r['mean']:.2f} | {r['sd']:.2f} | {r['min']:.2f} | "
+                  f"{r['n']} | {r['off_axis_mm']:.1f} | {r['drops']} |", flush=True)
+        return 0
     if not args.bench:
         p.print_help()
         return 0
