@@ -314,3 +314,23 @@ def test_perturb_moves_the_object_on_both_worlds():
     assert kin.object_pose()[2, 3] == pytest.approx(0.074)
     clock2.wait(0.1)
     assert kin.pose_at(clock2.now())[2, 3] == pytest.approx(0.074)
+
+
+def test_the_mode_table_measures_each_mode_from_the_simulated_pose():
+    from hand.worlds.physics import MODE_TABLE_STEPS, mode_table
+
+    rows = mode_table("cube", seeds=1, steps=1)
+    assert [(r["mode"], math.copysign(1.0, r["planned"])) for r in rows] == [
+        (m, s) for m in MODE_TABLE_STEPS for s in (1.0, -1.0)]
+    by = {(r["mode"], r["planned"] > 0): r for r in rows}
+    assert by[("rot_z", True)]["mean"] == pytest.approx(1.0, abs=0.05)  # the rotary carries the held cube
+    assert by[("rot_x", True)]["mean"] > 0.0 and by[("rot_x", False)]["mean"] > 0.0  # the planned way round
+    assert all(r["n"] == 1 and r["drops"] == 0 for r in rows)
+
+
+def test_the_mode_table_cli_refuses_zero_seeds(capsys):
+    from hand.worlds.physics import main
+    from qgait.errors import run_cli
+
+    assert run_cli(main, ["--modes", "--seeds", "0"]) == 2
+    assert "error:" in capsys.readouterr().err
