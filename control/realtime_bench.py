@@ -1,6 +1,7 @@
 """The real-time budget of the wall-clock loop on this machine (a benchmark, not a test)::
 
-    python -m control.realtime_bench [--seconds 60] [--tracker model gt] [--baud 57600] [--out runs/rt_bench]
+    python -m control.realtime_bench [--seconds 60] [--tracker model gt] [--baud 57600]
+        [--sim-render process thread] [--out runs/rt_bench]
 
 1. The idle loop: the servo-bus emulator and the Dynamixel driver alone, ModelQ alternating rot_z +-0.3 rad
    for ``--idle-actions`` actions: bus reads per second inside the driver's waits.
@@ -8,7 +9,9 @@
    stopped by SIGTERM after ``--seconds`` s (or when it ends): frames tracked per second, frames dropped of the
    camera's 60 Hz grid, the pose age when the controller first reads each estimate, bus reads per second inside
    the driver's waits, and the CPU time of each thread as a share of one core.
-3. Load-independent figures: the CPU time per frame (ms) of the camera's render thread and of the tracker thread,
+   ``--sim-render``: where the camera renders for the trained tracker, its child process (the default) and/or a
+   thread of this process, a run each.
+3. Load-independent figures: the CPU time per frame (ms) of the camera's rendering and of the tracker thread,
    the other threads' CPU share (per second of run, whatever the frame rate), and the frame rate those imply on
    ``os.cpu_count()`` idle cores: the lesser of one frame per the slower of the two threads (each runs on one core
    at a time) and the cores left by the other threads over the two threads' CPU per frame. CPU time measured on a
@@ -69,7 +72,8 @@ def implied_rate(rt: dict, cores: int) -> dict:
     rate (Hz) they imply on ``cores`` idle cores (see the module docstring)."""
     per_frame = rt.get("cpu_ms_per_frame") or {}
     share = rt.get("cpu_share_of_one_core") or {}
-    framed = {k: v for k, v in per_frame.items() if k.startswith(("tracker thread", "sim camera thread"))}
+    framed = {k: v for k, v in per_frame.items()
+              if k.startswith(("tracker thread", "sim camera thread (render)", "sim camera process"))}
     others = sum(v for k, v in share.items() if k not in framed)
     if not framed:
         return {"framed_ms": {}, "others_share": others, "implied_hz": None}
@@ -79,11 +83,13 @@ def implied_rate(rt: dict, cores: int) -> dict:
             "bound_by_slowest_thread_hz": bound_thread, "bound_by_cores_hz": bound_cpu}
 
 
-def full_loop(tracker: str, seconds: float, baud: int | None, out: Path, max_pose_age_s: float | None) -> dict:
+def full_loop(tracker: str, seconds: float, baud: int | None, out: Path, max_pose_age_s: float | None,
+              sim_render: str = "process") -> dict:
     """One control.run dry run, stopped by SIGTERM after ``seconds``; its summary's real-time figures."""
     from control import run
 
-    argv = ["--camera", "sim", "--emulator", "--tracker", tracker, "--goal", "B", "--out", str(out), "--quiet"]
+    argv = ["--camera", "sim", "--emulator", "--tracker", tracker, "--goal", "B", "--out", str(out), "--quiet",
+            "--sim-render", sim_render]
     if max_pose_age_s is not None:
         argv += ["--set", f"object_control.max_pose_age_s={max_pose_age_s}"]
     if baud:
@@ -101,7 +107,8 @@ def full_loop(tracker: str, seconds: float, baud: int | None, out: Path, max_pos
         timer.cancel()
         signal.signal(signal.SIGTERM, old)
     s = json.loads((out / "summary.json").read_text())
-    return {"tracker": tracker, "ended_by": s["ended_by"], "actions": s["actions"], "wall_s": s["time"]["wall_s"],
+    return {"tracker": tracker, "sim_render": sim_render, "ended_by": s["ended_by"], "actions": s["actions"],
+            "wall_s": s["time"]["wall_s"],
             "load_before": load0,
             "load_after": os.getloadavg(), **s["realtime"]}
 
@@ -118,15 +125,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--idle-actions", type=int, default=6)
     p.add_argument("--max-pose-age-s", type=float, default=None,
                    help="ObjectControl's stale-pose limit during the benchmark (default: the run's own, 0.25 s)")
+    p.add_argument("--sim-render", nargs="+", default=["process"], choices=("process", "thread"),
+                   help="where the sim camera renders for the trained tracker (each is a run of its own)")
     p.add_argument("--out", type=Path, default=Path("runs/rt_bench"))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     result = {"cpus": os.cpu_count(), "load_start": os.getloadavg(), "idle": idle_bus(args.idle_actions, args.baud),
               "runs": []}
     for tr in args.tracker:
-        r = full_loop(tr, args.seconds, args.baud, args.out / tr, args.max_pose_age_s)
-        r["implied"] = implied_rate(r, result["cpus"])
-        result["runs"].append(r)
+        for mode in (args.sim_render if tr == "model" else ["process"]):  # gt renders nothing
+            name = tr if tr == "gt" or len(args.sim_render) == 1 else f"{tr}-{mode}"
+            r = full_loop(tr, args.seconds, args.baud, args.out / name, args.max_pose_age_s, mode)
+            r["name"] = name
+            r["implied"] = implied_rate(r, result["cpus"])
+            result["runs"].append(r)
     result["load_end"] = os.getloadavg()
     (args.out / "bench.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
     idle = result["idle"]
@@ -143,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         age = r["pose_age_ms"] or {}
         cpu = ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["cpu_share_of_one_core"].items()))
         render = r["render_cpu_s"]
-        print(f"| {r['tracker']} | {r['wall_s']:.0f} ({r['ended_by']}) | {r['actions']} | {r['frames_per_s']:.1f} | "
+        print(f"| {r['name']} | {r['wall_s']:.0f} ({r['ended_by']}) | {r['actions']} | {r['frames_per_s']:.1f} | "
               f"{r['dropped_fraction'] * 100:.1f} % | {_fmt(age.get('median'), '.0f')} / {_fmt(age.get('p99'), '.0f')} "
               f"| {_fmt(r['bus_polls_per_s_in_motion'])} | {cpu}; rendering {render:.1f} s CPU |")
     print("\n| tracker | CPU ms per frame (load-independent) | other threads, share of a core | implied frame rate on "
@@ -152,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in result["runs"]:
         im = r["implied"]
         framed = ", ".join(f"{k} {v:.1f}" for k, v in sorted(im["framed_ms"].items())) or "-"
-        print(f"| {r['tracker']} | {framed} | {im['others_share']:.2f} | {_fmt(im['implied_hz'], '.0f')} Hz |")
+        print(f"| {r['name']} | {framed} | {im['others_share']:.2f} | {_fmt(im['implied_hz'], '.0f')} Hz |")
     print(f"\nwrote {args.out / 'bench.json'}")
     return 0
 

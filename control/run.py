@@ -356,6 +356,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--camera", nargs="+", metavar="KIND", default=None,
                    help="sim | playback FILE.db3 | realsense (default sim)")
     p.add_argument("--serial", default=None, help="RealSense serial number (--camera realsense)")
+    p.add_argument("--sim-render", choices=("process", "thread"), default="process",
+                   help="where the sim camera renders for the trained tracker: a child process (default, beside the "
+                        "tracker) or a thread of this process")
     hand = p.add_mutually_exclusive_group()
     hand.add_argument("--port", default=None, help="serial device of the Model Q's Dynamixel bus, e.g. /dev/ttyUSB0")
     hand.add_argument("--emulator", action="store_true", help="the servo-bus emulator coupled to the simulated world")
@@ -545,8 +548,10 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     if camera_kind == "sim":
         from tracking.cameras.sim import SimCamera
 
-        # the wall-clock camera: only the changing window rendered, in its own thread, a frame ahead of the tracker
-        camera = SimCamera(world, model, world.clock, seed=dcfg.seed, realtime=tracker_kind == "model")
+        # the wall-clock camera: only the changing window rendered, a frame ahead of the tracker, in a child process
+        # (--sim-render process) or a thread of this one
+        camera = SimCamera(world, model, world.clock, seed=dcfg.seed, realtime=tracker_kind == "model",
+                           render=args.sim_render)
         T_cam_hand = camera.T_cam_hand
         fps = camera.fps_hz
         frame_times_on_clock = True
@@ -704,7 +709,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                 finally:  # the keep-alive stops before the driver's close() applies the safe state
                     cpu_s = cpu.read()  # before the threads end
                     if getattr(camera, "rendered", 0) and camera.realtime:
-                        cpu_s["sim camera thread (render)"] = camera.render_cpu_s
+                        cpu_s.update(camera_cpu(camera))
                     for timer in injected:
                         timer.cancel()
                     bus.stop()
@@ -866,6 +871,15 @@ def _pct(v: list[float]) -> dict | None:
     a = np.asarray(v) * 1e3
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "p99": float(np.percentile(a, 99)),
             "max": float(a.max()), "n": int(a.size)}
+
+
+def camera_cpu(camera) -> dict[str, float]:
+    """The wall-clock sim camera's CPU time (s): its rendering, in its thread or its child process, and with a
+    child process the "sim-camera" thread's own (pacing, the world's state, the exchange, the copy)."""
+    if getattr(camera, "process", None) is not None:
+        return {"sim camera process (render)": camera.render_cpu_s,
+                "sim camera thread (requests)": camera.request_cpu_s}
+    return {"sim camera thread (render)": camera.render_cpu_s}
 
 
 def realtime_figures(stats, camera, ages: list[float], bus, cpu_s: dict[str, float], wall: float,

@@ -209,7 +209,7 @@ def test_the_dry_run_reaches_face_b(tmp_path: Path) -> None:
 @pytest.mark.timeout(600)
 @pytest.mark.skipif(not (CUBE_MODEL / "weights.pt").is_file(), reason="models/cube is not trained")
 def test_the_dry_run_with_the_trained_tracker_reaches_face_b(tmp_path: Path) -> None:
-    """The trained tracker on the wall-clock sim camera (window render in its own thread) closes the loop."""
+    """The trained tracker on the wall-clock sim camera (window render in its child process) closes the loop."""
     code = main(["--camera", "sim", "--emulator", "--goal", "B", "--out", str(tmp_path), "--quiet"])
     s = _summary(tmp_path)
     rt = s["realtime"]
@@ -218,7 +218,8 @@ def test_the_dry_run_with_the_trained_tracker_reaches_face_b(tmp_path: Path) -> 
                     f"load, {rt['frames_per_s']:.1f} frames/s)")
     assert s["ended_by"] == "reached" and s["reached_by_ground_truth"], s["reason"]
     assert rt["frames_rendered"] >= rt["frames_tracked"] > 0 and rt["render_cpu_ms_per_frame"] > 0
-    assert "sim camera thread (render)" in rt["cpu_s"] and "tracker thread" in rt["cpu_ms_per_frame"]
+    assert "sim camera process (render)" in rt["cpu_s"] and "sim camera thread (requests)" in rt["cpu_s"]
+    assert "tracker thread" in rt["cpu_ms_per_frame"]
     assert code == 0
 
 

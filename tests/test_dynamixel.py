@@ -270,3 +270,31 @@ def test_an_exception_inside_the_context_applies_the_safe_state(emu, desc):
     with pytest.raises(RuntimeError, match="boom"), DynamixelHand(desc, emu.path, safe_state="torque_off"):
         raise RuntimeError("boom")
     assert all(emu.servos[i].get(xm430.TORQUE_ENABLE) == 0 for i in IDS)
+
+
+@pytest.mark.timeout(60)
+def test_reply_waits_block_on_the_port_instead_of_spinning(emu, desc, monkeypatch):
+    """The SDK repeats a non-blocking read until a reply is whole; WaitingPort waits for bytes instead, so a read
+    of the feedback (four status packets, ~17 ms on the wire at 57,600 baud) takes a few port reads, not hundreds,
+    and a servo that does not answer still times out with the SDK's own fault."""
+    from hand.driver import dynamixel as dx
+
+    calls = [0]
+    inner = dx.WaitingPort.readPort
+
+    def counted(self, length):
+        calls[0] += 1
+        return inner(self, length)
+
+    monkeypatch.setattr(dx.WaitingPort, "readPort", counted)
+    with DynamixelHand(desc, emu.path) as hand:
+        assert isinstance(hand.bus.port, dx.WaitingPort)
+        calls[0] = 0
+        n = 20
+        for _ in range(n):
+            hand.read_state()
+        # four status packets a read, each read as it arrives (the spinning SDK loop read the port ~750 times)
+        assert calls[0] <= 40 * n, calls[0] / n
+        emu.servos[3].removed = True
+        with pytest.raises(CommunicationFault, match="servo 3"):
+            hand.bus.read_block(3, xm430.PRESENT_POSITION.address, 4, retries=0)

@@ -41,12 +41,19 @@ Profile Acceleration = ``profile_ramp_fraction`` of it, so every servo ends its 
 
 Feedback: one SYNC_READ of 15 bytes per servo through the indirect block (torque, hardware error, bus watchdog,
 moving, current, velocity, position, temperature); before ``enable()`` (``status``) the direct block 64..146.
+
+Waiting for a reply: the SDK reads the port without blocking (pyserial timeout 0) in a loop until the reply is
+whole or its packet timeout has passed, which spins a core for the reply's whole wire time; the port here
+(``WaitingPort``) lets a read that finds nothing wait on the port's descriptor until a byte arrives (at most
+``READ_WAIT_S``, never past the packet timeout), so bytes are read the moment they arrive and the SDK's timeouts
+and retries are as before, without the spin.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import select
 import signal
 import threading
 import time
@@ -90,6 +97,29 @@ DIRECT_EXTRA = (("goal", xm430.GOAL_POSITION),)
 PROFILE_BLOCK_START = xm430.PROFILE_ACCELERATION.address  # 108..119: acceleration, velocity, goal position
 EEPROM_CHECKED = (xm430.OPERATING_MODE, xm430.DRIVE_MODE, xm430.CURRENT_LIMIT, xm430.MAX_POSITION_LIMIT,
                   xm430.MIN_POSITION_LIMIT, xm430.RETURN_DELAY_TIME)
+
+
+READ_WAIT_S = 0.05
+"""Longest single wait (s) of a port read that found nothing (WaitingPort)."""
+
+
+class WaitingPort(PortHandler):
+    """dynamixel-sdk's PortHandler whose read, when nothing has arrived and the packet timeout has not passed,
+    waits (select) on the port until a byte arrives, at most ``READ_WAIT_S`` and no longer than the time left
+    before the timeout, then reads what came (the module docstring's "Waiting for a reply")."""
+
+    def readPort(self, length):  # noqa: N802 -- the SDK's name
+        data = self.ser.read(length)
+        if data or length <= 0:
+            return data
+        left_s = (self.packet_timeout - self.getTimeSinceStart()) * 1e-3  # the SDK keeps ms
+        if left_s <= 0:
+            return data
+        try:
+            select.select([self.ser.fileno()], [], [], min(left_s, READ_WAIT_S))
+        except (OSError, ValueError, AttributeError):  # no descriptor to wait on: the SDK's own loop
+            return data
+        return self.ser.read(length)
 
 
 def _to_signed(value: int, reg: xm430.Register) -> int:
@@ -160,7 +190,7 @@ class DynamixelBus:
         if not os.path.exists(self.port_name):
             raise ConnectionFault(f"serial port {self.port_name} does not exist: plug in the U2D2/USB2Dynamixel "
                                   "adapter or pass the right --port")
-        self.port = PortHandler(self.port_name)
+        self.port = WaitingPort(self.port_name)
         try:
             opened = self.port.openPort() and self.port.setBaudRate(self.baudrate)
         except (OSError, ValueError) as exc:  # serial.SerialException is an OSError

@@ -28,8 +28,16 @@ where the world has them), and :meth:`SimCamera.frames` renders in its own threa
 of the reader: once the reader has taken a frame, the grid frame that will be ready about when the reader asks
 again (its pace and the render time measured as it runs, :class:`_Pace`) is rendered at its time and waits in a
 one-frame slot, so rendering overlaps tracking and the frame is fresh when tracked; grid times passed while the
-reader was busy are dropped (counted in ``stats``). ``render_cpu_s`` / ``rendered`` are the render
-thread's CPU time (s) and frame count. The simulated-time path (``realtime`` False) is unchanged.
+reader was busy are dropped (counted in ``stats``). ``render_cpu_s`` / ``rendered`` are the rendering's CPU
+time (s) and frame count. The simulated-time path (``realtime`` False) is unchanged.
+
+``render="process"`` (with ``realtime``) moves the rendering itself into a child process
+(tracking.cameras.sim_process: spawned at construction, shared memory for the frames, the world's state at each
+grid time sent to it), so it runs beside the tracker instead of taking turns with it on the global interpreter
+lock; the "sim-camera" thread then only paces, reads the world's state, asks the child and copies the frame out
+(its CPU time: ``request_cpu_s``). Its frames equal the in-process (``render="thread"``) ones bit for bit; a
+child that fails or dies ends :meth:`SimCamera.frames` with a RuntimeError; :meth:`SimCamera.close` ends the child
+and frees the shared memory.
 """
 
 from __future__ import annotations
@@ -52,6 +60,7 @@ from synth_data.scene.motion import SequenceConfig
 from synth_data.scene.window_frame import BANK_SIZE, make_static_bank, render_window_frame
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.cameras.base import FrameStats, _Closing
+from tracking.cameras.sim_process import RenderProcess
 from tracking.runtime.frame import Frame
 
 
@@ -149,11 +158,17 @@ class _Pace:
             return max(now, self.last_take + self.LEAD * self.interval - self.render_s)
 
 
+RENDER_MODES = ("thread", "process")
+"""Where ``realtime`` frames are rendered: in this process (the "sim-camera" thread), or in a child process."""
+
+
 class SimCamera(_Closing):
     """A FrameSource on a simulated world (see the module docstring); frames at ``cfg.fps_hz`` on ``clock``."""
 
     def __init__(self, world: WorldView, model: ObjectModel, clock: Clock, cfg: SequenceConfig | None = None,
-                 seed: int = 0, realtime: bool = False, bank_size: int = BANK_SIZE) -> None:
+                 seed: int = 0, realtime: bool = False, bank_size: int = BANK_SIZE, render: str = "thread") -> None:
+        if render not in RENDER_MODES:
+            raise ValueError(f"SimCamera: render must be one of {RENDER_MODES}, got {render!r}")
         cfg = dataclasses.replace(cfg or SequenceConfig(), n_frames=1)
         self.world, self.model, self.clock, self.cfg, self.seed = world, model, clock, cfg, int(seed)
         self.setup: Setup = make_setup(model, cfg, self.seed)
@@ -163,8 +178,12 @@ class SimCamera(_Closing):
         self.last_truth: SimTruth | None = None
         self._closed = False
         self.realtime = bool(realtime)
-        self.bank = make_static_bank(self.setup, bank_size) if self.realtime else None
+        self.render_mode = render if self.realtime else "thread"
+        self.process = (RenderProcess(model, cfg, self.seed, bank_size) if self.render_mode == "process"
+                        else None)
+        self.bank = make_static_bank(self.setup, bank_size) if self.realtime and self.process is None else None
         self.render_cpu_s = 0.0
+        self.request_cpu_s = 0.0
         self.rendered = 0
         self.render_thread: threading.Thread | None = None
         self.render_error: str | None = None
@@ -198,6 +217,8 @@ class SimCamera(_Closing):
         if index < 0:
             raise ValueError(f"SimCamera: frame index must be >= 0, got {index}")
         T_hand_obj = np.asarray(T_hand_obj, float)
+        if self.process is not None:
+            return self._render_remote(int(index), T_hand_obj, posture)
         s, k = self.setup, int(index)
         centre = T_hand_obj[:3, :3] @ self.centre_obj + T_hand_obj[:3, 3]
         one = dataclasses.replace(
@@ -214,6 +235,16 @@ class SimCamera(_Closing):
         truth = SimTruth(k, t, np.asarray(f["T_cam_obj"], float).copy(), T_hand_obj.copy(),
                          float(f["info"].visib_fract))
         return Frame(k, t, f["rgb"], f["depth"], self.intrinsics), truth
+
+    def _render_remote(self, k: int, T_hand_obj: np.ndarray, posture: HandPosture) -> tuple[Frame, SimTruth]:
+        """render_state through the child process: the same frame, rendered there."""
+        rgb, depth, T_cam_obj, visib, cpu_s = self.process.render(k, T_hand_obj, posture.rotary_rad,
+                                                                  posture.push_rad, posture.reach)
+        self.render_cpu_s += cpu_s
+        self.rendered += 1
+        t = self.time_of(k)
+        return (Frame(k, t, rgb, depth, self.intrinsics),
+                SimTruth(k, t, np.asarray(T_cam_obj, float), T_hand_obj.copy(), float(visib)))
 
     def capture(self) -> Frame:
         """The frame of the clock's present grid time, showing the world's current state (no waiting)."""
@@ -257,7 +288,11 @@ class SimCamera(_Closing):
 
         def produce() -> None:
             k = self.index_now()
+            cpu0 = time.thread_time()
             try:
+                if self.process is not None:
+                    self.process.wait_ready()  # the child's start (seconds) before the first grid time is chosen
+                    k = self.index_now()
                 while not self._closed:
                     with cond:
                         while slot and not self._closed:
@@ -277,8 +312,10 @@ class SimCamera(_Closing):
                         slot.append(item)
                         cond.notify_all()
                     k += 1
-            except Exception as exc:  # the reader ends with it
-                self.render_error = f"{type(exc).__name__}: {exc}"
+                    self.request_cpu_s = time.thread_time() - cpu0
+            except Exception as exc:  # the reader ends with it (not a child ended by close())
+                if not self._closed:
+                    self.render_error = f"{type(exc).__name__}: {exc}"
             finally:
                 ended.set()
                 with cond:
@@ -304,7 +341,11 @@ class SimCamera(_Closing):
         finally:
             self._closed = True
             self.render_thread.join(timeout=5.0)
+            if self.process is not None:
+                self.process.close()
 
     def close(self) -> None:
-        """Stop the frames; safe to call twice."""
+        """Stop the frames (and end the render process with its shared memory); safe to call twice."""
         self._closed = True
+        if self.process is not None:
+            self.process.close()
