@@ -679,6 +679,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
 
                     modelq_hand = ModelQHand(modelq, on_action=on_action)
                     hand_ref[0] = modelq_hand
+                    if getattr(camera, "process", None) is not None:  # the render child's start is not loop time
+                        camera.process.wait_ready()
                     stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", rate_hz=fps,
                                         on_estimate=on_estimate)
                     source = TimedSource(StreamPoseSource(stream, T_cam_hand, clock, frame_times_on_clock), clock)
