@@ -13,7 +13,8 @@ from Present Position. While ObjectControl waits for poses a keep-alive thread r
 emulator on a pty, coupled to a kinematic world (hand.worlds.emulated) that moves the object with the emulated
 servos; ``--camera sim`` renders that world: the same driver, executor and controller code as on a real hand, at
 wall-clock pace. ``--tracker gt`` (sim only) replaces the trained tracker by the world's true pose with 1.5 mm /
-2 deg noise, rendering nothing.
+2 deg noise, rendering nothing. With the trained tracker the sim camera renders in a child process
+(``--sim-render process``, tracking.cameras.sim_process) or in a thread of this one (``--sim-render thread``).
 
 Goals: ``--goal-rpy-deg R P Y`` (hand frame, extrinsic x-y-z), a cube face (``--goal B``: face B toward the camera,
 its letter upright, from the builtin cube's letter table), a sequence (``--goal F,A,B,C,D,E,F``, each from where
@@ -25,7 +26,8 @@ Writes into ``--out`` (default runs/run/<time>) what control.demo writes (run_co
 trajectory.csv, summary.json, and with a simulated camera its plots), plus poses.csv (the stream's pose log).
 The summary says why the run ended (``ended_by``: reached, stalled, timeout, lost_tracking, hand_fault, or the
 signal: SIGINT, SIGTERM, SIGHUP) and carries the real-time figures (``realtime``: frames tracked per second,
-frames dropped, pose age at the controller, bus polls per second, CPU time per thread). On every way out the
+frames dropped, pose age at the controller, bus polls per second, CPU time per thread; ``realtime.pace``: whether
+the wall-clock targets of ``REALTIME_TARGETS`` were met). On every way out the
 hand is left in its safe state (the driver's close()) and the run folder is written up to that point.
 
 Dry-run fault injection (``--emulator`` only): ``--inject occlude@T`` (the camera sees nothing from T s on: a lost
@@ -54,6 +56,10 @@ from qgait.errors import InputError, run_cli
 
 FAULT_BITS = {"hardware-error": 0x20, "overheat": None}  # 0x20: overload error (XM430 Hardware Error Status)
 ENDED_BY_SIGNAL = ("SIGINT", "SIGTERM", "SIGHUP")
+REALTIME_TARGETS = {"frames_per_s": 60.0, "dropped_fraction": 0.01, "pose_age_p99_ms": 35.0}
+"""Issue 14's wall-clock targets: frames tracked per second (at least), fraction of the camera's grid dropped and
+pose age at the controller's decisions, p99 (at most). The bus's poll rate against an idle loop needs the idle
+loop: control.realtime_bench measures it."""
 
 
 class Interrupted(BaseException):  # noqa: N818 -- a signal, like KeyboardInterrupt
@@ -799,6 +805,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                                             for i, sv in world.bus.servos.items()}
         s["realtime"] = realtime_figures(stats, camera, source_ages(source), bus, cpu_s, wall,
                                          render_cpu[0])
+        s["realtime"]["pace"] = pace_verdict(s["realtime"])
         title = (f"{model.name}, {tracker_kind} tracker, wall clock: {ended_by} after {len(actions)} actions, "
                  f"{wall:.1f} s")
         run_config = {name: dataclasses.asdict(c) for name, c in cfgs.items() if dataclasses.is_dataclass(c)}
@@ -824,7 +831,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     print(f"run: {ended_by}{' (all goals reached)' if s['reached_all_goals'] else ''} after {len(actions)} actions, "
           f"{wall:.1f} s wall; tracker {rt['frames_per_s']:.1f} frames/s, "
           f"{rt['dropped_fraction'] * 100:.1f} % dropped, "
-          f"pose age p99 {rt['pose_age_ms']['p99'] if rt['pose_age_ms'] else float('nan'):.0f} ms; hand: "
+          f"pose age p99 {rt['pose_age_ms']['p99'] if rt['pose_age_ms'] else float('nan'):.0f} ms "
+          f"(real-time targets {'met' if rt['pace']['all_met'] else 'not met'}); hand: "
           f"{s['hand']['safe_state_summary'] or 'no motion had started'}; wrote {out}")
     if ended_by in ENDED_BY_SIGNAL:
         return 128 + int(signal.Signals[ended_by])
@@ -882,6 +890,17 @@ def camera_cpu(camera) -> dict[str, float]:
         return {"sim camera process (render)": camera.render_cpu_s,
                 "sim camera thread (requests)": camera.request_cpu_s}
     return {"sim camera thread (render)": camera.render_cpu_s}
+
+
+def pace_verdict(rt: dict) -> dict:
+    """Whether a run's real-time figures met REALTIME_TARGETS: each target's value and verdict, and all of them."""
+    age = (rt.get("pose_age_ms") or {}).get("p99")
+    got = {"frames_per_s": rt.get("frames_per_s"), "dropped_fraction": rt.get("dropped_fraction"),
+           "pose_age_p99_ms": age}
+    met = {k: (v is not None and (v >= REALTIME_TARGETS[k] if k == "frames_per_s" else v <= REALTIME_TARGETS[k]))
+           for k, v in got.items()}
+    return {"targets": dict(REALTIME_TARGETS), "values": got, "met": met, "all_met": all(met.values()),
+            "bus_poll_rate": "against the idle loop: python -m control.realtime_bench"}
 
 
 def realtime_figures(stats, camera, ages: list[float], bus, cpu_s: dict[str, float], wall: float,

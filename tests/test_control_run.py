@@ -268,3 +268,18 @@ def test_viz_without_rerun_is_one_clear_message(tmp_path: Path) -> None:
             main(_dry_run_args(tmp_path, "--viz"))
     else:
         pytest.skip("rerun-sdk is installed")
+
+
+def test_the_summary_says_whether_the_run_kept_wall_clock_pace() -> None:
+    from control.run import REALTIME_TARGETS, pace_verdict
+
+    t = REALTIME_TARGETS
+    good = {"frames_per_s": t["frames_per_s"], "dropped_fraction": t["dropped_fraction"],
+            "pose_age_ms": {"p99": t["pose_age_p99_ms"]}}
+    v = pace_verdict(good)
+    assert v["all_met"] and all(v["met"].values()) and v["targets"] == t
+    slow = dict(good, frames_per_s=t["frames_per_s"] * 0.5)
+    assert pace_verdict(slow)["met"] == {"frames_per_s": False, "dropped_fraction": True, "pose_age_p99_ms": True}
+    stale = dict(good, pose_age_ms={"p99": t["pose_age_p99_ms"] * 2})
+    assert not pace_verdict(stale)["all_met"] and not pace_verdict(stale)["met"]["pose_age_p99_ms"]
+    assert not pace_verdict(dict(good, pose_age_ms=None))["all_met"]  # no decision read a pose: not shown met
