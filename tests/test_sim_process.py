@@ -134,8 +134,10 @@ def test_an_error_in_the_child_is_raised_here(cube) -> None:
         assert _wait_for(lambda: _gone(cam.process.pid))  # the child ended with its error
 
 
-def test_a_parent_that_dies_takes_its_child_and_segment_along(tmp_path) -> None:
-    script = textwrap.dedent("""
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_parent_that_dies_takes_its_child_and_segment_along(sig) -> None:
+    """Killed (no cleanup at all) or terminated by the default SIGTERM action (no atexit either)."""
+    script = textwrap.dedent(f"""
         import os, signal, sys
         from qgait.clock import SimClock
         from synth_data.objects.mesh import load_model
@@ -143,11 +145,11 @@ def test_a_parent_that_dies_takes_its_child_and_segment_along(tmp_path) -> None:
         cam = SimCamera(None, load_model("cube"), SimClock(), seed=0, realtime=True, render="process")
         cam.process.wait_ready()
         print(cam.process.pid, cam.process.shm_name, flush=True)
-        os.kill(os.getpid(), signal.SIGKILL)
+        os.kill(os.getpid(), {int(sig)})
     """)
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600)
-    assert out.returncode == -signal.SIGKILL, out.stderr
+    assert out.returncode == -sig, out.stderr
     pid, name = out.stdout.split()
     assert _wait_for(lambda: _gone(int(pid)))
     assert _wait_for(lambda: not (Path("/dev/shm") / name).exists())
