@@ -209,7 +209,7 @@ def test_the_dry_run_reaches_face_b(tmp_path: Path) -> None:
 @pytest.mark.timeout(600)
 @pytest.mark.skipif(not (CUBE_MODEL / "weights.pt").is_file(), reason="models/cube is not trained")
 def test_the_dry_run_with_the_trained_tracker_reaches_face_b(tmp_path: Path) -> None:
-    """The trained tracker on the wall-clock sim camera (window render in its own thread) closes the loop."""
+    """The trained tracker on the wall-clock sim camera (window render in its child process) closes the loop."""
     code = main(["--camera", "sim", "--emulator", "--goal", "B", "--out", str(tmp_path), "--quiet"])
     s = _summary(tmp_path)
     rt = s["realtime"]
@@ -218,7 +218,8 @@ def test_the_dry_run_with_the_trained_tracker_reaches_face_b(tmp_path: Path) -> 
                     f"load, {rt['frames_per_s']:.1f} frames/s)")
     assert s["ended_by"] == "reached" and s["reached_by_ground_truth"], s["reason"]
     assert rt["frames_rendered"] >= rt["frames_tracked"] > 0 and rt["render_cpu_ms_per_frame"] > 0
-    assert "sim camera thread (render)" in rt["cpu_s"] and "tracker thread" in rt["cpu_ms_per_frame"]
+    assert "sim camera process (render)" in rt["cpu_s"] and "sim camera thread (requests)" in rt["cpu_s"]
+    assert "tracker thread" in rt["cpu_ms_per_frame"]
     assert code == 0
 
 
@@ -267,3 +268,18 @@ def test_viz_without_rerun_is_one_clear_message(tmp_path: Path) -> None:
             main(_dry_run_args(tmp_path, "--viz"))
     else:
         pytest.skip("rerun-sdk is installed")
+
+
+def test_the_summary_says_whether_the_run_kept_wall_clock_pace() -> None:
+    from control.run import REALTIME_TARGETS, pace_verdict
+
+    t = REALTIME_TARGETS
+    good = {"frames_per_s": t["frames_per_s"], "dropped_fraction": t["dropped_fraction"],
+            "pose_age_ms": {"p99": t["pose_age_p99_ms"]}}
+    v = pace_verdict(good)
+    assert v["all_met"] and all(v["met"].values()) and v["targets"] == t
+    slow = dict(good, frames_per_s=t["frames_per_s"] * 0.5)
+    assert pace_verdict(slow)["met"] == {"frames_per_s": False, "dropped_fraction": True, "pose_age_p99_ms": True}
+    stale = dict(good, pose_age_ms={"p99": t["pose_age_p99_ms"] * 2})
+    assert not pace_verdict(stale)["all_met"] and not pace_verdict(stale)["met"]["pose_age_p99_ms"]
+    assert not pace_verdict(dict(good, pose_age_ms=None))["all_met"]  # no decision read a pose: not shown met
