@@ -13,7 +13,7 @@ class _Stub:
     def __init__(self):
         self.calls = 0
 
-    def init(self, frame, T):
+    def init(self, frame, T, source="ground_truth"):
         pass
 
     def update(self, frame):

@@ -221,7 +221,7 @@ class FakeTracker:
     def __init__(self, scene):
         self.scene, self.inited = scene, None
 
-    def init(self, frame, T_cam_obj):
+    def init(self, frame, T_cam_obj, source="ground_truth"):
         self.inited = (frame.index, T_cam_obj.copy(), frame.rgb.shape, frame.intrinsics.width)
 
     def update(self, frame):
@@ -347,3 +347,38 @@ def test_lmo_errors_follow_bop_toolkit_on_the_stored_matrices(tmp_path):
     assert m["rot_err_mean_deg"] == pytest.approx(2.0, abs=1e-6)
     assert m["trans_err_max_mm"] == pytest.approx(3.0, abs=1e-9)
     assert s["inputs"]["add_points"].startswith("vertices of models/obj_000009.ply (7912; BOP)")
+
+
+def test_the_init_row_is_marked_and_left_out_of_the_scores(tmp_path):
+    """A tracker run logs its first frame as the init pose (the ground truth handed back, not a measurement);
+    scoring the log leaves that frame out instead of counting it as a perfect estimate."""
+    scene = bop.read_scene(make_scene(tmp_path / "scene", with_images=True))
+    evaluate.run_tracker_on_scene(FakeTracker(scene), scene, OBJ, tmp_path / "log.csv", fps=60.0)
+    back = read_pose_log(tmp_path / "log.csv")
+    assert back[0].init_source == "ground_truth" and back[0].is_init
+    assert not any(r.is_init for r in back[1:]) and all(r.init_source == "" for r in back[1:])
+    assert run_main(["--scene", scene.path, "--poses", tmp_path / "log.csv", "--out", tmp_path / "o"]) == 0
+    rows = (tmp_path / "o" / "per_frame.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == list(range(1, N))  # frame 0 is not in the table
+    m = json.loads((tmp_path / "o" / "summary.json").read_text())["metrics"]
+    assert m["n_frames"] == N - 1 and m["n_missing"] == 0
+    assert m["add_max_mm"] == pytest.approx(1.0, abs=1e-6)
+    assert m["add_mean_mm"] == pytest.approx(1.0, abs=1e-6)  # every scored frame is the 1 mm shift
+
+
+def test_a_pose_log_without_init_source_reads_with_every_row_a_measurement(tmp_path):
+    from tracking.offline.poselog import POSE_LOG_HEADER, POSE_LOG_HEADER_V1
+
+    T = perturbed(1)
+    row = "3,0.05,tracking,0.9," + ",".join(repr(float(v)) for v in T[:3, :4].reshape(-1))
+    (tmp_path / "old.csv").write_text(POSE_LOG_HEADER_V1 + "\n" + row + "\n")
+    (r,) = read_pose_log(tmp_path / "old.csv")
+    assert r.frame == 3 and not r.is_init
+    np.testing.assert_allclose(r.T_cam_obj, T, atol=1e-12)
+    later = row.replace("3,", "4,", 1)
+    (tmp_path / "new.csv").write_text(POSE_LOG_HEADER + "\n" + row + ",pose_file\n" + later + ",\n")
+    a, b = read_pose_log(tmp_path / "new.csv")
+    assert (a.init_source, b.init_source) == ("pose_file", "")
+    (tmp_path / "short.csv").write_text(POSE_LOG_HEADER + "\n" + row + "\n")  # a new header needs the column
+    with pytest.raises(Exception, match="line 2: expected 17"):
+        read_pose_log(tmp_path / "short.csv")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tracking.runtime.kalman import KalmanConfig, PoseKalman
+from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig, PoseKalman, exp_so3, log_so3
 
 DT = 1 / 60
 
@@ -171,3 +171,61 @@ def test_a_per_call_measurement_noise_does_not_stick():
     kf.predict(DT)
     kf.update(pose(), R=np.eye(6) * 1e-2)
     np.testing.assert_array_equal(kf.kf.R, default_R)
+
+
+# ------------------------------------------------------------------------------- initial uncertainty by source
+
+def off_by(T: np.ndarray, rng: np.random.Generator, metres: tuple[float, float],
+           degrees: tuple[float, float]) -> np.ndarray:
+    """T moved by a random translation and turned by a random rotation, their sizes drawn from the ranges."""
+    out = T.copy()
+    d, a = rng.normal(size=3), rng.normal(size=3)
+    out[:3, 3] += d / np.linalg.norm(d) * rng.uniform(*metres)
+    turn = Rotation.from_rotvec(a / np.linalg.norm(a) * np.radians(rng.uniform(*degrees)))
+    out[:3, :3] = turn.as_matrix() @ T[:3, :3]
+    return out
+
+
+@pytest.mark.parametrize("source", INIT_SOURCES)
+def test_the_initial_covariance_follows_the_init_source(source):
+    c = KalmanConfig()
+    pos_std, rot_std = c.initial_std(source)
+    cov = PoseKalman(pose(), c, source=source).pose_covariance()
+    np.testing.assert_allclose(np.diag(cov), [pos_std**2] * 3 + [rot_std**2] * 3)
+    assert (pos_std, rot_std) == ((c.init_pos_std, c.init_rot_std) if source == "ground_truth" else c.init_std[source])
+
+
+def test_an_unknown_init_source_is_refused():
+    with pytest.raises(ValueError, match="'guess'"):
+        PoseKalman(pose(), source="guess")
+
+
+@pytest.mark.parametrize("source", ["pose_file", "registration"])
+def test_a_plausible_first_correction_of_an_imprecise_first_pose_is_taken(source):
+    """From a first pose 2-4 cm and 15-25 deg off, the first measurement of the truth passes the gate and
+    replaces the initial pose, in every one of 20 trials; from ground truth the same one is gated away."""
+    rng = np.random.default_rng(7)
+    truth = pose((5, -10, 20), (0.01, -0.02, 0.45))
+    for _ in range(20):
+        start = off_by(truth, rng, (0.02, 0.04), (15.0, 25.0))
+        loose = PoseKalman(start, source=source)
+        loose.predict(DT)
+        assert loose.update(truth) and loose.rejections == 0
+        dt_mm, dr_deg = errors(loose.T, truth)
+        assert dt_mm < 2.0 and dr_deg < 2.0, (dt_mm, dr_deg)  # the correction was taken, not averaged away
+        tight = PoseKalman(start, source="ground_truth")
+        tight.predict(DT)
+        P_before = tight.P
+        assert not tight.update(truth)  # a ground-truth start keeps its tight covariance and gates this away
+        np.testing.assert_array_equal(tight.P, P_before)
+
+
+def test_closed_forms_match_scipy_rotations():
+    rng = np.random.default_rng(3)
+    for angle in (0.0, 1e-9, 1e-4, 0.3, 2.0, np.pi - 1e-6, np.pi):
+        axis = rng.normal(size=3)
+        w = axis / np.linalg.norm(axis) * angle
+        R = Rotation.from_rotvec(w).as_matrix()
+        np.testing.assert_allclose(exp_so3(w), R, atol=1e-12)
+        back = log_so3(R)
+        np.testing.assert_allclose(Rotation.from_rotvec(back).as_matrix(), R, atol=1e-7)

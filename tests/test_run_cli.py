@@ -92,7 +92,7 @@ def bad_runs(tmp: Path, scene: Path, model_dir: Path) -> dict[str, tuple[list[st
         "scaled.txt": "2 0 0 0\n0 1 0 0\n0 0 1 0.4\n0 0 0 1\n",
         "nan.txt": "nan 0 0 0\n0 1 0 0\n0 0 1 0.4\n0 0 0 1\n",
         "empty_log.csv": POSE_LOG_HEADER + "\n",
-        "lost_log.csv": POSE_LOG_HEADER + "\n0,0.0,lost,0.0," + ",".join(["nan"] * 12) + "\n",
+        "lost_log.csv": POSE_LOG_HEADER + "\n0,0.0,lost,0.0," + ",".join(["nan"] * 12) + ",\n",
         "afile": "not a folder\n",
     }
     for name, text in files.items():

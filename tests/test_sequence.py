@@ -324,7 +324,7 @@ def test_benchmark_scores_a_perfect_tracker(dataset_dir, tmp_path):
     scene = bop.read_scene(dataset_dir)
 
     class Replay:
-        def init(self, frame, T):
+        def init(self, frame, T, source="ground_truth"):
             assert frame.intrinsics.fx == 615.0 and frame.depth.shape == (480, 640)  # a tracking.runtime.frame.Frame
 
         def update(self, frame):

@@ -46,9 +46,9 @@ class FakeTracker:
         return PoseEstimate(f.t, pose_of(f.index), np.eye(6) * 1e-6, self.states.get(f.index, "tracking"),
                             0.9, f.index, self.flags.get(f.index, ()), {"render": 0.001, "network": 0.002})
 
-    def init(self, f: Frame, T_cam_obj: np.ndarray | None = None) -> PoseEstimate:
+    def init(self, f: Frame, T_cam_obj: np.ndarray | None = None, source: str | None = None) -> PoseEstimate:
         self.calls.append("init")
-        self.init_pose = T_cam_obj
+        self.init_pose, self.source = T_cam_obj, source
         return self._estimate(f)
 
     def update(self, f: Frame) -> PoseEstimate:
@@ -117,6 +117,17 @@ def test_pose_log_reads_back(tmp_path):
     for r in records:
         np.testing.assert_array_equal(r.T_cam_obj, pose_of(r.frame))  # repr floats: exact
         assert r.timestamp_s == r.frame / 60 and r.score == 0.9
+
+
+@pytest.mark.timeout(30)
+def test_the_first_row_of_the_log_is_marked_as_the_init_pose(tmp_path):
+    tracker = FakeTracker()
+    PoseStream([frame(k) for k in range(3)], tracker, first_pose=pose_of(0), log_path=tmp_path / "a.csv",
+               init_source="pose_file").run()
+    assert tracker.source == "pose_file"  # the tracker was told, for its filter's initial uncertainty
+    assert [r.init_source for r in read_pose_log(tmp_path / "a.csv")] == ["pose_file", "", ""]
+    PoseStream([frame(k) for k in range(2)], FakeTracker(), log_path=tmp_path / "b.csv").run()  # no pose: searched
+    assert [r.init_source for r in read_pose_log(tmp_path / "b.csv")] == ["registration", ""]
 
 
 @pytest.mark.timeout(30)

@@ -24,6 +24,7 @@ from synth_data.sensor.d415 import noisy_depth, noisy_rgb
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.runtime.frame import Frame, crop_frame
 from tracking.runtime.icp import ICPConfig
+from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig
 from tracking.runtime.model_card import CARD_NAME, WEIGHTS_NAME
 from tracking.runtime.tracker import PoseEstimate, Tracker, TrackerConfig
 
@@ -154,6 +155,9 @@ def test_init_without_a_pose_finds_the_cube_and_its_faces(model_dir, frames):
     assert est.state == "tracking" and est.score > 0.8
     dt_mm, dr_deg = errors(est.T_cam_obj, true_pose(0))
     assert dt_mm < 5.0 and dr_deg < 5.0, (dt_mm, dr_deg)
+    pos_std, rot_std = KalmanConfig().initial_std("registration")  # the filter starts as wide as a registration is
+    np.testing.assert_allclose(np.diag(est.covariance), [pos_std**2] * 3 + [rot_std**2] * 3)
+    assert est.flags == ("init:registration",)
 
 
 def test_intrinsics_come_from_the_first_frame(model_dir, frames):
@@ -373,3 +377,48 @@ def test_the_filter_state_is_the_centre_so_a_turn_about_it_keeps_its_position():
     assert np.linalg.norm(turned[:3, 3] - T[:3, 3]) > 0.03
     np.testing.assert_allclose(tracker._to_centre(turned)[:3, 3], tracker._to_centre(T)[:3, 3], atol=1e-12)
     np.testing.assert_allclose(tracker._from_centre(tracker._to_centre(turned)), turned, atol=1e-12)
+
+
+# ------------------------------------------------------------------------------ the first pose's source
+
+@pytest.mark.parametrize("source", INIT_SOURCES)
+def test_the_filter_starts_with_the_uncertainty_of_the_init_source(model_dir, frames, source):
+    tracker = Tracker(model_dir, CAM)
+    est = tracker.init(frames[0], true_pose(0), source=source)
+    pos_std, rot_std = tracker.cfg.kalman.initial_std(source)
+    np.testing.assert_allclose(np.diag(est.covariance), [pos_std**2] * 3 + [rot_std**2] * 3)
+    assert est.flags == (f"init:{source}",) and tracker.init_source == source
+    with pytest.raises(ValueError, match="'nowhere'"):
+        tracker.init(frames[0], true_pose(0), source="nowhere")
+
+
+def off_pose(T: np.ndarray, shift_m: np.ndarray, turn_deg: float, axis: np.ndarray) -> np.ndarray:
+    """T shifted by shift_m and turned by turn_deg about a camera-frame axis through the cube's centre."""
+    out = T.copy()
+    out[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(turn_deg)).as_matrix() @ T[:3, :3]
+    out[:3, 3] = T[:3, 3] + shift_m
+    return out
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.skipif(not (TRAINED / CARD_NAME).is_file(), reason="needs the trained models/cube")
+@pytest.mark.parametrize("shift_mm, turn_deg", [((15.0, -10.0, 10.0), 15.0), ((-20.0, 20.0, 15.0), 20.0)])
+def test_an_imprecise_first_pose_is_corrected_at_once_unless_it_claims_to_be_ground_truth(cube, wall, shift_mm,
+                                                                                           turn_deg):
+    """A first pose 2-3 cm and 15-20 deg off: from a pose file (or a registration) the first frame's correction
+    passes the gate and the track is on the cube at once; said to be ground truth, the tight initial covariance
+    stays and gates the same correction away (the issue's repeated initial error)."""
+    frames = [make_frame(cube, wall, true_pose(k), k) for k in range(2)]
+    start = off_pose(true_pose(0), np.array(shift_mm) * 1e-3, turn_deg, np.array([0.2, -1.0, 0.4]))
+    first = {}
+    for source in ("pose_file", "registration", "ground_truth"):
+        tracker = Tracker(TRAINED, CAM)
+        tracker.init(frames[0], start, source=source)
+        first[source] = tracker.update(frames[1])
+    start_mm, start_deg = errors(start, true_pose(1))
+    for source in ("pose_file", "registration"):
+        dt_mm, dr_deg = errors(first[source].T_cam_obj, true_pose(1))
+        assert "gated" not in first[source].flags, source
+        assert dt_mm < 0.3 * start_mm and dr_deg < 0.3 * start_deg, (source, dt_mm, dr_deg, start_mm, start_deg)
+    dt_mm, dr_deg = errors(first["ground_truth"].T_cam_obj, true_pose(1))
+    assert "gated" in first["ground_truth"].flags and dt_mm > 0.8 * start_mm, (dt_mm, start_mm)

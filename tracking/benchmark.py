@@ -15,7 +15,10 @@ Columns: ADD and ADD-S AUC (percent, up to 0.1 m, YCB-Video VOCap), mean rotatio
 (mm) errors, the percentage of frames within 2 deg and 2 mm, frames lost after perturbations (mean over
 the sequence's perturbations of the frames in the second after each, up to the next one, that are lost
 or off by more than 10% of the diameter in ADD, ADD-S for a symmetric object), the tracker's rate (Hz,
-frames over the summed time of its update calls) and its p99 update latency (ms). Rates depend on the
+frames over the summed time of its update calls), its median and p99 update latency (ms, wall clock), and the
+median and p99 CPU time of an update (ms, the process's, all threads: less sensitive than the wall clock to
+other programs on a loaded machine, and the cost on one core for a one-thread tracker). The frame the
+tracker is started on (its initial pose, the pose log's init row) is not scored. Rates depend on the
 machine: the table says which. Progress: a bar per object on a terminal, else a line every PROGRESS_FRAMES frames.
 The arguments are parsed before numpy, the renderer or torch are imported.
 """
@@ -149,20 +152,22 @@ class TimedTracker:
     def __init__(self, tracker: PoseTracker, progress: Any = None):
         self.tracker, self.progress = tracker, progress
         self.update_s: list[float] = []
+        self.update_cpu_s: list[float] = []  # the process's CPU time of each update() call (s): all its threads
         self.stages: dict[str, list[float]] = {}  # the tracker's own per-stage times (s), where it reports them
 
-    def init(self, frame: Frame, T_cam_obj: np.ndarray) -> None:
+    def init(self, frame: Frame, T_cam_obj: np.ndarray, source: str = "ground_truth") -> None:
         """Start the wrapped tracker (not timed)."""
-        self.tracker.init(camera_frame(frame), T_cam_obj)
+        self.tracker.init(camera_frame(frame), T_cam_obj, source=source)
         if self.progress is not None:
             self.progress.update(1)
 
     def update(self, frame: Frame) -> TrackerEstimate:
         """The wrapped tracker's estimate for one frame, timed."""
         frame = camera_frame(frame)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         est = self.tracker.update(frame)
         self.update_s.append(time.perf_counter() - t0)
+        self.update_cpu_s.append(time.process_time() - c0)
         for stage, seconds in (getattr(est, "timings", None) or {}).items():
             self.stages.setdefault(stage, []).append(seconds)
         if self.progress is not None:
@@ -245,14 +250,14 @@ def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalC
         records = evaluate.run_tracker_on_scene(timed, scene, obj_id, out_dir / "poses.csv", cfg.fps)
     finally:
         bar.close()
-    estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
+    estimates = scoring.estimates_of(records)
     pf = scoring.score_estimates(scene, obj_id, model, estimates, cfg)
     m = scoring.summarize(pf, model, scene.width or 640, cfg)
     atomic_write_text(out_dir / "per_frame.csv", scoring.per_frame_csv(pf))
     err = pf["adds_m"] if model.symmetric else pf["add_m"]
     failed = (pf["state"] == "lost") | ~(err <= 0.1 * model.diameter)
     lost = frames_lost_after(pf["frame"], failed, perturbation_starts(scene_dir), int(RECOVERY_WINDOW_S * cfg.fps))
-    times = np.asarray(timed.update_s)
+    times, cpu = np.asarray(timed.update_s), np.asarray(timed.update_cpu_s)
     within = f"within_{cfg.within_deg:g}deg_{cfg.within_m * 1000:g}mm"
     return {
         "frames": m["n_frames"],
@@ -268,6 +273,8 @@ def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalC
         "rate_hz": float(len(times) / times.sum()) if times.size and times.sum() > 0 else None,
         "p99_latency_ms": float(np.percentile(times, 99) * 1000) if times.size else None,
         "median_latency_ms": float(np.median(times) * 1000) if times.size else None,
+        "cpu_median_ms": float(np.median(cpu) * 1000) if cpu.size else None,
+        "cpu_p99_ms": float(np.percentile(cpu, 99) * 1000) if cpu.size else None,
         "stage_ms_mean": {k: float(np.mean(v) * 1000) for k, v in timed.stages.items()},
         "symmetric": model.symmetric,
         "add_points": model.points_name,
@@ -278,7 +285,9 @@ def score_scene(scene_dir: Path, tracker: PoseTracker, out_dir: Path, cfg: EvalC
 COLUMNS = [("frames", "frames", "{:d}"), ("add_auc", "ADD AUC", "{:.1f}"), ("adds_auc", "ADD-S AUC", "{:.1f}"),
            ("rot_err_mean_deg", "rot deg", "{:.2f}"), ("trans_err_mean_mm", "trans mm", "{:.2f}"),
            ("within_2deg_2mm_pct", "<2deg2mm %", "{:.1f}"), ("lost_after_perturbation_mean", "lost/pert", "{:.1f}"),
-           ("rate_hz", "Hz", "{:.1f}"), ("p99_latency_ms", "p99 ms", "{:.1f}")]
+           ("rate_hz", "Hz", "{:.1f}"), ("median_latency_ms", "med ms", "{:.1f}"),
+           ("p99_latency_ms", "p99 ms", "{:.1f}"),
+           ("cpu_median_ms", "cpu med", "{:.1f}"), ("cpu_p99_ms", "cpu p99", "{:.1f}")]
 
 
 def stage_table(rows: dict[str, dict]) -> str:

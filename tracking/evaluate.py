@@ -44,9 +44,10 @@ class TrackerEstimate(Protocol):
 
 
 class PoseTracker(Protocol):
-    """A frame-by-frame 6D pose tracker, started from a known pose."""
+    """A frame-by-frame 6D pose tracker, started from a known pose; ``source`` says where that pose came from
+    (tracking.runtime.kalman.INIT_SOURCES), here always the ground truth."""
 
-    def init(self, frame: Frame, T_cam_obj: np.ndarray) -> None: ...
+    def init(self, frame: Frame, T_cam_obj: np.ndarray, source: str = "ground_truth") -> object: ...
 
     def update(self, frame: Frame) -> TrackerEstimate: ...
 
@@ -84,8 +85,9 @@ def run_tracker_on_scene(
 ) -> list[PoseRecord]:
     """Run tracker over the frames annotated with obj_id, started at the first ground-truth pose.
 
-    The first frame is init()'s and is logged at the ground-truth pose with state "tracking"; each
-    later frame's update() is logged. Returns the records and writes them to log_path (pose log).
+    The first frame is init()'s (source ground_truth) and is logged at the ground-truth pose with state
+    "tracking" and init_source "ground_truth" (the pose log's init row, which scoring leaves out); each later
+    frame's update() is logged. Returns the records and writes them to log_path (pose log).
     """
     import numpy as np
 
@@ -96,15 +98,17 @@ def run_tracker_on_scene(
     records = []
     with PoseLogWriter(log_path) as log:
         for k, frame in enumerate(scene_frames(scene, im_ids, fps)):
+            init_source = ""
             if k == 0:
                 T, state, score = first_gt_pose(scene, frame.index, obj_id), "tracking", 1.0
-                tracker.init(frame, T)
+                init_source = "ground_truth"
+                tracker.init(frame, T, source=init_source)
             else:
                 est = tracker.update(frame)
                 T, state = np.asarray(est.T_cam_obj, dtype=float), str(est.state)
                 score = float(getattr(est, "score", 1.0))
-            log.write(frame.index, frame.t, state, score, T)
-            records.append(PoseRecord(frame.index, frame.t, state, score, T))
+            log.write(frame.index, frame.t, state, score, T, init_source)
+            records.append(PoseRecord(frame.index, frame.t, state, score, T, init_source))
     return records
 
 
@@ -139,6 +143,7 @@ def evaluate(
         check_config,
         check_image_sizes,
         choose_obj_id,
+        estimates_of,
         frames_of_object,
         load_estimates,
         load_object_points,
@@ -166,7 +171,7 @@ def evaluate(
             check_scene_object(card, model_dir, scene_dir)
         poses, kind = out_dir / "poses.csv", "poselog (tracker run)"
         records = run_tracker_on_scene(tracker, scene, obj_id, poses, cfg.fps)
-        estimates = {r.frame: (r.T_cam_obj, r.state, r.score) for r in records}
+        estimates = estimates_of(records)
     pf = score_estimates(scene, obj_id, model, estimates, cfg)
     width = scene.width
     if width is None:

@@ -7,7 +7,9 @@
 
 The first pose comes from the scene's ground truth (``--init gt``, sim only), a pose file (a 4x4 matrix
 in metres, whitespace-separated, or our pose log: its first row), or global registration in the
-depth image (``--init registration``). Outputs in ``--out`` (default runs/track/<time>): the pose log,
+depth image (``--init registration``); the tracker's filter starts with the initial uncertainty of that
+source (tracking.runtime.kalman.KalmanConfig.init_std), and the pose log's first row is marked as the init pose
+(its ``init_source``). Outputs in ``--out`` (default runs/track/<time>): the pose log,
 ``stream_summary.json`` (rate, latency, stages, states) and ``run_config.json``.
 
 ``--object NAME`` finds the model folder (tracking.runtime.resolve: models/NAME, a builtin, a mesh file);
@@ -193,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     frames = _noting_input_errors(source.frames(), failure)
     if args.frames is not None:
         frames = _take(frames, args.frames)
-    stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", on_estimate=show)
+    init_source = {"gt": "ground_truth", "registration": "registration"}.get(init, "pose_file")
+    stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", on_estimate=show,
+                        init_source=init_source)
     interrupted = False
     try:
         stats = stream.run()

@@ -2,13 +2,17 @@
 
 Pose log (CSV, one line per frame, a header line first)::
 
-    frame,timestamp_s,state,score,r00,r01,r02,tx_m,r10,r11,r12,ty_m,r20,r21,r22,tz_m
+    frame,timestamp_s,state,score,r00,r01,r02,tx_m,r10,r11,r12,ty_m,r20,r21,r22,tz_m,init_source
 
 ``frame`` is the integer frame index (for a BOP scene: the image id), ``timestamp_s`` seconds,
 ``state`` one of ``tracking``, ``lost``, ``recovered``, ``score`` the tracker's confidence (any real), and
 the 12 numbers the top three rows of the 4x4 ``T_cam_obj`` row-major, translation in METRES. A ``lost``
 frame may carry ``nan`` pose values (no estimate); other states need a finite proper rotation.
-``PoseLogWriter`` flushes every line, so a live log can be read while it grows.
+``init_source`` is empty on the tracker's measurements and names, on the row of the frame the tracker was
+started on, where its first pose came from (``ground_truth``, ``pose_file``, ``registration``): that row is the
+initial pose handed back, not a measurement, and the readers here (tracking.offline.scoring, tracking.evaluate)
+leave it out of the scores. A log in the older 16-column layout (no ``init_source``) is read with every row a
+measurement. ``PoseLogWriter`` flushes every line, so a live log can be read while it grows.
 
 BOP results CSV (bop_toolkit docs/bop_challenge_2019.md, inout.save_bop_results)::
 
@@ -33,7 +37,9 @@ from synth_data.bop.scene import MM, BopFormatError, check_rotation
 STATES = ("tracking", "lost", "recovered")
 """The tracker states a pose log may hold."""
 
-POSE_LOG_HEADER = "frame,timestamp_s,state,score,r00,r01,r02,tx_m,r10,r11,r12,ty_m,r20,r21,r22,tz_m"
+POSE_LOG_HEADER_V1 = "frame,timestamp_s,state,score,r00,r01,r02,tx_m,r10,r11,r12,ty_m,r20,r21,r22,tz_m"
+"""The header of the older pose logs, without ``init_source`` (still read)."""
+POSE_LOG_HEADER = POSE_LOG_HEADER_V1 + ",init_source"
 BOP_RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
 
@@ -43,13 +49,20 @@ class PoseFileError(BopFormatError):
 
 @dataclass
 class PoseRecord:
-    """One pose-log line: frame index, timestamp (s), state, score, T_cam_obj 4x4 (m; NaN if none)."""
+    """One pose-log line: frame index, timestamp (s), state, score, T_cam_obj 4x4 (m; NaN if none), and
+    ``init_source``: where the initial pose came from on the row the tracker started on, "" on measurements."""
 
     frame: int
     timestamp_s: float
     state: str
     score: float
     T_cam_obj: np.ndarray
+    init_source: str = ""
+
+    @property
+    def is_init(self) -> bool:
+        """Whether this row is the initial pose (handed to the tracker), not a measurement."""
+        return bool(self.init_source)
 
 
 @dataclass
@@ -72,9 +85,11 @@ def pose_log_line(rec: PoseRecord) -> str:
     """The CSV line (no newline) of one pose record."""
     if rec.state not in STATES:
         raise ValueError(f"state must be one of {STATES}, got {rec.state!r}")
+    if "," in rec.init_source or rec.init_source.strip() != rec.init_source:
+        raise ValueError(f"init_source must be one word, got {rec.init_source!r}")
     T = np.asarray(rec.T_cam_obj, dtype=float)
     vals = ",".join(_fmt(v) for v in T[:3, :4].reshape(-1))
-    return f"{int(rec.frame)},{_fmt(rec.timestamp_s)},{rec.state},{_fmt(rec.score)},{vals}"
+    return f"{int(rec.frame)},{_fmt(rec.timestamp_s)},{rec.state},{_fmt(rec.score)},{vals},{rec.init_source}"
 
 
 class PoseLogWriter:
@@ -93,11 +108,12 @@ class PoseLogWriter:
         self._f.write(POSE_LOG_HEADER + "\n")
         self._f.flush()
 
-    def write(self, frame: int, timestamp_s: float, state: str, score: float, T_cam_obj: np.ndarray) -> None:
-        """Append one frame's pose (T_cam_obj 4x4 in m) and flush."""
+    def write(self, frame: int, timestamp_s: float, state: str, score: float, T_cam_obj: np.ndarray,
+              init_source: str = "") -> None:
+        """Append one frame's pose (T_cam_obj 4x4 in m) and flush; ``init_source`` marks the initial pose's row."""
         if self._f is None:
             raise ValueError(f"{self.path}: pose log already closed")
-        self._f.write(pose_log_line(PoseRecord(frame, timestamp_s, state, score, T_cam_obj)) + "\n")
+        self._f.write(pose_log_line(PoseRecord(frame, timestamp_s, state, score, T_cam_obj, init_source)) + "\n")
         self._f.flush()
 
     def close(self) -> Path:
@@ -159,26 +175,29 @@ def read_pose_log(path: Path | str) -> list[PoseRecord]:
     """Read a pose log (see the module docstring); PoseFileError naming the line on bad input."""
     path = Path(path)
     lines = _lines(path)
-    if not lines or lines[0].strip() != POSE_LOG_HEADER:
+    header = lines[0].strip() if lines else ""
+    if header not in (POSE_LOG_HEADER, POSE_LOG_HEADER_V1):
         raise PoseFileError(f"{path}: line 1: expected the pose-log header '{POSE_LOG_HEADER}'")
+    columns = header.count(",") + 1
     out = []
     for n, line in enumerate(lines[1:], start=2):
         if not line.strip():
             continue
         parts = line.split(",")
         where = f"line {n}"
-        if len(parts) != 16:
-            raise PoseFileError(f"{path}: {where}: expected 16 comma-separated values, got {len(parts)}")
+        if len(parts) != columns:
+            raise PoseFileError(f"{path}: {where}: expected {columns} comma-separated values, got {len(parts)}")
+        init_source = parts[16].strip() if columns == 17 else ""
         state = parts[2].strip()
         if state not in STATES:
             raise PoseFileError(f"{path}: {where}: state must be one of {', '.join(STATES)}, got {state!r}")
         try:
             frame, ts, score = int(parts[0]), float(parts[1]), float(parts[3])
-            M = np.array([float(v) for v in parts[4:]]).reshape(3, 4)
+            M = np.array([float(v) for v in parts[4:16]]).reshape(3, 4)
         except ValueError:
             raise PoseFileError(f"{path}: {where}: not a number in {line!r}") from None
         T = _pose_from(path, f"{where} (frame {frame})", M[:, :3], M[:, 3], allow_nan=state == "lost")
-        out.append(PoseRecord(frame, ts, state, score, T))
+        out.append(PoseRecord(frame, ts, state, score, T, init_source))
     return out
 
 
@@ -244,7 +263,7 @@ def sniff_pose_file(path: Path | str) -> str:
     if not lines:
         raise PoseFileError(f"{path}: file is empty")
     first = lines[0].strip()
-    if first == POSE_LOG_HEADER:
+    if first in (POSE_LOG_HEADER, POSE_LOG_HEADER_V1):
         return "poselog"
     if first.replace(" ", "") == BOP_RESULTS_HEADER:
         return "bop"

@@ -29,7 +29,7 @@ import numpy as np
 from synth_data.bop import scene as bop
 from synth_data.bop.scene import BopFormatError, BopScene
 from tracking.offline import metrics
-from tracking.offline.poselog import read_bop_results, read_pose_log, sniff_pose_file
+from tracking.offline.poselog import PoseRecord, read_bop_results, read_pose_log, sniff_pose_file
 
 try:
     import tomllib
@@ -213,14 +213,23 @@ def choose_obj_id(scene: BopScene, obj_id: int | None) -> int:
 
 
 Estimates = dict[int, tuple[np.ndarray, str, float]]
-"""Per image id: (T_cam_obj 4x4 m or NaN, state, score)."""
+"""Per image id: (T_cam_obj 4x4 m or NaN, state, score); state INIT marks the initial pose a tracker was given
+(a pose log's init row), which is not scored."""
+
+INIT = "init"
+"""The state of an Estimates entry that is the tracker's initial pose, not a measurement."""
+
+
+def estimates_of(records: list[PoseRecord]) -> Estimates:
+    """Estimates from pose-log records; the initial pose's row (PoseRecord.is_init) gets state INIT."""
+    return {r.frame: (r.T_cam_obj, INIT if r.is_init else r.state, r.score) for r in records}
 
 
 def load_estimates(path: Path, scene: BopScene, obj_id: int, scene_id: int | None) -> tuple[Estimates, str]:
     """Estimates for obj_id from a pose log or BOP CSV (the highest-scoring row per image), and the kind."""
     kind = sniff_pose_file(path)
     if kind == "poselog":
-        return {r.frame: (r.T_cam_obj, r.state, r.score) for r in read_pose_log(path)}, kind
+        return estimates_of(read_pose_log(path)), kind
     rows = read_bop_results(path)
     scene_ids = sorted({r.scene_id for r in rows})
     if scene_id is None and len(scene_ids) > 1:
@@ -261,8 +270,9 @@ COLUMNS = (
 def score_estimates(
     scene: BopScene, obj_id: int, model: ObjectPoints, estimates: Estimates, cfg: EvalConfig
 ) -> dict[str, np.ndarray]:
-    """Per-frame errors (SI: m, deg, px) of estimates against the ground truth, in image-id order."""
-    im_ids = frames_of_object(scene, obj_id)
+    """Per-frame errors (SI: m, deg, px) of estimates against the ground truth, in image-id order; a frame whose
+    estimate is the tracker's initial pose (state INIT) is left out of the table (it measured nothing)."""
+    im_ids = [i for i in frames_of_object(scene, obj_id) if estimates.get(i, (None, ""))[1] != INIT]
     n = len(im_ids)
     out: dict[str, Any] = {
         k: np.full(n, np.inf) for k in ("rot_err_deg", "trans_err_m", "add_m", "adds_m", "mssd_m", "mspd_px")

@@ -4,7 +4,9 @@
 a scene playback), runs the tracker on each, and keeps the latest estimate with the wall-clock time it
 was published, so a reader gets the pose and its age. It detects staleness (no new estimate for
 ``stale_after_frames`` frame periods), records a pose log (one flushed line per frame, readable by
-``tracking.evaluate``) and the per-stage timing of every frame. It runs in the caller's thread
+``tracking.evaluate``; the first frame's row, the initial pose, carries its ``init_source``) and the per-stage
+timing of every frame. ``init_source`` (tracking.runtime.kalman.INIT_SOURCES) tells the tracker where the first
+pose came from, which sets its filter's initial uncertainty. It runs in the caller's thread
 (``run``) or in a background thread (``start`` / ``stop``); a fault in the source or the tracker ends
 the stream with its error recorded and the last pose marked stale, never a hang.
 """
@@ -77,9 +79,10 @@ class PoseStream:
     def __init__(self, frames: Iterable[Frame], tracker: Tracker,
                  first_pose: np.ndarray | Callable[[Frame], np.ndarray | None] | None = None,
                  log_path: str | Path | None = None, rate_hz: float = 60.0, stale_after_frames: int = 5,
-                 on_estimate: Callable[[PoseEstimate], None] | None = None):
+                 on_estimate: Callable[[PoseEstimate], None] | None = None, init_source: str | None = None):
         self.frames, self.tracker = frames, tracker
         self.first_pose = first_pose
+        self.init_source = init_source
         self.log_path = Path(log_path) if log_path else None
         self.period_s = 1.0 / rate_hz
         self.stale_after_s = stale_after_frames * self.period_s
@@ -116,9 +119,12 @@ class PoseStream:
                 if self._stop.is_set():
                     break
                 t0 = time.perf_counter()
+                init_source = ""
                 if not started:
                     pose = self.first_pose(frame) if callable(self.first_pose) else self.first_pose
-                    est = self.tracker.init(frame, pose)
+                    est = self.tracker.init(frame, pose) if self.init_source is None else \
+                        self.tracker.init(frame, pose, source=self.init_source)
+                    init_source = _init_source(est, pose, self.init_source)
                     started = True
                 else:
                     est = self.tracker.update(frame)
@@ -126,7 +132,7 @@ class PoseStream:
                 self.stats.record(est, latency)
                 self._publish(est)
                 if writer is not None:
-                    writer.write(est.frame_index, est.t, est.state, est.score, est.T_cam_obj)
+                    writer.write(est.frame_index, est.t, est.state, est.score, est.T_cam_obj, init_source)
         except Exception as exc:  # the stream ends in a stated state: error recorded, pose stale
             self.stats.error = f"{type(exc).__name__}: {exc}"
         finally:
@@ -146,3 +152,12 @@ class PoseStream:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
+
+
+def _init_source(est: PoseEstimate, pose: np.ndarray | None, given: str | None) -> str:
+    """What the pose log's init row names as the first pose's source: the tracker's ``init:<source>`` flag, else
+    the source the stream was given, else registration (no pose) or ``given`` (a pose of unstated origin)."""
+    for flag in getattr(est, "flags", ()):
+        if flag.startswith("init:"):
+            return flag.split(":", 1)[1]
+    return given or ("registration" if pose is None else "given")

@@ -30,10 +30,10 @@ from synth_data.renderer.raycast import Light, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
 from synth_data.training.pairs import perturb_pose
 from tracking.runtime.frame import Frame, crop_frame
-from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
-from tracking.runtime.kalman import KalmanConfig, PoseKalman
+from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine, refine_projective
+from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig, PoseKalman
 from tracking.runtime.model_card import load_tracker_model, rotation_learnt
-from tracking.runtime.network import decode_output, encode_rgbd
+from tracking.runtime.network import decode_output, encode_rgbd_tensor, inference_net
 from tracking.runtime.photometric import PhotometricConfig, Template, albedo_template, has_texture, refine_rotation
 from tracking.runtime.registration import RegistrationConfig, Workspace, colour_error, disambiguate, register
 
@@ -61,6 +61,8 @@ class TrackerConfig:
     nominal_dt_s: float = 1 / 60
     threads: int = 1
     device: str = "cpu"  # where the network runs: cpu, cuda, or auto (CUDA when torch sees one)
+    projective_icp: bool = True  # ICP by projective data association on the frame's depth (icp.refine_projective);
+    # False: open3d's nearest-neighbour ICP of the crop's depth points near the rendering (icp.refine)
     icp: ICPConfig = field(default_factory=ICPConfig)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
@@ -114,6 +116,8 @@ class Tracker:
         self.icp_cfg = replace(cfg.icp, iterations=min(cfg.icp.iterations, cfg.icp.symmetric_iterations)) \
             if self.model.symmetric else cfg.icp
         torch.set_num_threads(cfg.threads)
+        self.net = inference_net(self.tm.net, self.device)  # batch norm folded, traced: the same function, faster
+        self._facing_cache: tuple[bytes, tuple[np.ndarray, np.ndarray]] | None = None
         self._warm_up()
 
     @classmethod
@@ -122,13 +126,22 @@ class Tracker:
         return cls(model_dir, **kwargs)
 
     # ------------------------------------------------------------------------------------------- api
-    def init(self, frame: Frame, T_cam_obj: np.ndarray | None = None) -> PoseEstimate:
+    def init(self, frame: Frame, T_cam_obj: np.ndarray | None = None, source: str | None = None) -> PoseEstimate:
         """Start tracking at a known pose, or (``T_cam_obj`` None) find the object by global registration
-        in the workspace (the tracker's ``workspace``, else the whole depth image up to 1.5 m)."""
+        in the workspace (the tracker's ``workspace``, else the whole depth image up to 1.5 m).
+
+        ``source`` says where the pose came from (kalman.INIT_SOURCES: ground_truth, pose_file, registration;
+        default ground_truth for a given pose, registration without one) and sets the filter's initial
+        uncertainty (KalmanConfig.init_std), so the first correction of an imprecise pose is taken. The
+        estimate returned is the initial pose itself (flag ``init:<source>``), not a measurement."""
         self.intrinsics = self.intrinsics or frame.intrinsics
         frame = self._clean(frame)[0]
         state, score = "tracking", 1.0
+        source = source or ("registration" if T_cam_obj is None else "ground_truth")
+        if source not in INIT_SOURCES:
+            raise ValueError(f"Tracker.init: source {source!r}: use one of {', '.join(INIT_SOURCES)}")
         if T_cam_obj is None:
+            source = "registration"
             ws = self.workspace or Workspace(centre=(0.0, 0.0, 0.75), half_extents=(0.75, 0.75, 0.75))
             found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
                              self.rng)
@@ -141,11 +154,13 @@ class Tracker:
         if R is None or not np.all(np.isfinite(T_cam_obj)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
                 or np.linalg.det(R) <= 0:
             raise ValueError("Tracker.init: the first pose must be a finite 4x4 rigid transform (T_cam_obj, metres)")
-        self.kf = PoseKalman(self._to_centre(T_cam_obj), self.cfg.kalman)
+        self.kf = PoseKalman(self._to_centre(T_cam_obj), self.cfg.kalman, source=source)
+        self.init_source = source
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
         self.typical_score = None
-        self.last = PoseEstimate(frame.t, T_cam_obj, self.kf.pose_covariance(), state, score, frame.index)
+        self.last = PoseEstimate(frame.t, T_cam_obj, self.kf.pose_covariance(), state, score, frame.index,
+                                 (f"init:{source}",))
         return self.last
 
     def update(self, frame: Frame) -> PoseEstimate:
@@ -205,8 +220,10 @@ class Tracker:
         T[:3, 3] = [0.0, 0.0, 0.5] - self.centre
         render(self.model, T, Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32), light=self.light, nthreads=1)
         x = torch.zeros((1, 4, self.tm.cfg.crop_px, self.tm.cfg.crop_px), device=self.device)
+        x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            self.tm.net(x, x)
+            for _ in range(3):  # TorchScript optimizes the graph on its first calls
+                self.net(x, x)
 
     def _to_centre(self, T_cam_obj: np.ndarray) -> np.ndarray:
         """The pose moved to the object's centre (the Kalman filter's state: a rotation about the centre,
@@ -225,11 +242,13 @@ class Tracker:
         """The frame with NaN/negative depth zeroed, and flags saying what was wrong."""
         flags: tuple[str, ...] = ()
         depth = frame.depth
-        bad = ~np.isfinite(depth) | (depth < 0)
-        if bad.any():
+        lo, hi = (float(depth.min()), float(depth.max())) if depth.size else (0.0, 0.0)
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo >= 0):  # min and max are NaN if any value is
+            bad = ~np.isfinite(depth) | (depth < 0)
             depth = np.where(bad, 0.0, depth).astype(np.float32)
             flags += ("nan_depth",)
-        if not np.any(depth > 0):
+            hi = float(depth.max()) if depth.size else 0.0
+        if not hi > 0:
             flags += ("no_depth",)
         if depth is not frame.depth:
             frame = Frame(frame.index, frame.t, frame.rgb, depth, frame.intrinsics)
@@ -251,10 +270,10 @@ class Tracker:
         obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px)
         t1 = time.perf_counter()
         z_centre = (T[:3, :3] @ self.centre + T[:3, 3])[2]
-        x_ren = torch.from_numpy(encode_rgbd(ren.rgb, ren.depth, z_centre, self.model.diameter)).to(self.device)
-        x_obs = torch.from_numpy(encode_rgbd(obs_rgb, obs_depth, z_centre, self.model.diameter)).to(self.device)
+        x_ren = encode_rgbd_tensor(ren.rgb, ren.depth, z_centre, self.model.diameter, self.device)
+        x_obs = encode_rgbd_tensor(obs_rgb, obs_depth, z_centre, self.model.diameter, self.device)
         with torch.inference_mode():
-            t_norm, r_norm = self.tm.net(x_ren, x_obs)
+            t_norm, r_norm = self.net(x_ren, x_obs)
         d_t, d_rot = decode_output(t_norm.cpu().numpy()[0], r_norm.cpu().numpy()[0], cfg)
         t2 = time.perf_counter()
         timings["render"] = timings.get("render", 0.0) + (t1 - t0)
@@ -263,15 +282,27 @@ class Tracker:
                 "z_centre": z_centre}
         return perturb_pose(T, d_t, d_rot if rotation else np.zeros(3)), crop
 
-    def _icp(self, T: np.ndarray, crop: dict, timings: dict[str, float]) -> np.ndarray:
-        """ICP of the crop's depth points (near the rendered surface) onto the model at T."""
+    def _facing(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model samples and normals facing the camera at T (icp.facing_points), kept for the last T
+        (the score and ICP of one pose ask for them both)."""
+        key = T.tobytes()
+        if self._facing_cache is None or self._facing_cache[0] != key:
+            self._facing_cache = (key, facing_points(self.points, self.normals, T))
+        return self._facing_cache[1]
+
+    def _icp(self, frame: Frame, T: np.ndarray, crop: dict, timings: dict[str, float]) -> np.ndarray:
+        """ICP onto the frame's depth of the model at T: by projective association (TrackerConfig.projective_icp),
+        else of the crop's depth points near the rendered surface (open3d)."""
         t0 = time.perf_counter()
-        ren_depth, obs = crop["ren_depth"], crop["depth"]
-        inner = cv2.erode(crop["ren_mask"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        near_render = inner & (np.abs(obs - ren_depth) < self.cfg.icp.depth_gate_m)  # not fingers, not palm
-        points = backproject(obs, crop["cam"], near_render)
-        model_pts, model_nrm = facing_points(self.points, self.normals, T)
-        result = refine(points, model_pts, model_nrm, T, self.icp_cfg, self.rng)
+        model_pts, model_nrm = self._facing(T)
+        if self.cfg.projective_icp:
+            result = refine_projective(frame.depth, self.intrinsics, model_pts, model_nrm, T, self.icp_cfg, self.rng)
+        else:
+            ren_depth, obs = crop["ren_depth"], crop["depth"]
+            inner = cv2.erode(crop["ren_mask"].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+            near_render = inner & (np.abs(obs - ren_depth) < self.cfg.icp.depth_gate_m)  # not fingers, not palm
+            points = backproject(obs, crop["cam"], near_render)
+            result = refine(points, model_pts, model_nrm, T, self.icp_cfg, self.rng)
         T_new = result.T_cam_obj if result.converged else T
         if result.converged and self.model.symmetric:  # geometry cannot fix a symmetric object's rotation
             c = T_new[:3, :3] @ self.centre + T_new[:3, 3]
@@ -296,7 +327,7 @@ class Tracker:
 
     def _score(self, frame: Frame, T: np.ndarray) -> float:
         """Depth agreement of the model's camera-facing samples at T with the frame's depth."""
-        pts, _ = facing_points(self.points, self.normals, T)
+        pts, _ = self._facing(T)
         return depth_agreement(pts, frame.depth, self.intrinsics, self.cfg.score_tolerance_m)
 
     def _measure(self, frame: Frame, T_prior: np.ndarray, timings: dict[str, float]) -> tuple[np.ndarray, float]:
@@ -324,7 +355,7 @@ class Tracker:
                   timings: dict[str, float]) -> tuple[np.ndarray, float]:
         """ICP from T (with its depth agreement ``score``); ICP's pose and score are kept unless the depth
         agrees with it ``icp_score_margin`` less than with T."""
-        T_icp = self._icp(T, crop, timings)
+        T_icp = self._icp(frame, T, crop, timings)
         icp_score = self._score(frame, T_icp)
         return (T_icp, icp_score) if icp_score >= score - self.cfg.icp_score_margin else (T, score)
 
@@ -355,7 +386,7 @@ class Tracker:
         if self.typical_score is not None and score < self.cfg.rescue_below * self.typical_score:
             T_net, crop = self._net_step(frame, T, timings, rotation=False)
             if self.cfg.use_icp:
-                T_net = self._icp(T_net, crop, timings)
+                T_net = self._icp(frame, T_net, crop, timings)
             net_score = self._score(frame, T_net)
             if net_score > score:
                 T, score = T_net, net_score
@@ -380,7 +411,7 @@ class Tracker:
             timings["registration"] = time.perf_counter() - t0
             if found.success:
                 state, T_out, score = "recovered", self._by_appearance(frame, found.T_cam_obj), found.agreement
-                self.kf.reset(self._to_centre(T_out))
+                self.kf.reset(self._to_centre(T_out), source="registration")
                 self.bad_frames = 0
                 self.typical_score = None
                 self.last_good_T = T_out
