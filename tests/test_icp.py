@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 from synth_data.renderer.raycast import render
 from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 from synth_data.training.pairs import perturb_pose
-from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
+from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine, refine_projective
 
 
 @pytest.fixture(scope="module")
@@ -92,6 +92,44 @@ def test_refine_recovers_a_small_offset(scene, samples):
     assert dt_mm < 1.0 and dr_deg < 1.0, (dt_mm, dr_deg)
     assert result.n_points == ICPConfig().max_points  # the observed points were subsampled
     np.testing.assert_allclose(result.T_cam_obj[3], [0, 0, 0, 1])
+
+
+def test_projective_refine_recovers_a_small_offset(scene, samples):
+    """Projective association on the frame's depth: from 4 mm and 3 deg off, a few steps land within 0.5 mm and
+    0.5 deg (a clean rendering), with nearly every camera-facing sample paired."""
+    T_true, ren = scene
+    d = np.array([1.0, 2.0, -1.0]) / np.sqrt(6)
+    a = np.array([0.3, -1.0, 0.5]) / np.linalg.norm([0.3, -1.0, 0.5])
+    T_start = perturb_pose(T_true, 0.004 * d, np.radians(3.0) * a)
+    model_pts, model_nrm = facing_points(*samples, T_start)
+    cfg = ICPConfig()
+    result = refine_projective(ren.depth, D415_640x480, model_pts, model_nrm, T_start, cfg, np.random.default_rng(0))
+    dt_mm, dr_deg = pose_error(result.T_cam_obj, T_true)
+    assert result.converged and result.fitness > 0.8 and result.rmse < 1e-3
+    assert dt_mm < 0.5 and dr_deg < 0.5, (dt_mm, dr_deg)
+    assert result.n_points <= cfg.max_points
+    np.testing.assert_allclose(result.T_cam_obj[3], [0, 0, 0, 1])
+    R = result.T_cam_obj[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def test_projective_refine_leaves_out_an_occluder_and_a_pose_without_depth(scene, samples):
+    """Depth 2 cm in front of the cube over half its pixels (fingers) leaves those samples unpaired, and the
+    other half still fixes the offset; an empty depth image leaves the pose as it was, not converged."""
+    T_true, ren = scene
+    T_start = perturb_pose(T_true, np.array([0.002, -0.001, 0.002]), np.radians([1.0, -1.0, 0.5]))
+    model_pts, model_nrm = facing_points(*samples, T_start)
+    depth = ren.depth.copy()
+    v, u = np.nonzero(depth > 0)
+    hand = u < np.median(u)
+    depth[v[hand], u[hand]] -= 0.02
+    cfg = ICPConfig()
+    result = refine_projective(depth, D415_640x480, model_pts, model_nrm, T_start, cfg, np.random.default_rng(0))
+    dt_mm, dr_deg = pose_error(result.T_cam_obj, T_true)
+    assert result.converged and 0.3 < result.fitness < 0.7 and dt_mm < 0.5 and dr_deg < 0.5, (result, dt_mm)
+    empty = refine_projective(np.zeros_like(depth), D415_640x480, model_pts, model_nrm, T_start, cfg)
+    assert not empty.converged and empty.n_points == 0
+    np.testing.assert_array_equal(empty.T_cam_obj, T_start)
 
 
 def test_refine_with_too_few_points_leaves_the_pose(samples):

@@ -178,21 +178,23 @@ def test_the_sphere_is_tracked_without_its_network_unless_asked():
 @pytest.mark.timeout(300)
 @pytest.mark.skipif(not (SPHERE_MODEL / WEIGHTS_NAME).is_file(), reason="models/sphere/weights.pt absent")
 def test_a_push_too_fast_for_icp_is_caught_by_the_network_translation(sphere):
-    """The sphere held still, then pushed 12 mm sideways in one frame (ICP's correspondences reach 6 mm):
-    without the network, the fall in depth agreement calls its translation step, and three frames on (the
-    Kalman filter gates the first two as a jump) the track is back within 2 mm; with that step switched off
-    (rescue_below 0) it is still more than 4 mm off."""
+    """The sphere held still, then pushed 12 mm sideways in one frame, with open3d's nearest-neighbour ICP
+    (its correspondences reach 6 mm): without the network, the fall in depth agreement calls its translation
+    step, and three frames on (the Kalman filter gates the first two as a jump) the track is back within 2 mm;
+    with that step switched off (rescue_below 0) it is still more than 4 mm off. The default projective ICP
+    pairs each model point with the depth at its pixel, which on a sphere pushed by less than its radius is
+    still the sphere: it follows this push by itself (checked last)."""
     T0 = sphere_pose(3, z=0.45)
     T1 = T0.copy()
     T1[:3, 3] += [0.012, 0.0, 0.0]
     rng = np.random.default_rng(3)
     frames = [observed(sphere, T0 if k < 8 else T1, rng, index=k) for k in range(12)]
     err_mm = {}
-    for rescue in (0.8, 0.0):
-        tracker = Tracker(SPHERE_MODEL, CAM, TrackerConfig(rescue_below=rescue))
+    for rescue, projective in ((0.8, False), (0.0, False), (0.0, True)):
+        tracker = Tracker(SPHERE_MODEL, CAM, TrackerConfig(rescue_below=rescue, projective_icp=projective))
         assert not tracker.use_network
         tracker.init(frames[0], T0)
         for f in frames[1:]:
             est = tracker.update(f)
-        err_mm[rescue] = float(np.linalg.norm(est.T_cam_obj[:3, 3] - T1[:3, 3]) * 1000)
-    assert err_mm[0.8] < 2.0 and err_mm[0.0] > 4.0, err_mm
+        err_mm[rescue, projective] = float(np.linalg.norm(est.T_cam_obj[:3, 3] - T1[:3, 3]) * 1000)
+    assert err_mm[0.8, False] < 2.0 and err_mm[0.0, False] > 4.0 and err_mm[0.0, True] < 2.0, err_mm

@@ -331,6 +331,7 @@ def test_benchmark_scores_a_perfect_tracker(dataset_dir, tmp_path):
             return type("E", (), {"T_cam_obj": scene.gt[frame.index][0].T_cam_obj, "state": "tracking"})()
 
     row = benchmark.score_scene(dataset_dir, Replay(), tmp_path / "bench")
-    assert row["frames"] == 30 and row["add_auc"] > 99.9 and row["within_2deg_2mm_pct"] == 100.0
+    # the init frame (the first, at the ground truth) is not scored
+    assert row["frames"] == 29 and row["add_auc"] > 99.9 and row["within_2deg_2mm_pct"] == 100.0
     assert row["perturbations"] == 1 and row["lost_after_perturbation_frames"] == [0]
     assert row["rate_hz"] > 0 and (tmp_path / "bench" / "per_frame.csv").is_file()

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
+from synth_data.jit import kernel
 from synth_data.sensor.intrinsics import Intrinsics
 
 _REG = o3d.pipelines.registration
@@ -117,24 +118,107 @@ def refine(obs_points: np.ndarray, model_points: np.ndarray, model_normals: np.n
                      bool(result.fitness >= cfg.min_fitness))
 
 
-def _associate(depth: np.ndarray, cam: Intrinsics, m: np.ndarray, max_d2: float) -> tuple[np.ndarray, np.ndarray]:
-    """Projective association: the observed points (K, 3) at the pixels (nearest) of camera-frame points m (N, 3),
-    and the indices (K,) of the points of m that have one within sqrt(max_d2) metres."""
+@kernel
+def _projective_system(depth, fx, fy, cx, cy, points, normals, R, t, max_d2, k):  # pragma: no cover (compiled)
+    """One step of projective point-to-plane ICP: the model points (N, 3) and normals moved by (R, t), each
+    paired with the observed point at its nearest pixel of ``depth`` (metres) when closer than sqrt(max_d2).
+    Returns the 6x6 normal matrix and right-hand side of the Tukey-weighted (scale k) point-to-plane residuals
+    for a small motion (w, v) about the pairs' centroid c, c, the number of pairs and their summed squared
+    distance (m^2)."""
+    n = points.shape[0]
     h, w = depth.shape
-    z = np.maximum(m[:, 2], 1e-3)  # a point behind the camera projects far outside the image
-    uf = m[:, 0] * cam.fx / z + cam.cx
-    vf = m[:, 1] * cam.fy / z + cam.cy
-    idx = np.flatnonzero((uf > -0.5) & (uf < w - 0.5) & (vf > -0.5) & (vf < h - 0.5) & (m[:, 2] > 1e-3))
-    u = (uf[idx] + 0.5).astype(np.intp)  # non-negative here, so this rounds to the nearest pixel
-    v = (vf[idx] + 0.5).astype(np.intp)
-    zo = depth.ravel()[v * w + u].astype(np.float64)
-    o = np.empty((len(idx), 3))
-    o[:, 0] = (u - cam.cx) * (zo / cam.fx)
-    o[:, 1] = (v - cam.cy) * (zo / cam.fy)
-    o[:, 2] = zo
-    d = o - m[idx]
-    near = (zo > 0) & (np.einsum("nd,nd->n", d, d) < max_d2)
-    return o[near], idx[near]
+    m = np.empty((n, 3))
+    nr = np.empty((n, 3))
+    o = np.empty((n, 3))
+    c = np.zeros(3)
+    pairs = 0
+    d2_sum = 0.0
+    for i in range(n):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        mx = R[0, 0] * px + R[0, 1] * py + R[0, 2] * pz + t[0]
+        my = R[1, 0] * px + R[1, 1] * py + R[1, 2] * pz + t[1]
+        mz = R[2, 0] * px + R[2, 1] * py + R[2, 2] * pz + t[2]
+        if mz <= 1e-3:
+            continue
+        uf = mx * fx / mz + cx
+        vf = my * fy / mz + cy
+        if not (uf > -0.5 and uf < w - 0.5 and vf > -0.5 and vf < h - 0.5):
+            continue
+        u = int(uf + 0.5)  # positive here: the nearest pixel
+        v = int(vf + 0.5)
+        zo = np.float64(depth[v, u])
+        if zo <= 0.0:
+            continue
+        ox = (u - cx) * (zo / fx)
+        oy = (v - cy) * (zo / fy)
+        d2 = (ox - mx) ** 2 + (oy - my) ** 2 + (zo - mz) ** 2
+        if d2 >= max_d2:
+            continue
+        qx, qy, qz = normals[i, 0], normals[i, 1], normals[i, 2]
+        m[pairs, 0], m[pairs, 1], m[pairs, 2] = mx, my, mz
+        nr[pairs, 0] = R[0, 0] * qx + R[0, 1] * qy + R[0, 2] * qz
+        nr[pairs, 1] = R[1, 0] * qx + R[1, 1] * qy + R[1, 2] * qz
+        nr[pairs, 2] = R[2, 0] * qx + R[2, 1] * qy + R[2, 2] * qz
+        o[pairs, 0], o[pairs, 1], o[pairs, 2] = ox, oy, zo
+        c[0] += mx
+        c[1] += my
+        c[2] += mz
+        d2_sum += d2
+        pairs += 1
+    A = np.zeros((6, 6))
+    b = np.zeros(6)
+    if pairs == 0:
+        return A, b, c, pairs, d2_sum
+    c /= pairs
+    J = np.empty(6)
+    for j in range(pairs):
+        ax, ay, az = m[j, 0] - c[0], m[j, 1] - c[1], m[j, 2] - c[2]
+        qx, qy, qz = nr[j, 0], nr[j, 1], nr[j, 2]
+        r = qx * (o[j, 0] - m[j, 0]) + qy * (o[j, 1] - m[j, 1]) + qz * (o[j, 2] - m[j, 2])
+        s = 1.0 - (r / k) ** 2
+        if s <= 0.0:
+            continue
+        wt = s * s  # Tukey's biweight
+        J[0], J[1], J[2] = ay * qz - az * qy, az * qx - ax * qz, ax * qy - ay * qx  # (m - c) x n
+        J[3], J[4], J[5] = qx, qy, qz
+        for a in range(6):
+            b[a] += wt * J[a] * r
+            for e in range(a, 6):
+                A[a, e] += wt * J[a] * J[e]
+    for a in range(6):
+        for e in range(a):
+            A[a, e] = A[e, a]
+    return A, b, c, pairs, d2_sum
+
+
+@kernel
+def _projective_icp(depth, fx, fy, cx, cy, points, normals, iterations, max_d2, k, tol_rad, tol_m,
+                    min_points):  # pragma: no cover (compiled)
+    """Gauss-Newton steps of _projective_system (see refine_projective): the accumulated motion (R, t) of the
+    model points, and the pairs and summed squared distance of the last step."""
+    R = np.eye(3)
+    t = np.zeros(3)
+    pairs, d2_sum = 0, 0.0
+    for _ in range(iterations):
+        A, rhs, c, pairs, d2_sum = _projective_system(depth, fx, fy, cx, cy, points, normals, R, t, max_d2, k)
+        if pairs < min_points:
+            break
+        damp = 1e-9 * (A[0, 0] + A[1, 1] + A[2, 2] + A[3, 3] + A[4, 4] + A[5, 5] + 1e-12)
+        for a in range(6):
+            A[a, a] += damp  # a face seen alone leaves 3 motions unobserved
+        step = np.linalg.solve(A, rhs)
+        wx, wy, wz = step[0], step[1], step[2]
+        theta = np.sqrt(wx * wx + wy * wy + wz * wz)
+        K = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+        if theta < 1e-8:
+            R_step = np.eye(3) + K
+        else:
+            R_step = np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+        R = R_step @ R  # the motion: a turn about the pairs' centroid c, then a shift
+        t = R_step @ (t - c) + c + step[3:]
+        if theta < tol_rad and np.sqrt(step[3] ** 2 + step[4] ** 2 + step[5] ** 2) < tol_m:
+            break
+    return R, t, pairs, d2_sum
 
 
 def refine_projective(depth: np.ndarray, intrinsics: Intrinsics, model_points: np.ndarray,
@@ -158,53 +242,18 @@ def refine_projective(depth: np.ndarray, intrinsics: Intrinsics, model_points: n
         rng = rng or np.random.default_rng(0)
         keep = rng.choice(n, cfg.max_points, replace=False)
         model_points, model_normals, n = model_points[keep], model_normals[keep], cfg.max_points
-    R_acc, t_acc = np.eye(3), np.zeros(3)
-    max_d2, k = cfg.max_correspondence_m ** 2, cfg.kernel_scale_m
-    fitness, rmse, pairs = 0.0, float("inf"), 0
-    for _ in range(cfg.projective_iterations):
-        m = model_points @ R_acc.T + t_acc
-        o, idx = _associate(depth, intrinsics, m, max_d2)
-        pairs = len(idx)
-        if pairs < cfg.min_points:
-            break
-        mi, ni = m[idx], model_normals[idx] @ R_acc.T
-        d = o - mi
-        fitness, rmse = pairs / n, float(np.sqrt(np.einsum("nd,nd->n", d, d).mean()))
-        r = np.einsum("nd,nd->n", ni, d)
-        wt = np.clip(1.0 - (r / k) ** 2, 0.0, None) ** 2  # Tukey's biweight
-        c = mi.mean(axis=0)  # rotations about the points' centroid: the six unknowns are then well scaled
-        mc = mi - c
-        J = np.empty((pairs, 6))  # d(n . (m + w x (m - c) + v)) / d(w, v)
-        J[:, 0] = mc[:, 1] * ni[:, 2] - mc[:, 2] * ni[:, 1]
-        J[:, 1] = mc[:, 2] * ni[:, 0] - mc[:, 0] * ni[:, 2]
-        J[:, 2] = mc[:, 0] * ni[:, 1] - mc[:, 1] * ni[:, 0]
-        J[:, 3:] = ni
-        Jw = J * wt[:, None]
-        A = Jw.T @ J
-        A[np.diag_indices(6)] += 1e-9 * (np.trace(A) + 1e-12)  # a face seen alone leaves 3 motions unobserved
-        try:
-            step = np.linalg.solve(A, Jw.T @ r)
-        except np.linalg.LinAlgError:
-            break
-        R_step = _exp(step[:3])
-        R_acc, t_acc = R_step @ R_acc, R_step @ (t_acc - c) + c + step[3:]
-        if np.linalg.norm(step[:3]) < cfg.step_tol_rad and np.linalg.norm(step[3:]) < cfg.step_tol_m:
-            break
+    points, normals = np.ascontiguousarray(model_points, np.float64), np.ascontiguousarray(model_normals, np.float64)
+    R_acc, t_acc, pairs, d2_sum = _projective_icp(
+        np.ascontiguousarray(depth), float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
+        float(intrinsics.cy), points, normals, int(cfg.projective_iterations), cfg.max_correspondence_m ** 2,
+        float(cfg.kernel_scale_m), float(cfg.step_tol_rad), float(cfg.step_tol_m), int(cfg.min_points))
+    fitness, rmse = (pairs / n, float(np.sqrt(d2_sum / pairs))) if pairs else (0.0, float("inf"))
     converged = pairs >= cfg.min_points and fitness >= cfg.min_fitness
     if pairs < cfg.min_points:
         return ICPResult(T_cam_obj.copy(), fitness, rmse, pairs, False)
     T_step = np.eye(4)
     T_step[:3, :3], T_step[:3, 3] = R_acc, t_acc
     return ICPResult(T_step @ T_cam_obj, fitness, rmse, pairs, bool(converged))
-
-
-def _exp(w: np.ndarray) -> np.ndarray:
-    """The rotation matrix of a rotation vector (rad), Rodrigues' formula."""
-    theta = float(np.linalg.norm(w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-8:
-        return np.eye(3) + K
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
 
 
 def depth_agreement(model_points: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,

@@ -5,9 +5,11 @@
     estimate = tracker.update(next_frame)   # PoseEstimate(t, T_cam_obj, covariance, state, score, ...)
 
 Each update predicts the pose at the frame's time (constant velocity), crops the observed RGB-D
-around it, renders the object there (crop window only), lets the network estimate the remaining
-motion, refines with point-to-plane ICP against the crop's depth points, and fuses the result in a
-Kalman filter (on the pose of the object's centre) with a Mahalanobis gate. A textured symmetric
+around it, renders the object there (crop window only), lets the network (its traced inference form,
+network.inference_net) estimate the remaining motion, refines with point-to-plane ICP (projective data
+association: each camera-facing model sample paired with the frame's depth at its pixel), and fuses the
+result in a Kalman filter (on the pose of the object's centre) with a Mahalanobis gate whose initial
+uncertainty follows where the first pose came from (``init(..., source=...)``). A textured symmetric
 object has its rotation aligned to the frame's colours (tracking.runtime.photometric); when its network learnt
 no rotation (its card), the network step is left out: one albedo rendering at the prediction serves
 ICP and the colour alignment, and the network's translation runs only on frames whose depth agreement
@@ -224,6 +226,9 @@ class Tracker:
         with torch.inference_mode():
             for _ in range(3):  # TorchScript optimizes the graph on its first calls
                 self.net(x, x)
+        cam = Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32)  # ICP's compiled kernel: loaded (or compiled) now
+        pts, nrm = facing_points(self.points, self.normals, T)
+        refine_projective(np.full((32, 32), 0.5, np.float32), cam, pts, nrm, T, self.icp_cfg)
 
     def _to_centre(self, T_cam_obj: np.ndarray) -> np.ndarray:
         """The pose moved to the object's centre (the Kalman filter's state: a rotation about the centre,
