@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from tracking.runtime.network import DEPTH_CLIP, NetConfig, TrackNet, count_parameters, decode_output, encode_rgbd
+from tracking.runtime.network import (
+    DEPTH_CLIP,
+    NetConfig,
+    TrackNet,
+    count_parameters,
+    decode_output,
+    encode_rgbd,
+    encode_rgbd_tensor,
+    inference_net,
+)
 
 
 @pytest.fixture(scope="module")
@@ -89,3 +98,36 @@ def test_branches_see_different_inputs(net):
         t_a, _ = net(ren, obs)
         t_b, _ = net(obs, ren)
     assert not torch.allclose(t_a, t_b)  # the rendered and observed inputs are not interchangeable
+
+
+def test_the_inference_form_computes_what_the_module_does():
+    """Batch norm folded into the convolutions, channels last, traced: the same outputs to float32 rounding, on
+    a network whose batch-norm statistics are not the identity (else folding would change nothing)."""
+    torch.manual_seed(1)
+    net = TrackNet(NetConfig())
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    net.eval()
+    fast = inference_net(net)
+    assert fast is not net  # the traced form, not the eager fallback
+    ren, obs = random_inputs(1, NetConfig().crop_px, seed=4)
+    with torch.inference_mode():
+        want = net(ren, obs)
+        got = fast(ren.contiguous(memory_format=torch.channels_last), obs.contiguous(memory_format=torch.channels_last))
+    for a, b in zip(want, got, strict=True):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
+
+
+def test_the_channels_last_encoding_has_the_values_of_encode_rgbd():
+    rng = np.random.default_rng(2)
+    rgb = rng.integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    depth = rng.uniform(0.3, 0.7, (16, 16)).astype(np.float32)
+    depth[rng.random((16, 16)) < 0.2] = 0.0
+    x = encode_rgbd_tensor(rgb, depth, 0.5, 0.08)
+    assert x.shape == (1, 4, 16, 16) and x.is_contiguous(memory_format=torch.channels_last)
+    np.testing.assert_array_equal(x.numpy(), encode_rgbd(rgb, depth, 0.5, 0.08))
