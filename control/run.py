@@ -549,6 +549,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
         world = EmulatedWorld(T0, np.random.default_rng([dcfg.seed, 11]), desc, centre_obj=centre_obj,
                               seed=dcfg.seed)
     camera, frames, first_pose = None, None, None
+    init_source = None  # where the first pose comes from (tracking.runtime.kalman.INIT_SOURCES): the filter's start
     frame_times_on_clock = False
     fps = cfgs["runner"].fps_hz
     if camera_kind == "sim":
@@ -565,6 +566,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
             r = cfgs["runner"]
             tracker = TruthTracker(world, T_cam_hand, model, r.gt_noise_t, r.gt_noise_R, dcfg.seed)
         first_pose = T_cam_hand @ T0
+        init_source = "ground_truth" if tracker_kind == "model" else None
     else:
         from synth_data.sensor.camera import load_camera
         from tracking.cameras.realsense import PlaybackCamera, RealSenseCamera
@@ -575,6 +577,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                   else RealSenseCamera(serial=args.serial))
         if args.init and args.init != "registration":
             first_pose = read_pose_file(Path(args.init))
+            init_source = "pose_file"
     if not goals_spec and not any(translate):  # control.demo's default goal
         goals = [("rpy " + " ".join(f"{v:g}" for v in dcfg.goal_rpy_deg),
                   demo.pose(dcfg.goal_rpy_deg, T0[:3, 3] + np.array(dcfg.goal_offset_mm) * 1e-3 * [0, 1, 1]))]
@@ -688,7 +691,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                     if getattr(camera, "process", None) is not None:  # the render child's start is not loop time
                         camera.process.wait_ready()
                     stream = PoseStream(frames, tracker, first_pose=first_pose, log_path=out / "poses.csv", rate_hz=fps,
-                                        on_estimate=on_estimate)
+                                        on_estimate=on_estimate, init_source=init_source)
                     source = TimedSource(StreamPoseSource(stream, T_cam_hand, clock, frame_times_on_clock), clock)
                     loop = RealtimeLoop(stream, modelq_hand, T_cam_hand, clock, source=source)
                     for kind, servo, t_s in injections:
