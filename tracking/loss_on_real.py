@@ -20,7 +20,6 @@ import argparse
 import json
 import sys
 import time
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,7 @@ from qgait.io import write_json
 from synth_data.objects.mesh import load_model
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.calibrate_loss import CalibrationConfig, rates, rotate_about
+from tracking.realfit import read_visp_camera, read_visp_depth
 from tracking.runtime.confidence import (
     DETECTOR_NAME,
     detector_from_record,
@@ -41,27 +41,6 @@ from tracking.runtime.confidence import (
 )
 from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 from tracking.runtime.registration import RegistrationConfig, Workspace, register
-
-
-def read_depth(path: Path) -> np.ndarray:
-    """A ViSP tutorial depth file: (height, width) uint32 LE, then uint16 LE millimetres; returns metres."""
-    data = path.read_bytes()
-    if len(data) < 8:
-        raise InputError(f"{path}: shorter than its 8-byte header; give a depth_image_NNNN.bin of the ViSP tutorial")
-    h, w = (int(x) for x in np.frombuffer(data[:8], "<u4"))
-    if len(data) != 8 + 2 * h * w:
-        raise InputError(f"{path}: {len(data)} bytes, but its header says {h} x {w} uint16 depth; the file is cut")
-    return (np.frombuffer(data[8:], "<u2").reshape(h, w) / 1000.0).astype(np.float32)
-
-
-def depth_intrinsics(path: Path, height: int, width: int) -> Intrinsics:
-    """The depth camera's intrinsics from a ViSP tracker XML (its <camera>: px, py, u0, v0)."""
-    try:
-        cam = ET.parse(path).getroot().find("camera")
-        vals = {k: float(cam.find(k).text) for k in ("px", "py", "u0", "v0")}
-    except (OSError, ET.ParseError, AttributeError, TypeError, ValueError) as exc:
-        raise InputError(f"{path}: not a ViSP camera XML with px, py, u0, v0 ({exc})") from None
-    return Intrinsics(vals["px"], vals["py"], vals["u0"], vals["v0"], width, height)
 
 
 def fit_reference(depth: np.ndarray, cam: Intrinsics, pts: np.ndarray, nrm: np.ndarray,
@@ -132,8 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = CalibrationConfig()
     feats, offs, kinds, agrees, refs = [], [], [], [], []
     for i, path in enumerate(files):
-        depth = read_depth(path)
-        cam = depth_intrinsics(frames_dir / "cube_depth.xml", *depth.shape)
+        depth = read_visp_depth(path)
+        cam = read_visp_camera(frames_dir / "cube_depth.xml", depth.shape[1], depth.shape[0])
         T_ref, agreement = fit_reference(depth, cam, pts, nrm, i)
         refs.append({"frame": path.name, "T_cam_obj": T_ref.tolist(), "agreement": agreement})
         rng = np.random.default_rng([i, 5])
