@@ -130,8 +130,12 @@ def test_gait_sequence_moves_the_servos(emu, desc):
         assert "realign" in [s.kind for s in r.contact_switches]
         centre = rotary.encoder_min + (0.0 - lo) / (hi - lo) * (rotary.encoder_max - rotary.encoder_min)
         assert abs(emu.servos[2].get(xm430.PRESENT_POSITION) - centre) <= 21
-        finger3 = desc.actuators[3].to_ticks(0.42 + math.radians(20.0) * 0.03 / 0.12)
-        assert abs(emu.servos[3].get(xm430.PRESENT_POSITION) - finger3) <= 21
+        # the file's pusher for a positive rot_x ends its push at contact closure + the push's tip travel
+        g = desc.gait
+        pusher = g.rot_x_positive_finger
+        pushed = desc.actuators[pusher].to_ticks(g.finger_contact + math.radians(20.0) * g.push_lever_arm_m
+                                                 / g.tip_travel_per_unit_m)
+        assert abs(emu.servos[pusher].get(xm430.PRESENT_POSITION) - pushed) <= 21
         q.mode_action(Action("trans_y", 0.006))
         # finger 4 is mirror-mounted (direction -1 in the file): closing to 0.55 moves its shaft down from encoder_max
         assert abs(emu.servos[4].get(xm430.PRESENT_POSITION) - desc.actuators[4].to_ticks(0.55)) <= 21
