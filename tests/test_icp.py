@@ -1,5 +1,7 @@
 """tracking.runtime.icp: back-projection by hand, camera-facing samples, ICP on a rendered cube, depth agreement."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -113,17 +115,36 @@ def test_projective_refine_recovers_a_small_offset(scene, samples):
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
 
 
+def test_projective_refine_reaches_beyond_its_final_bound(scene, samples):
+    """From 9 mm along the depth and 1.5 deg off, farther than the final correspondence bound, the shrinking
+    bound still brings the pose within 0.5 mm / 0.5 deg; with the bound fixed at its final value from the first
+    step the same start is not fixed."""
+    T_true, ren = scene
+    T_start = perturb_pose(T_true, np.array([0.0, 0.0, 0.009]), np.radians([1.0, -1.0, 0.5]))
+    model_pts, model_nrm = facing_points(*samples, T_start)
+    cfg = ICPConfig()
+    assert pose_error(T_start, T_true)[0] > 1.45 * cfg.max_correspondence_m * 1000
+    result = refine_projective(ren.depth, D415_640x480, model_pts, model_nrm, T_start, cfg, np.random.default_rng(0))
+    dt_mm, dr_deg = pose_error(result.T_cam_obj, T_true)
+    assert result.converged and dt_mm < 0.5 and dr_deg < 0.5, (dt_mm, dr_deg)
+    fixed = replace(cfg, projective_start_m=cfg.max_correspondence_m)
+    stuck = refine_projective(ren.depth, D415_640x480, model_pts, model_nrm, T_start, fixed, np.random.default_rng(0))
+    assert pose_error(stuck.T_cam_obj, T_true)[0] > 2.0
+
+
 def test_projective_refine_leaves_out_an_occluder_and_a_pose_without_depth(scene, samples):
-    """Depth 2 cm in front of the cube over half its pixels (fingers) leaves those samples unpaired, and the
-    other half still fixes the offset; an empty depth image leaves the pose as it was, not converged."""
+    """Depth in front of the cube over half its pixels (fingers), farther than the first step's correspondence
+    bound, leaves those samples unpaired, and the other half still fixes the offset; an empty depth image leaves
+    the pose as it was, not converged. (An occluder within that bound of the surface is paired in the first
+    steps: 2 cm in front pulls this pose off by more than 0.5 mm.)"""
     T_true, ren = scene
     T_start = perturb_pose(T_true, np.array([0.002, -0.001, 0.002]), np.radians([1.0, -1.0, 0.5]))
     model_pts, model_nrm = facing_points(*samples, T_start)
     depth = ren.depth.copy()
     v, u = np.nonzero(depth > 0)
     hand = u < np.median(u)
-    depth[v[hand], u[hand]] -= 0.02
     cfg = ICPConfig()
+    depth[v[hand], u[hand]] -= cfg.projective_start_m + 0.005
     result = refine_projective(depth, D415_640x480, model_pts, model_nrm, T_start, cfg, np.random.default_rng(0))
     dt_mm, dr_deg = pose_error(result.T_cam_obj, T_true)
     assert result.converged and 0.3 < result.fitness < 0.7 and dt_mm < 0.5 and dr_deg < 0.5, (result, dt_mm)

@@ -6,7 +6,8 @@ applied to the pose estimate (metres):
 - ``refine_projective`` (the tracker's): projective data association, the standard correspondence search of
   depth-image ICP (KinectFusion's): each model surface sample that faces the camera at the current estimate is
   paired with the observed depth point at the pixel it projects to, so a search costs one projection and one
-  image look-up per sample, and a few Gauss-Newton steps take a fraction of a millisecond in numpy.
+  image look-up per sample, and a few Gauss-Newton steps take a fraction of a millisecond (one numba kernel);
+  the correspondence bound shrinks step by step, so it reaches a pose farther off than its final bound.
 - ``refine`` (open3d): nearest-neighbour association of observed points (the crop's depth points, source) to
   the camera-facing model samples (target, with normals) in a KD-tree; global registration uses it.
 """
@@ -32,8 +33,11 @@ class ICPConfig:
 
     max_correspondence_m: float = 0.006
     iterations: int = 30  # open3d's ICP (refine)
-    projective_iterations: int = 6  # projective ICP (refine_projective): its pixel-quantized pairs settle in a few
-    # steps and then move the pose by a few tenths of a degree back and forth, below the depth's own noise
+    projective_iterations: int = 12  # projective ICP (refine_projective): its pixel-quantized pairs settle in a few
+    # steps at the final bound and then move the pose by a few tenths of a degree back and forth
+    projective_start_m: float = 0.024  # projective ICP's first correspondence bound, halved each step down to
+    # max_correspondence_m (the kernel scale with it): a pose off by more than the final bound (the network's
+    # step, often 5-7 mm off on the bunny) has no pairs within it at its own pixels
     symmetric_iterations: int = 10  # for symmetric objects, whose ICP rotation is not used: the position converges
     # in a few iterations, while the rotation depth cannot fix wanders on and would keep a sphere's ICP at 30
     relative_rmse: float = 1e-5  # stop once an iteration changes the inlier RMSE (and fitness) by less than this
@@ -192,17 +196,24 @@ def _projective_system(depth, fx, fy, cx, cy, points, normals, R, t, max_d2, k):
 
 
 @kernel
-def _projective_icp(depth, fx, fy, cx, cy, points, normals, iterations, max_d2, k, tol_rad, tol_m,
+def _projective_icp(depth, fx, fy, cx, cy, points, normals, iterations, start_d, max_d, k, tol_rad, tol_m,
                     min_points):  # pragma: no cover (compiled)
-    """Gauss-Newton steps of _projective_system (see refine_projective): the accumulated motion (R, t) of the
+    """Gauss-Newton steps of _projective_system (see refine_projective), the correspondence bound halving from
+    start_d to max_d (metres) and the kernel scale k (at max_d) with it: the accumulated motion (R, t) of the
     model points, and the pairs and summed squared distance of the last step."""
     R = np.eye(3)
     t = np.zeros(3)
     pairs, d2_sum = 0, 0.0
+    d = max(start_d, max_d)
     for _ in range(iterations):
-        A, rhs, c, pairs, d2_sum = _projective_system(depth, fx, fy, cx, cy, points, normals, R, t, max_d2, k)
+        final = d <= max_d
+        A, rhs, c, pairs, d2_sum = _projective_system(depth, fx, fy, cx, cy, points, normals, R, t, d * d,
+                                                      k * d / max_d)
+        d = max(0.5 * d, max_d)
         if pairs < min_points:
-            break
+            if final:
+                break
+            continue
         damp = 1e-9 * (A[0, 0] + A[1, 1] + A[2, 2] + A[3, 3] + A[4, 4] + A[5, 5] + 1e-12)
         for a in range(6):
             A[a, a] += damp  # a face seen alone leaves 3 motions unobserved
@@ -216,7 +227,7 @@ def _projective_icp(depth, fx, fy, cx, cy, points, normals, iterations, max_d2, 
             R_step = np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
         R = R_step @ R  # the motion: a turn about the pairs' centroid c, then a shift
         t = R_step @ (t - c) + c + step[3:]
-        if theta < tol_rad and np.sqrt(step[3] ** 2 + step[4] ** 2 + step[5] ** 2) < tol_m:
+        if final and theta < tol_rad and np.sqrt(step[3] ** 2 + step[4] ** 2 + step[5] ** 2) < tol_m:
             break
     return R, t, pairs, d2_sum
 
@@ -228,10 +239,12 @@ def refine_projective(depth: np.ndarray, intrinsics: Intrinsics, model_points: n
     onto a depth image (metres, 0 = no return; ``intrinsics`` its camera) by projective data association.
 
     Each Gauss-Newton step pairs every model point with the observed point at its pixel, keeps pairs closer than
-    ``max_correspondence_m`` (an occluder in front, a hole, a surface behind are left out), weights the
-    point-to-plane residuals with Tukey's kernel (``kernel_scale_m``) and solves for the small motion of the
-    model (6x6 normal equations); it stops after ``projective_iterations`` steps or once a step is below
-    ``step_tol_rad`` and ``step_tol_m``. At most ``max_points`` model points are used (a random subset).
+    the step's bound (an occluder in front, a hole, a surface behind are left out), weights the point-to-plane
+    residuals with Tukey's kernel and solves for the small motion of the model (6x6 normal equations). The bound
+    starts at ``projective_start_m`` and halves each step down to ``max_correspondence_m``, the kernel's scale
+    with it (``kernel_scale_m`` at the final bound): at its own pixels a pose 7 mm off has few pairs within 6 mm.
+    It stops after ``projective_iterations`` steps, or at the final bound once a step is below ``step_tol_rad``
+    and ``step_tol_m``. At most ``max_points`` model points are used (a random subset).
     Fitness is the fraction of model points with a pair at the last step, rmse their residual distance (metres);
     with fewer than ``min_points`` pairs the pose comes back unchanged with converged False.
     """
@@ -245,8 +258,8 @@ def refine_projective(depth: np.ndarray, intrinsics: Intrinsics, model_points: n
     points, normals = np.ascontiguousarray(model_points, np.float64), np.ascontiguousarray(model_normals, np.float64)
     R_acc, t_acc, pairs, d2_sum = _projective_icp(
         np.ascontiguousarray(depth), float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
-        float(intrinsics.cy), points, normals, int(cfg.projective_iterations), cfg.max_correspondence_m ** 2,
-        float(cfg.kernel_scale_m), float(cfg.step_tol_rad), float(cfg.step_tol_m), int(cfg.min_points))
+        float(intrinsics.cy), points, normals, int(cfg.projective_iterations), float(cfg.projective_start_m),
+        float(cfg.max_correspondence_m), float(cfg.kernel_scale_m), float(cfg.step_tol_rad), float(cfg.step_tol_m), int(cfg.min_points))
     fitness, rmse = (pairs / n, float(np.sqrt(d2_sum / pairs))) if pairs else (0.0, float("inf"))
     converged = pairs >= cfg.min_points and fitness >= cfg.min_fitness
     if pairs < cfg.min_points:
