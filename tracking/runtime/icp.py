@@ -259,7 +259,8 @@ def refine_projective(depth: np.ndarray, intrinsics: Intrinsics, model_points: n
     R_acc, t_acc, pairs, d2_sum = _projective_icp(
         np.ascontiguousarray(depth), float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx),
         float(intrinsics.cy), points, normals, int(cfg.projective_iterations), float(cfg.projective_start_m),
-        float(cfg.max_correspondence_m), float(cfg.kernel_scale_m), float(cfg.step_tol_rad), float(cfg.step_tol_m), int(cfg.min_points))
+        float(cfg.max_correspondence_m), float(cfg.kernel_scale_m), float(cfg.step_tol_rad), float(cfg.step_tol_m),
+        int(cfg.min_points))
     fitness, rmse = (pairs / n, float(np.sqrt(d2_sum / pairs))) if pairs else (0.0, float("inf"))
     converged = pairs >= cfg.min_points and fitness >= cfg.min_fitness
     if pairs < cfg.min_points:
