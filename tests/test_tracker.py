@@ -228,12 +228,13 @@ def moving_pose(k: int, deg_per_frame: float, m_per_frame: tuple[float, float, f
 @pytest.mark.skipif(not (TRAINED / WEIGHTS_NAME).is_file(), reason="models/cube/weights.pt absent")
 @pytest.mark.parametrize("name, cfg, deg, drift, limits", [
     # no Kalman prediction to lean on: 2 deg and 1 mm per frame (the zero-motion model drifts to 34 deg);
-    # the default ICP (projective, one serial kernel: every run takes the same path)
-    ("network + ICP", TrackerConfig(use_kalman=False), 2.0, (0.001, 0.0, 0.0), (5.0, 4.0)),
-    # open3d's ICP on one thread, so that every run takes the same path (with its parallel sums 2 of 15 runs
+    # ICP on one thread, so that every run takes the same path (with open3d's parallel sums 2 of 15 runs
     # passed a worst frame of 5.3 and 8.6 deg)
-    ("network + open3d ICP", TrackerConfig(use_kalman=False, projective_icp=False, icp=ICPConfig(single_thread=True)),
-     2.0, (0.001, 0.0, 0.0), (5.0, 4.0)),
+    ("network + ICP", TrackerConfig(use_kalman=False, icp=ICPConfig(single_thread=True)), 2.0, (0.001, 0.0, 0.0),
+     (5.0, 4.0)),
+    # projective ICP (one serial kernel: every run takes the same path)
+    ("network + projective ICP", TrackerConfig(use_kalman=False, projective_icp=True), 2.0, (0.001, 0.0, 0.0),
+     (5.0, 4.0)),
     # the network alone, the ablation's first row (the zero-motion model ends 39 deg behind)
     ("network only", TrackerConfig(use_kalman=False, use_icp=False), 1.0, (0.0, 0.0, 0.0), (4.0, 4.0)),
 ])

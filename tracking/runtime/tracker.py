@@ -8,7 +8,7 @@ Each update predicts the pose at the frame's time (constant velocity), crops the
 around it, renders the object there (crop window only), lets the network (its traced inference form,
 network.inference_net) estimate the remaining motion, refines with point-to-plane ICP (projective data
 association, each camera-facing model sample paired with the frame's depth at its pixel, when
-``TrackerConfig.projective_icp``, the default; else open3d's nearest-neighbour ICP of the crop's points), and fuses the
+``TrackerConfig.projective_icp``; else open3d's (the default) nearest-neighbour ICP of the crop's points), and fuses the
 result in a Kalman filter (on the pose of the object's centre) with a Mahalanobis gate whose initial
 uncertainty follows where the first pose came from (``init(..., source=...)``). A textured symmetric
 object has its rotation aligned to the frame's colours (tracking.runtime.photometric); when its network learnt
@@ -70,8 +70,9 @@ class TrackerConfig:
     nominal_dt_s: float = 1 / 60
     threads: int = 1
     device: str = "cpu"  # where the network runs: cpu, cuda, or auto (CUDA when torch sees one)
-    projective_icp: bool = True  # True: ICP by projective data association on the frame's depth
-    # (icp.refine_projective: its ICP stage 5-8x faster, as accurate on the benchmark, see the README);
+    projective_icp: bool = False  # True: ICP by projective data association on the frame's depth
+    # (icp.refine_projective: 5-8x faster, as accurate on the benchmark, but after a 4 cm jump it slides onto
+    # the object instead of reporting lost, see the README);
     # False: open3d's nearest-neighbour ICP of the crop's depth points near the rendering (icp.refine)
     icp: ICPConfig = field(default_factory=ICPConfig)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
