@@ -232,6 +232,9 @@ def moving_pose(k: int, deg_per_frame: float, m_per_frame: tuple[float, float, f
     # passed a worst frame of 5.3 and 8.6 deg)
     ("network + ICP", TrackerConfig(use_kalman=False, icp=ICPConfig(single_thread=True)), 2.0, (0.001, 0.0, 0.0),
      (5.0, 4.0)),
+    # projective ICP (one serial kernel: every run takes the same path)
+    ("network + projective ICP", TrackerConfig(use_kalman=False, projective_icp=True), 2.0, (0.001, 0.0, 0.0),
+     (5.0, 4.0)),
     # the network alone, the ablation's first row (the zero-motion model ends 39 deg behind)
     ("network only", TrackerConfig(use_kalman=False, use_icp=False), 1.0, (0.0, 0.0, 0.0), (4.0, 4.0)),
 ])
