@@ -274,6 +274,30 @@ def render_object_alone(model: ObjectModel, T_cam_obj: np.ndarray, cam: Intrinsi
     return obj, full.mask > 0, PAD_PX
 
 
+def lower_worst_finger(inst: np.ndarray, obj_mask: np.ndarray, px_all: int, max_occlusion: float,
+                       dirs: np.ndarray, level: np.ndarray, present: np.ndarray) -> bool:
+    """One step of the fingers' occlusion rule: when more than ``max_occlusion`` of the object's ``px_all`` pixels
+    are hidden by fingers (instance ids 10-17 in ``inst``), lower the finger hiding most by 20 deg of elevation
+    (``dirs``, unit contact directions, changed in place; ``level`` counts the lowerings), or after three lowerings
+    lift it out of view (``present``). Returns whether a finger was moved, so the frame must be drawn again."""
+    occluded = obj_mask & (inst != 1)
+    if px_all == 0 or np.count_nonzero(occluded) <= max_occlusion * px_all:
+        return False
+    by = inst[occluded]
+    by = by[(by >= 10) & (by < 18)]
+    if by.size == 0:
+        return False
+    worst = int(np.argmax(np.bincount((by - 10) // 2, minlength=4)))
+    level[worst] += 1
+    if level[worst] > 3:  # lowered three times and still in the way: lift it out of view
+        present[worst] = False
+    else:
+        el = np.arcsin(np.clip(dirs[worst, 2], -1, 1)) - np.radians(20.0)
+        az = np.arctan2(dirs[worst, 1], dirs[worst, 0])
+        dirs[worst] = [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
+    return True
+
+
 def render_frame(setup: Setup, k: int) -> dict:
     """Frame k: the sensor's rgb (uint8) and depth (m), the clean composite and masks, and its BOP gt info."""
     cfg, cam = setup.cfg, setup.cfg.intrinsics
@@ -294,21 +318,8 @@ def render_frame(setup: Setup, k: int) -> dict:
                                               [obj.mask.astype(np.int32), fingers.mask.astype(np.int32),
                                                static.mask.astype(np.int32) + 100 * (static.mask > 0)])
         visib = inst == 1
-        occluded = obj_mask & ~visib
-        if px_all == 0 or np.count_nonzero(occluded) <= cfg.max_occlusion * px_all:
+        if not lower_worst_finger(inst, obj_mask, px_all, cfg.max_occlusion, dirs, level, present):
             break
-        by = inst[occluded]
-        by = by[(by >= 10) & (by < 18)]
-        if by.size == 0:
-            break
-        worst = int(np.argmax(np.bincount((by - 10) // 2, minlength=4)))
-        level[worst] += 1
-        if level[worst] > 3:  # lowered three times and still in the way: lift it out of view
-            present[worst] = False
-        else:
-            el = np.arcsin(np.clip(dirs[worst, 2], -1, 1)) - np.radians(20.0)
-            az = np.arctan2(dirs[worst, 1], dirs[worst, 0])
-            dirs[worst] = [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
     rng = np.random.default_rng([setup.seed, 3, k])
     sensor = cfg.sensor
     noisy_d = noisy_depth(depth, normals, cam, rng, sensor)

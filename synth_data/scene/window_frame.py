@@ -32,7 +32,7 @@ import numpy as np
 from synth_data.bop import scene as bop
 from synth_data.jit import kernel
 from synth_data.renderer.raycast import RenderResult, render
-from synth_data.scene.hand_scene import Setup, finger_links, static_layer
+from synth_data.scene.hand_scene import Setup, finger_links, lower_worst_finger, static_layer
 from synth_data.sensor.d415 import noisy_depth, noisy_rgb
 from synth_data.sensor.intrinsics import Intrinsics
 
@@ -230,21 +230,8 @@ def render_window_frame(setup: Setup, k: int, bank: StaticBank) -> dict:
                                                static.mask.astype(np.int32) + 100 * (static.mask > 0)])
         obj_mask = obj.mask > 0
         visib = inst == 1
-        occluded = obj_mask & ~visib
-        if px_all == 0 or np.count_nonzero(occluded) <= cfg.max_occlusion * px_all:
+        if not lower_worst_finger(inst, obj_mask, px_all, cfg.max_occlusion, dirs, level, present):
             break
-        by = inst[occluded]
-        by = by[(by >= 10) & (by < 18)]
-        if by.size == 0:
-            break
-        worst = int(np.argmax(np.bincount((by - 10) // 2, minlength=4)))
-        level[worst] += 1
-        if level[worst] > 3:
-            present[worst] = False
-        else:
-            el = np.arcsin(np.clip(dirs[worst, 2], -1, 1)) - np.radians(20.0)
-            az = np.arctan2(dirs[worst, 1], dirs[worst, 0])
-            dirs[worst] = [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
     rng = np.random.default_rng([setup.seed, 3, k])
     b = int(rng.integers(len(bank.rgb)))
     gain = float(setup.gain(k))
