@@ -331,19 +331,26 @@ def test_a_folder_without_a_model_is_refused(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames):
-    """The cube jumps 4 cm between frames (beyond ICP's reach): lost, then found again by registration."""
-    tracker = Tracker(model_dir, CAM, TrackerConfig())
+@pytest.mark.parametrize("projective", [True, False], ids=["projective ICP", "open3d ICP"])
+def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames, projective):
+    """The cube jumps 4 cm between frames: lost within 5 frames, then found again by registration.
+
+    open3d's ICP (pairs near the stale rendering) cannot reach it: the stale pose scores 0.12, a bad frame each.
+    Projective ICP's wide first pairing bound slides the measurement part of the way (depth agreement 0.5), and
+    the filter's gate rejects it: a gated measurement counts as a bad frame, or the track would coast on, then
+    settle on the cube turned 90 deg."""
+    tracker = Tracker(model_dir, CAM, TrackerConfig(projective_icp=projective))
     tracker.init(frames[0], true_pose(0))
     moved = true_pose(0)
     moved[0, 3] += 0.04
     states = []
-    for k in range(1, 8):
+    for k in range(1, 9):
         est = tracker.update(make_frame(cube, wall, moved, k))
         states.append(est.state)
         if est.state == "recovered":
             break
-    assert states[:3] == ["tracking", "tracking", "lost"] and states[-1] == "recovered", states
+    first_lost = states.index("lost") if "lost" in states else len(states)
+    assert first_lost < 5 and set(states[:first_lost]) == {"tracking"} and states[-1] == "recovered", states
     # the registration's pose (here 0.04 mm / 0.06 deg off; it may stop at depth agreement 0.95 short of
     # exact) ...
     assert errors(est.T_cam_obj, moved)[0] < 15.0 and errors(est.T_cam_obj, moved)[1] < 5.0

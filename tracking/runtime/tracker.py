@@ -7,15 +7,16 @@
 Each update predicts the pose at the frame's time (constant velocity), crops the observed RGB-D
 around it, renders the object there (crop window only), lets the network (its traced inference form,
 network.inference_net) estimate the remaining motion, refines with point-to-plane ICP (projective data
-association, each camera-facing model sample paired with the frame's depth at its pixel, when
-``TrackerConfig.projective_icp``; else open3d's (the default) nearest-neighbour ICP of the crop's points), and fuses the
+association, each camera-facing model sample paired with the frame's depth at its pixel, by default; open3d's
+nearest-neighbour ICP of the crop's points without ``TrackerConfig.projective_icp``), and fuses the
 result in a Kalman filter (on the pose of the object's centre) with a Mahalanobis gate whose initial
 uncertainty follows where the first pose came from (``init(..., source=...)``). A textured symmetric
 object has its rotation aligned to the frame's colours (tracking.runtime.photometric); when its network learnt
 no rotation (its card), the network step is left out: one albedo rendering at the prediction serves
 ICP and the colour alignment, and the network's translation runs only on frames whose depth agreement
-drops. A pose the depth does not confirm, or that the model's calibrated loss detector
-(tracking.runtime.confidence) says is off, for a few of the last frames makes the track ``lost``; the
+drops. A pose the depth does not confirm, a measurement the filter's gate rejects, or a pose that the model's
+calibrated loss detector (tracking.runtime.confidence) says is off, for a few of the last frames makes the
+track ``lost``; the
 tracker then searches the workspace by global registration each frame until it finds the object
 again (``recovered``), then goes on ``tracking``.
 """
@@ -70,9 +71,8 @@ class TrackerConfig:
     nominal_dt_s: float = 1 / 60
     threads: int = 1
     device: str = "cpu"  # where the network runs: cpu, cuda, or auto (CUDA when torch sees one)
-    projective_icp: bool = False  # True: ICP by projective data association on the frame's depth
-    # (icp.refine_projective: 5-8x faster, as accurate on the benchmark, but after a 4 cm jump it slides onto
-    # the object instead of reporting lost, see the README);
+    projective_icp: bool = True  # True: ICP by projective data association on the frame's depth
+    # (icp.refine_projective, 5-8x faster than open3d's and as accurate on the benchmark);
     # False: open3d's nearest-neighbour ICP of the crop's depth points near the rendering (icp.refine)
     icp: ICPConfig = field(default_factory=ICPConfig)
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
@@ -206,8 +206,10 @@ class Tracker:
             return self._lost_or_recover(frame, T_prior, flags, timings, t_start)
         T_meas, score = self._measure(frame, T_prior, timings)
         t0 = time.perf_counter()
+        gated = False
         if self.cfg.use_kalman:
-            if not self.kf.update(self._to_centre(T_meas)):
+            gated = not self.kf.update(self._to_centre(T_meas))
+            if gated:
                 flags += ("gated",)
             if self.model.symmetric:  # only the network and colour see this rotation, not depth: a velocity
                 self.kf.set_rotation(T_meas[:3, :3])  # model on it would integrate their bias and run off
@@ -219,7 +221,8 @@ class Tracker:
         off = self._off(frame, T_meas, timings)
         if off:
             flags += ("off",)
-        self.recent_bad.append(score < self.cfg.min_score or off)
+        # a measurement the filter gates leaves the output coasting on the prediction, which nothing confirms
+        self.recent_bad.append(score < self.cfg.min_score or off or gated)
         if self.recent_bad[-1]:
             self.bad_frames += 1
         else:
