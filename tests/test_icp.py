@@ -9,7 +9,15 @@ from scipy.spatial.transform import Rotation
 from synth_data.renderer.raycast import render
 from synth_data.sensor.intrinsics import D415_640x480, Intrinsics
 from synth_data.training.pairs import perturb_pose
-from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine, refine_projective
+from tracking.runtime.icp import (
+    ICPConfig,
+    backproject,
+    depth_agreement,
+    facing_points,
+    pose_agreement,
+    refine,
+    refine_projective,
+)
 
 
 @pytest.fixture(scope="module")
@@ -195,6 +203,23 @@ def test_depth_agreement_tolerance_and_empty(scene, samples):
     assert depth_agreement(pts, nearer, D415_640x480, tolerance_m=0.01) > 0.97
     assert depth_agreement(pts, nearer, D415_640x480, tolerance_m=0.003) < 0.02
     assert depth_agreement(np.zeros((0, 3)), ren.depth, D415_640x480) == 0.0
+
+
+def test_pose_agreement_is_depth_agreement_of_the_facing_samples(scene, samples):
+    """The compiled one-pass score equals the two-step numpy one, at poses on, near and off the cube."""
+    T_true, ren = scene
+    rng = np.random.default_rng(5)
+    depth = np.where(rng.random(ren.depth.shape) < 0.2, 0.0, ren.depth).astype(np.float32)  # holes as well
+    scores = []
+    for k in range(30):
+        T = perturb_pose(T_true, rng.normal(0.0, 0.004 * (k % 6), 3), rng.normal(0.0, 0.05 * (k % 6), 3))
+        expected = depth_agreement(facing_points(*samples, T)[0], depth, D415_640x480)
+        assert pose_agreement(*samples, T, depth, D415_640x480) == pytest.approx(expected, abs=1e-3), k
+        scores.append(expected)
+    assert min(scores) < 0.3 < 0.7 < max(scores)  # the poses span agreeing and disagreeing ones
+    behind = T_true.copy()
+    behind[2, 3] = -0.5  # behind the camera: nothing projects
+    assert pose_agreement(*samples, behind, depth, D415_640x480) == 0.0
 
 
 def test_single_thread_refine_repeats_to_the_bit_and_restores_the_threads(scene, samples):

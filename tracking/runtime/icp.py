@@ -270,6 +270,51 @@ def refine_projective(depth: np.ndarray, intrinsics: Intrinsics, model_points: n
     return ICPResult(T_step @ T_cam_obj, fitness, rmse, pairs, bool(converged))
 
 
+@kernel
+def _facing_agreement(points, normals, R, t, depth, fx, fy, cx, cy, tol):  # pragma: no cover (compiled)
+    """The number of model samples (object frame) that face the camera at (R, t) and, of those, the number whose
+    pixel (nearest, rounding half to even as np.round) holds an observed depth within ``tol`` (metres)."""
+    h, w = depth.shape
+    facing = 0
+    good = 0
+    for i in range(points.shape[0]):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        mx = px * R[0, 0] + py * R[0, 1] + pz * R[0, 2] + t[0]
+        my = px * R[1, 0] + py * R[1, 1] + pz * R[1, 2] + t[1]
+        mz = px * R[2, 0] + py * R[2, 1] + pz * R[2, 2] + t[2]
+        qx, qy, qz = normals[i, 0], normals[i, 1], normals[i, 2]
+        nx = qx * R[0, 0] + qy * R[0, 1] + qz * R[0, 2]
+        ny = qx * R[1, 0] + qy * R[1, 1] + qz * R[1, 2]
+        nz = qx * R[2, 0] + qy * R[2, 1] + qz * R[2, 2]
+        if not nx * mx + ny * my + nz * mz < 0.0:
+            continue
+        facing += 1
+        if mz <= 1e-3:
+            continue
+        u = np.rint(fx * mx / mz + cx)
+        v = np.rint(fy * my / mz + cy)
+        if u < 0 or u >= w or v < 0 or v >= h:
+            continue
+        zo = np.float64(depth[int(v), int(u)])
+        if zo > 0.0 and abs(zo - mz) < tol:
+            good += 1
+    return facing, good
+
+
+def pose_agreement(points_obj: np.ndarray, normals_obj: np.ndarray, T_cam_obj: np.ndarray, depth: np.ndarray,
+                   intrinsics: Intrinsics, tolerance_m: float = 0.01) -> float:
+    """``depth_agreement(facing_points(points_obj, normals_obj, T_cam_obj)[0], depth, intrinsics, tolerance_m)``
+    in one compiled pass over the object-frame samples (metres), without the moved copies."""
+    R = np.ascontiguousarray(T_cam_obj[:3, :3], np.float64)
+    t = np.ascontiguousarray(T_cam_obj[:3, 3], np.float64)
+    points_obj = np.ascontiguousarray(points_obj, np.float64)
+    normals_obj = np.ascontiguousarray(normals_obj, np.float64)
+    facing, good = _facing_agreement(points_obj, normals_obj, R, t, np.ascontiguousarray(depth), float(intrinsics.fx),
+                                     float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
+                                     float(tolerance_m))
+    return good / facing if facing else 0.0
+
+
 def depth_agreement(model_points: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
                     tolerance_m: float = 0.01) -> float:
     """Fraction of camera-facing model points whose pixel holds an observed depth within ``tolerance_m``.

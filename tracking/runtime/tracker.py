@@ -37,7 +37,14 @@ from synth_data.sensor.intrinsics import Intrinsics
 from synth_data.training.pairs import perturb_pose
 from tracking.runtime.confidence import frame_features, load_detector
 from tracking.runtime.frame import Frame, crop_frame
-from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine, refine_projective
+from tracking.runtime.icp import (
+    ICPConfig,
+    backproject,
+    facing_points,
+    pose_agreement,
+    refine,
+    refine_projective,
+)
 from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig, PoseKalman
 from tracking.runtime.model_card import load_tracker_model, rotation_learnt
 from tracking.runtime.network import decode_output, encode_rgbd_tensor, inference_net
@@ -251,6 +258,7 @@ class Tracker:
         cam = Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32)  # ICP's compiled kernel: loaded (or compiled) now
         pts, nrm = facing_points(self.points, self.normals, T)
         refine_projective(np.full((32, 32), 0.5, np.float32), cam, pts, nrm, T, self.icp_cfg)
+        pose_agreement(self.points, self.normals, T, np.full((32, 32), 0.5, np.float32), cam)
 
     def _to_centre(self, T_cam_obj: np.ndarray) -> np.ndarray:
         """The pose moved to the object's centre (the Kalman filter's state: a rotation about the centre,
@@ -354,8 +362,7 @@ class Tracker:
 
     def _score(self, frame: Frame, T: np.ndarray) -> float:
         """Depth agreement of the model's camera-facing samples at T with the frame's depth."""
-        pts, _ = self._facing(T)
-        return depth_agreement(pts, frame.depth, self.intrinsics, self.cfg.score_tolerance_m)
+        return pose_agreement(self.points, self.normals, T, frame.depth, self.intrinsics, self.cfg.score_tolerance_m)
 
     def _off(self, frame: Frame, T: np.ndarray, timings: dict[str, float]) -> bool:
         """Whether the model's loss detector (tracking.runtime.confidence) says pose T is off by more than its
