@@ -333,13 +333,14 @@ def test_a_folder_without_a_model_is_refused(tmp_path):
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("projective", [True, False], ids=["projective ICP", "open3d ICP"])
 def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames, projective):
-    """The cube jumps 4 cm between frames: lost within 5 frames, then found again by registration.
+    """The cube jumps 4 cm between frames: lost after ``lost_after`` bad frames, then found again by registration.
 
     open3d's ICP (pairs near the stale rendering) cannot reach it: the stale pose scores 0.12, a bad frame each.
     Projective ICP's wide first pairing bound slides the measurement part of the way (depth agreement 0.5), and
-    the filter's gate rejects it: a gated measurement counts as a bad frame, or the track would coast on, then
-    settle on the cube turned 90 deg."""
-    tracker = Tracker(model_dir, CAM, TrackerConfig(projective_icp=projective))
+    the filter's gate rejects it twice, then re-seeds at it (turned 90 deg): each counts as a bad frame, or the
+    track would go on from there."""
+    cfg = TrackerConfig(projective_icp=projective)
+    tracker = Tracker(model_dir, CAM, cfg)
     tracker.init(frames[0], true_pose(0))
     moved = true_pose(0)
     moved[0, 3] += 0.04
@@ -349,8 +350,8 @@ def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames, projective
         states.append(est.state)
         if est.state == "recovered":
             break
-    first_lost = states.index("lost") if "lost" in states else len(states)
-    assert first_lost < 5 and set(states[:first_lost]) == {"tracking"} and states[-1] == "recovered", states
+    n = cfg.lost_after
+    assert states[:n] == ["tracking"] * (n - 1) + ["lost"] and states[-1] == "recovered", states
     # the registration's pose (here 0.04 mm / 0.06 deg off; it may stop at depth agreement 0.95 short of
     # exact) ...
     assert errors(est.T_cam_obj, moved)[0] < 15.0 and errors(est.T_cam_obj, moved)[1] < 5.0

@@ -114,6 +114,7 @@ class PoseKalman:
         self.cfg = cfg
         self.kf = _State(np.diag([cfg.meas_pos_std**2] * 3 + [cfg.meas_rot_std**2] * 3))
         self.rejections = 0
+        self.gated = False  # whether the gate rejected the last measurement (re-seeded at it or not)
         self._dt: float | None = None
         self._F = self._Q = None
         self.reset(T_cam_obj, source)
@@ -197,12 +198,14 @@ class PoseKalman:
     def update(self, T_meas: np.ndarray, R: np.ndarray | None = None) -> bool:
         """Fuse a pose measurement (optionally with its own 6x6 noise covariance, for this call only); returns
         False when the gate rejected it. After ``reset_after_rejections`` rejections in a row the filter is
-        re-seeded at the measurement (the object really moved: a push, a regrasp)."""
+        re-seeded at the measurement (the object really moved: a push, a regrasp) and True is returned; ``gated``
+        says whether the gate rejected this measurement, either way."""
         z = self._measurement(T_meas)
         y, S = self._residual(z, R)
         S_inv = np.linalg.inv(S)
         d2 = float((y.T @ S_inv @ y)[0, 0])
-        if d2 > self.cfg.gate_chi2:
+        self.gated = d2 > self.cfg.gate_chi2
+        if self.gated:
             self.rejections += 1
             if self.rejections >= self.cfg.reset_after_rejections:
                 self.reset(T_meas)

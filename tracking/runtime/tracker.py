@@ -215,9 +215,11 @@ class Tracker:
         t0 = time.perf_counter()
         gated = False
         if self.cfg.use_kalman:
-            gated = not self.kf.update(self._to_centre(T_meas))
-            if gated:
+            if not self.kf.update(self._to_centre(T_meas)):
                 flags += ("gated",)
+            elif self.kf.gated:
+                flags += ("reseeded",)
+            gated = self.kf.gated
             if self.model.symmetric:  # only the network and colour see this rotation, not depth: a velocity
                 self.kf.set_rotation(T_meas[:3, :3])  # model on it would integrate their bias and run off
             T_out = self._from_centre(self.kf.T)
@@ -228,7 +230,8 @@ class Tracker:
         off = self._off(frame, T_meas, timings)
         if off:
             flags += ("off",)
-        # a measurement the filter gates leaves the output coasting on the prediction, which nothing confirms
+        # a measurement the filter's gate rejects leaves the output coasting on the prediction, or (after
+        # KalmanConfig.reset_after_rejections of them) jumping to a measurement nothing confirms: a bad frame
         self.recent_bad.append(score < self.cfg.min_score or off or gated)
         if self.recent_bad[-1]:
             self.bad_frames += 1
