@@ -28,8 +28,10 @@ where the world has them), and :meth:`SimCamera.frames` renders in its own threa
 of the reader: once the reader has taken a frame, the grid frame that will be ready about when the reader asks
 again (its pace and the render time measured as it runs, :class:`_Pace`) is rendered at its time and waits in a
 one-frame slot, so rendering overlaps tracking and the frame is fresh when tracked; grid times passed while the
-reader was busy are dropped (counted in ``stats``). ``render_cpu_s`` / ``rendered`` are the rendering's CPU
-time (s) and frame count. The simulated-time path (``realtime`` False) is unchanged.
+reader was busy are dropped (counted in ``stats``). With ``render="process"`` (below) every grid frame is rendered
+at its time, as a camera streams, into that slot, a newer frame replacing one the reader has not taken (dropped):
+the reader takes each frame as soon as it is rendered when it keeps up. ``render_cpu_s`` / ``rendered`` are the
+rendering's CPU time (s) and frame count. The simulated-time path (``realtime`` False) is unchanged.
 
 ``render="process"`` (with ``realtime``) moves the rendering itself into a child process
 (tracking.cameras.sim_process: spawned at construction, shared memory for the frames, the world's state at each
@@ -281,8 +283,12 @@ class SimCamera(_Closing):
             k += 1
 
     def _frames_ahead(self) -> Iterator[Frame]:
-        slot: list = []  # at most one rendered (frame, truth) not yet taken
+        slot: list = []  # at most one rendered (frame, truth) not yet taken: the newest
         cond = threading.Condition()
+        # rendered in the child process, every grid frame is rendered at its time, as a camera streams, and the
+        # reader takes the newest (a frame rendered here would take the tracker's turns on the interpreter lock:
+        # then only the frame the reader will next ask for is rendered)
+        streaming = self.process is not None
         ended = threading.Event()
         pace = _Pace()
 
@@ -294,21 +300,27 @@ class SimCamera(_Closing):
                     self.process.wait_ready()  # the child's start (seconds) before the first grid time is chosen
                     k = self.index_now()
                 while not self._closed:
-                    with cond:
-                        while slot and not self._closed:
-                            cond.wait(0.05)
-                    if self._closed:
-                        break
-                    # just in time: the grid frame that will be ready about when the reader next asks
-                    target = pace.next_frame_time(self.clock.now())
-                    k = max(k, self.index_now(), math.floor(target * self.cfg.fps_hz + GRID_TOLERANCE))
+                    if streaming:  # every grid frame, as a camera streams: the next one not yet passed
+                        k = max(k, self.index_now())
+                    else:
+                        with cond:
+                            while slot and not self._closed:
+                                cond.wait(0.05)
+                        if self._closed:
+                            break
+                        # just in time: the grid frame that will be ready about when the reader next asks
+                        target = pace.next_frame_time(self.clock.now())
+                        k = max(k, self.index_now(), math.floor(target * self.cfg.fps_hz + GRID_TOLERANCE))
                     wait = self.time_of(k) - self.clock.now()
                     if wait > 0:
                         self.clock.wait(wait)
+                    if self._closed:
+                        break
                     t0 = self.clock.now()
                     item = self._render(k)
                     pace.rendered(self.clock.now() - t0)
                     with cond:
+                        slot.clear()  # (streaming) a frame the reader did not take in time: dropped
                         slot.append(item)
                         cond.notify_all()
                     k += 1
