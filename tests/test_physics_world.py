@@ -201,7 +201,8 @@ def test_a_blocked_actuator_reaches_less_than_commanded_and_says_so():
     assert r.normalized < 0.8
     spec = world.description.actuators[PAIR]
     assert abs(r.ticks - spec.to_ticks(1.0)) > 10 * world.description.servo.position_tolerance_ticks
-    assert r.current_a == pytest.approx(cap, rel=0.02)  # at the current cap
+    # at (or within 10 % of) the current cap: the position loop's torque for the ~1.5 rad left is near the cap
+    assert 0.9 * cap <= r.current_a <= cap * 1.001
 
 
 def test_present_position_comes_from_the_simulation_through_each_mapping():
@@ -326,6 +327,36 @@ def test_the_mode_table_measures_each_mode_from_the_simulated_pose():
     assert by[("rot_z", True)]["mean"] == pytest.approx(1.0, abs=0.05)  # the rotary carries the held cube
     assert by[("rot_x", True)]["mean"] > 0.0 and by[("rot_x", False)]["mean"] > 0.0  # the planned way round
     assert all(r["n"] == 1 and r["drops"] == 0 for r in rows)
+
+
+@pytest.fixture(scope="module")
+def cube_mode_table():
+    from hand.worlds.physics import mode_table
+
+    return {(r["mode"], r["planned"] > 0): r for r in mode_table("cube", seeds=1, steps=3)}
+
+
+@pytest.mark.parametrize("mode,positive", [("rot_x", True), ("rot_x", False), ("rot_z", True), ("rot_z", False),
+                                           ("trans_y", True), ("trans_y", False), ("trans_z", False)])
+def test_each_mode_moves_the_cube_its_planned_way_by_the_stated_fraction(cube_mode_table, mode, positive):
+    # the object's own motion (simulated pose) per action, as a fraction of the planned step, at least what
+    # [mode_checks] of the physics file states; the twin before the tendon and pad changes gave here rot_x 0.35
+    # (its withdrawn pushes kept 0.38 and 0.54 of their roll) and trans_z 0.03, so this fails on it
+    checks = physics_file()["mode_checks"]
+    row = cube_mode_table[(mode, positive)]
+    assert row["drops"] == 0 and row["n"] == 3
+    assert row["mean"] >= checks[f"{mode}_min_fraction"]
+    assert row["min"] > 0.0  # every action the planned way round
+    if mode == "rot_x":  # a push's roll stays when the pusher withdraws (the next mode's first move)
+        assert row["kept"] >= checks["rot_x_kept_min_fraction"]
+
+
+@pytest.mark.xfail(strict=True, reason="known shortfall: trans_z away from the palm starts at squeeze 0 with a "
+                   "regrasp at the full squeeze stroke, which on the twin draws the cube toward the palm by more than "
+                   "the relax that follows lets it out (README, physics twin)")
+def test_trans_z_away_from_the_palm_moves_the_cube_away(cube_mode_table):
+    row = cube_mode_table[("trans_z", True)]
+    assert row["mean"] >= physics_file()["mode_checks"]["trans_z_min_fraction"]
 
 
 def test_the_mode_table_cli_refuses_zero_seeds(capsys):

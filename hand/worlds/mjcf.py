@@ -69,18 +69,20 @@ class WorldSettings:
 class FlexureSettings:
     """The flexure joints: proximal stiffness (N m/rad; distal = this / the hand file's ratio), damping (N m s/rad),
     armature (kg m^2), the open posture's outward lean (deg) and the joint ranges (deg, 0 = open); and the
-    flexure's out-of-plane (abduction) spring, damper and range."""
+    flexure's out-of-plane (abduction) spring, damper and range; the stiffness of the joints' range stops
+    (MuJoCo solref time constant, s)."""
 
     proximal_stiffness_nm_rad: float = 0.10
     proximal_damping_nms_rad: float = 0.004
     distal_damping_nms_rad: float = 0.003
     joint_armature_kgm2: float = 2e-6
-    open_splay_deg: float = 20.0
+    open_splay_deg: float = 28.5
     proximal_range_deg: tuple[float, float] = (-10.0, 110.0)
     distal_range_deg: tuple[float, float] = (-10.0, 110.0)
     abduction_stiffness_nm_rad: float = 5.0
     abduction_damping_nms_rad: float = 0.004
     abduction_range_deg: tuple[float, float] = (-30.0, 30.0)
+    range_timeconst_s: float = 0.005
 
 
 @dataclass(frozen=True)
@@ -102,8 +104,8 @@ class TendonSettings:
 
     proximal_moment_arm_m: float = 0.009
     distal_moment_arm_m: float = 0.004
-    pair_spool_radius_m: float = 0.00154
-    finger_spool_radius_m: float = 0.0025
+    pair_spool_radius_m: float = 0.00218
+    finger_spool_radius_m: float = 0.0034
     limit_timeconst_s: float = 0.005
 
 
@@ -123,7 +125,7 @@ class ServoModel:
 class ContactSettings:
     """Friction triples (sliding, torsional m, rolling m), contact dimensionality, solref time constant (s), solimp."""
 
-    pad_friction: tuple[float, float, float] = (1.0, 0.003, 0.0001)
+    pad_friction: tuple[float, float, float] = (0.8, 0.0045, 0.0001)
     object_friction: tuple[float, float, float] = (0.8, 0.003, 0.0001)
     palm_friction: tuple[float, float, float] = (0.5, 0.003, 0.0001)
     condim: int = 4
@@ -149,6 +151,19 @@ class StartSettings:
 
 
 @dataclass(frozen=True)
+class ModeChecks:
+    """What each mode must achieve on the twin, as fractions of its planned step (the mode table of
+    :func:`hand.worlds.physics.mode_table`; read by the tests): per action for rot_x, rot_z, trans_y and trans_z
+    toward the palm, and the part of a pushed roll left after the pusher withdraws."""
+
+    rot_x_min_fraction: float = 0.5
+    rot_x_kept_min_fraction: float = 0.7
+    rot_z_min_fraction: float = 0.9
+    trans_y_min_fraction: float = 0.3
+    trans_z_min_fraction: float = 0.7
+
+
+@dataclass(frozen=True)
 class CheckSettings:
     """Settle-check period (s, simulated) and the drop test's margin (m)."""
 
@@ -168,6 +183,7 @@ class PhysicsParams:
     contact: ContactSettings = ContactSettings()
     object: ObjectSettings = ObjectSettings()
     start: StartSettings = StartSettings()
+    mode_checks: ModeChecks = ModeChecks()
     checks: CheckSettings = CheckSettings()
     source: str = ""
 
@@ -320,21 +336,22 @@ def _finger_xml(finger: FingerSpec, description: ModelQDescription, physics: Phy
                  f'solimp="{_f(ct.solimp)}" contype="2" conaffinity="1"')
     n = finger.name
     i = indent
+    stop = f'solreflimit="{fl.range_timeconst_s:.9g} 1" solimplimit="{_f(ct.solimp)}"'
     return (
         f'{i}<body name="{n}_base" pos="{_f(finger.base_xyz_m)}" quat="{_quat(finger_base_frame(finger))}">\n'
         f'{i}  <body name="{n}_proximal_link" quat="{_quat(lean)}">\n'
         f'{i}    <joint name="{joint_name(n, "abduction")}" type="hinge" axis="1 0 0" range="{_f(ar)}" '
         f'stiffness="{fl.abduction_stiffness_nm_rad:.9g}" springref="0" damping="{fl.abduction_damping_nms_rad:.9g}" '
-        f'armature="{fl.joint_armature_kgm2:.9g}"/>\n'
+        f'armature="{fl.joint_armature_kgm2:.9g}" {stop}/>\n'
         f'{i}    <joint name="{joint_name(n, "proximal")}" type="hinge" axis="0 1 0" range="{_f(pr)}" '
         f'stiffness="{k_p:.9g}" springref="0" damping="{fl.proximal_damping_nms_rad:.9g}" '
-        f'armature="{fl.joint_armature_kgm2:.9g}"/>\n'
+        f'armature="{fl.joint_armature_kgm2:.9g}" {stop}/>\n'
         f'{i}    <geom name="{n}_proximal" type="capsule" fromto="0 0 0 0 0 {L1:.9g}" '
         f'size="{ln.proximal_radius_m:.9g}" mass="{ln.proximal_mass_kg:.9g}" {pad_attrs}/>\n'
         f'{i}    <body name="{n}_distal_link" pos="0 0 {L1:.9g}">\n'
         f'{i}      <joint name="{joint_name(n, "distal")}" type="hinge" axis="0 1 0" range="{_f(dr)}" '
         f'stiffness="{k_d:.9g}" springref="0" damping="{fl.distal_damping_nms_rad:.9g}" '
-        f'armature="{fl.joint_armature_kgm2:.9g}"/>\n'
+        f'armature="{fl.joint_armature_kgm2:.9g}" {stop}/>\n'
         f'{i}      <geom name="{pad_name(n)}" type="capsule" fromto="0 0 0 0 0 {L2 - r_tip:.9g}" '
         f'size="{r_tip:.9g}" mass="{ln.distal_mass_kg:.9g}" {pad_attrs}/>\n'
         f'{i}      <site name="{tip_site_name(n)}" pos="0 0 {L2 - r_tip:.9g}" size="{r_tip:.9g}"/>\n'

@@ -421,31 +421,38 @@ MODE_TABLE_STEPS = {"rot_x": math.radians(10.0), "rot_z": math.radians(10.0), "t
 
 
 def mode_table(obj: str = "cube", seeds: int = 3, steps: int = 3, units: str | None = None,
-               noise_m: float = 0.001, noise_rad: float = 0.02) -> list[dict]:
+               noise_m: float = 0.001, noise_rad: float = 0.02, physics_path: str | Path | None = None) -> list[dict]:
     """What each mode achieves on the twin: for every mode and sign, ``steps`` actions of MODE_TABLE_STEPS from a
     settled grasp, ``seeds`` start poses (seeded noise of ``noise_m`` / ``noise_rad`` per axis); the achieved motion
     of each action from the simulated object pose (rotation vector about the mode's hand axis, or the bounding-box
     centre's shift along it), as a fraction of the planned step. One row per mode and sign: planned step, fraction
-    mean / sd / min over the actions, motion off the mode's axis (mm, mean) and drops."""
+    mean / sd / min over the actions, motion off the mode's axis (mm, mean) and drops. For rot_x also ``kept``: after
+    the last push fingers 3 and 4 are moved clear (as the next rot_z, trans_z or regrasp does first) and the roll
+    left then, as a fraction of the roll the pushes achieved (mean over the seeds; 1 = nothing unrolled), and the
+    whole run's roll (pushes then withdrawal) as a fraction of everything planned, ``net``.
+    ``physics_path``: another physics parameter file (default hand/worlds/physics_params.toml)."""
     import dataclasses
 
     from hand.modelq.executor import ModelQ
+    from hand.modelq.gaits import CLEAR, plan_posture
     from hand.modelq.modes import MODE_AXIS, ModeAction
 
     model = load_model(obj, units=units)
-    base = load_physics_params()
+    base = load_physics_params(physics_path)
     physics = dataclasses.replace(base, start=dataclasses.replace(base.start, pose_noise_m=noise_m,
                                                                   pose_noise_rad=noise_rad))
     rows = []
     for mode, step in MODE_TABLE_STEPS.items():
         axis = MODE_AXIS[mode]
         for sign in (1.0, -1.0):
-            fractions, off_axis, drops = [], [], 0
+            fractions, off_axis, drops, kept, net = [], [], 0, [], []
             for seed in range(seeds):
                 world = PhysicsWorld(model, seed=seed, physics=physics)
                 hand = ModelQ(world, world.description, settle=False)
                 hand.grasp()
                 world.advance(0.5)
+                R_start = world.object_pose()[:3, :3]
+                planned_total = 0.0
                 for _ in range(steps):
                     T0 = world.object_pose()
                     c0 = T0[:3, :3] @ world.body.bbox_centre_m + T0[:3, 3]
@@ -464,12 +471,26 @@ def mode_table(obj: str = "cube", seeds: int = 3, steps: int = 3, units: str | N
                         off = float(np.linalg.norm(np.delete(dc, axis)))
                     fractions.append(float(achieved) / result.planned if abs(result.planned) > 1e-12 else math.nan)
                     off_axis.append(off * 1e3)
+                    planned_total += result.planned
+                else:
+                    if mode == "rot_x" and abs(planned_total) > 1e-12:
+                        pushed = Rotation.from_matrix(world.object_pose()[:3, :3] @ R_start.T).as_rotvec()[axis]
+                        hand.execute(plan_posture(hand.state, world.description.gait, "fingers 3+4 clear",
+                                                  finger_3=CLEAR, finger_4=CLEAR, push_finger=None, push_used_m=0.0),
+                                     "release", 0.0)
+                        world.advance(0.3)
+                        left = Rotation.from_matrix(world.object_pose()[:3, :3] @ R_start.T).as_rotvec()[axis]
+                        if abs(pushed) > 1e-9:
+                            kept.append(float(left / pushed))
+                        net.append(float(left / planned_total))
             f = np.array(fractions, float)
             rows.append({"object": obj, "mode": mode, "planned": sign * step, "n": int(f.size),
                          "mean": float(np.nanmean(f)) if f.size else math.nan,
                          "sd": float(np.nanstd(f)) if f.size else math.nan,
                          "min": float(np.nanmin(f)) if f.size else math.nan,
-                         "off_axis_mm": float(np.mean(off_axis)) if off_axis else math.nan, "drops": drops})
+                         "off_axis_mm": float(np.mean(off_axis)) if off_axis else math.nan, "drops": drops,
+                         "kept": float(np.mean(kept)) if kept else math.nan,
+                         "net": float(np.mean(net)) if net else math.nan})
     return rows
 
 
@@ -484,17 +505,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", action="store_true", help="the mode table: each mode's achieved fraction of its step")
     p.add_argument("--seeds", type=int, default=3, help="start poses of the mode table (default 3)")
     p.add_argument("--steps", type=int, default=3, help="actions per mode, sign and seed (default 3)")
+    p.add_argument("--physics", default=None, help="physics parameter file (default: hand/worlds/physics_params.toml)")
     args = p.parse_args(argv)
     if args.modes:
         if args.seeds < 1 or args.steps < 1:
             raise InputError(f"--seeds {args.seeds} and --steps {args.steps} must be at least 1")
+        if args.physics is not None and not Path(args.physics).is_file():
+            raise InputError(f"--physics {args.physics}: no such file; give a physics parameter file (TOML)")
         print("| object | mode | planned step | achieved / planned: mean | sd | min | actions | off-axis motion (mm) "
-              "| drops |\n|---|---|---|---|---|---|---|---|---|")
-        for r in mode_table(args.object, args.seeds, args.steps, args.units):
+              "| drops | rot_x kept after withdrawal | net |\n|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in mode_table(args.object, args.seeds, args.steps, args.units, physics_path=args.physics):
             unit = f"{math.degrees(r['planned']):+.0f} deg" if r["mode"].startswith("rot") else \
                 f"{r['planned'] * 1e3:+.0f} mm"
+            extra = f"{r['kept']:.2f} | {r['net']:.2f}" if r["mode"] == "rot_x" else " | "
             print(f"| {r['object']} | {r['mode']} | {unit} | {r['mean']:.2f} | {r['sd']:.2f} | {r['min']:.2f} | "
-                  f"{r['n']} | {r['off_axis_mm']:.1f} | {r['drops']} |", flush=True)
+                  f"{r['n']} | {r['off_axis_mm']:.1f} | {r['drops']} | {extra} |", flush=True)
         return 0
     if not args.bench:
         p.print_help()
