@@ -642,7 +642,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
 
     old = {sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)}
     ended_by, error, results = None, None, []
-    backend = bus = modelq_hand = stream = source = cpu_s = None
+    backend = bus = modelq_hand = stream = source = cpu_s = loop = None
     port = args.port
     report = None
     goal_log: list[dict] = []
@@ -806,8 +806,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
             s["hand"]["emulated_servos"] = {i: {"torque": bool(sv.torque), "position_ticks": float(sv.position),
                                                 "goal_ticks": int(sv.get(_goal_register()))}
                                             for i, sv in world.bus.servos.items()}
-        s["realtime"] = realtime_figures(stats, camera, source_ages(source), bus, cpu_s, wall,
-                                         render_cpu[0])
+        s["realtime"] = realtime_figures(stats, camera, decision_ages(loop), bus, cpu_s, wall, render_cpu[0],
+                                         source_ages(source))
         s["realtime"]["pace"] = pace_verdict(s["realtime"])
         title = (f"{model.name}, {tracker_kind} tracker, wall clock: {ended_by} after {len(actions)} actions, "
                  f"{wall:.1f} s")
@@ -875,7 +875,14 @@ class contextlib_suppress_signals:  # noqa: N801 -- used as a statement
 
 
 def source_ages(source) -> list[float]:
+    """The age (s) of each new estimate when the controller first read it (TimedSource), taken or not."""
     return list(source.ages) if source is not None else []
+
+
+def decision_ages(loop) -> list[float]:
+    """The age (s) of each pose a decision of ObjectControl took, when it took it (a pose read but refused, e.g.
+    one taken before the last action ended, is not in it)."""
+    return [a for control in (loop.controls if loop is not None else []) for a in control.pose_ages_s]
 
 
 def _pct(v: list[float]) -> dict | None:
@@ -907,9 +914,10 @@ def pace_verdict(rt: dict) -> dict:
 
 
 def realtime_figures(stats, camera, ages: list[float], bus, cpu_s: dict[str, float], wall: float,
-                     render_cpu_s: float) -> dict:
-    """Frames tracked per second, frames dropped (of the camera's grid), pose age at the controller (ms), bus
-    polls per second (over the run and inside the driver's waits), CPU seconds and share of a core per thread."""
+                     render_cpu_s: float, first_read_ages: list[float] | None = None) -> dict:
+    """Frames tracked per second, frames dropped (of the camera's grid), pose age at the controller's decisions
+    (ms: ``ages``, s, the poses the decisions took) and at its first read of each estimate (``first_read_ages``, s),
+    bus polls per second (over the run and inside the driver's waits), CPU seconds and share of a core per thread."""
     frames = stats.frames if stats is not None else 0
     wall_s = stats.wall_s if stats is not None and stats.wall_s > 0 else wall
     first = stats is not None and stats.frames
@@ -924,6 +932,7 @@ def realtime_figures(stats, camera, ages: list[float], bus, cpu_s: dict[str, flo
         "dropped_fraction": dropped / span if span else 0.0,
         "track_ms": _pct(stats.latencies) if stats is not None else None,
         "pose_age_ms": _pct(ages),
+        "pose_age_first_read_ms": _pct(first_read_ages or []),
         "bus_polls": len(bus.polls) if bus is not None else 0,
         "bus_polls_per_s": len(bus.polls) / wall if bus is not None and wall > 0 else 0.0,
         "bus_polls_per_s_in_motion": bus.poll_rate_in_motion() if bus is not None else None,

@@ -325,3 +325,34 @@ def test_a_dropped_object_ends_the_run_dropped():
     ctrl.dropped = lambda: len(hand.actions) >= 4
     res = ctrl.run(Tg)
     assert res.status == "dropped" and res.n_actions == 4 and "left the hand" in res.reason
+
+
+class _LaggingSource:
+    """Estimates of frames on a ``period`` s grid, each available ``latency`` s after its capture time."""
+
+    def __init__(self, clock, period, latency):
+        self.clock, self.period, self.latency = clock, period, latency
+
+    def latest(self):
+        g = math.floor((self.clock.now() - self.latency) / self.period + 1e-9) * self.period
+        return PoseSample(g, np.eye(4))
+
+
+@pytest.mark.timeout(60)
+def test_pose_ages_are_those_of_the_poses_the_decisions_took():
+    """A pose taken before the last action ended is refused and not counted; each pose a decision takes after an
+    action is ``latency`` old when it becomes available, plus at most one poll (the first, taken at the start, is
+    whatever is newest then: up to a period older)."""
+    clock = SimClock()
+    hand = _RecordingHand(clock)  # each action takes 0.1 s
+    period, latency = 0.05, 0.02  # 20 Hz frames: the newest at an action's end is up to 70 ms old
+    Tg = np.eye(4)
+    Tg[:3, :3] = R_x(0.6)
+    cfg = ObjectControlConfig(max_actions=6)
+    ctrl = ObjectControl(_LaggingSource(clock, period, latency), hand, clock, cfg)
+    res = ctrl.run(Tg)
+    assert res.n_actions >= 2
+    ages = np.array(ctrl.pose_ages_s)
+    assert len(ages) >= cfg.n_obs * (res.n_actions + 1)
+    assert latency - 1e-9 <= ages[0] <= period + latency + 1e-9
+    assert ages[1:].min() >= latency - 1e-9 and ages[1:].max() <= latency + cfg.poll_s + 1e-9, ages

@@ -111,6 +111,22 @@ def test_close_leaves_no_child_and_no_shared_memory(cube) -> None:
     cam.close()  # twice is fine
 
 
+def test_the_child_renders_every_grid_frame_and_the_reader_takes_the_newest(cube) -> None:
+    """As a camera streams: while the reader is busy the frames go on (each at its grid time), a newer one replaces
+    one not taken (dropped), and the next frame read is the newest rendered."""
+    world = _World(_pose(0.2), POSTURES[0])
+    with SimCamera(world, cube, SimClock(1.0), seed=4, realtime=True, render="process") as cam:
+        frames = cam.frames()
+        first = next(frames)
+        assert _wait_for(lambda: cam.rendered >= 6)  # five more while the reader took nothing
+        rendered = cam.rendered
+        nxt = next(frames)
+        assert nxt.index >= first.index + 4 and cam.rendered >= rendered  # the newest, not the one after first
+        assert cam.stats.dropped == nxt.index - first.index - 1 >= 3
+        assert nxt.t == pytest.approx(nxt.index / 60)
+        frames.close()
+
+
 def test_a_child_that_dies_ends_the_frames_with_an_error(cube) -> None:
     world = _World(_pose(0.0), POSTURES[0])
     cam = SimCamera(world, cube, SimClock(1.0), seed=2, realtime=True, render="process")

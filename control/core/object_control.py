@@ -257,6 +257,7 @@ class ObjectControl:
         self.source, self.hand, self.clock, self.cfg, self.costs = pose_source, hand, clock, config, costs
         self.dropped = dropped
         self.saturation = _Saturation(config.saturate_n, config.saturate_frac, config.saturate_block)
+        self.pose_ages_s: list[float] = []  # the age (clock s) of each pose a decision took, when it took it
 
     # -------------------------------------------------------------------------------------------- poses
     def _pose(self, newer_than: float) -> tuple[float, np.ndarray]:
@@ -279,6 +280,7 @@ class ObjectControl:
                 elif t_pose <= newer_than:
                     why = "no pose newer than the end of the last action"
                 else:
+                    self.pose_ages_s.append(now - t_pose)
                     return t_pose, T
             if i + 1 < max_polls and now - t0 < cfg.max_pose_age_s:
                 self.clock.wait(cfg.poll_s)

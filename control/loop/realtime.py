@@ -74,6 +74,7 @@ class RealtimeLoop:
                  source=None, frame_times_on_clock: bool = False) -> None:
         self.stream, self.hand = stream, hand
         self.first_pose_timeout_s = 60.0
+        self.controls: list[ObjectControl] = []  # one per goal run, kept for what they measured (pose_ages_s)
         self.clock = clock if clock is not None else WallClock()
         self.source = source if source is not None else StreamPoseSource(stream, T_cam_hand, self.clock,
                                                                          frame_times_on_clock)
@@ -109,7 +110,9 @@ class RealtimeLoop:
             if on_start is not None:
                 on_start()
             for k, T_goal in enumerate(goals):
-                res = ObjectControl(self.source, self.hand, self.clock, config, costs).run(np.asarray(T_goal, float))
+                control = ObjectControl(self.source, self.hand, self.clock, config, costs)
+                self.controls.append(control)
+                res = control.run(np.asarray(T_goal, float))
                 results.append(res)
                 if on_goal is not None:
                     on_goal(k, res)
