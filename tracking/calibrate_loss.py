@@ -13,11 +13,12 @@ it (heavy occlusion). Per frame, pose hypotheses are drawn and labelled by their
   over the palm, a finger or the box, or pull it back: then it is labelled correct);
 - neighbour locks: started on the neighbouring box and measured three times, so that ICP settles on its face.
 
-Seeds of the three splits differ (train, validation, test). A small verifier (tracking.runtime.confidence) is
-fitted on train, its threshold chosen on validation for recall >= 95 % of wrong poses at <= 1 % false alarms on
-correct ones, and both rates are reported on test. Features of each scene seed are cached under ``--out`` (a
-rerun resumes). ``--install`` writes the detector beside the model's card (``loss_detector.json``), where the
-tracker finds it.
+Seeds of the three splits differ (train 1000-1127, validation 2000-2035, test 3000-3035). A small verifier
+(tracking.runtime.confidence) is fitted on train, its threshold chosen on validation for recall >= 95 % of
+wrong poses at <= 1 % false alarms on correct ones, and both rates are reported on test. Each scene seed's
+frames and poses are cached under ``--out`` (``<split>_<seed>_poses.npz``: a rerun resumes, and new features
+are computed from the cache without rerunning the tracker's steps). ``--install`` writes the detector beside
+the model's card (``loss_detector.json``), where the tracker finds it.
 """
 
 from __future__ import annotations
@@ -38,22 +39,21 @@ from synth_data.scene import clutter
 from synth_data.scene.hand_scene import make_setup, render_frame
 from synth_data.scene.motion import SequenceConfig
 from synth_data.sensor.d415 import noisy_depth
+from synth_data.sensor.intrinsics import Intrinsics
 from tracking.runtime.confidence import (
     COLOUR_FEATURES,
     DETECTOR_NAME,
     FEATURES,
     FORMAT,
     ConfidenceConfig,
-    colour_features,
     fit_verifier,
     is_off_label,
     mlp_forward,
     pose_error,
-    pose_features,
+    pose_frame_features,
     shape_symmetries,
 )
 from tracking.runtime.frame import Frame
-from tracking.runtime.icp import facing_points
 from tracking.runtime.tracker import Tracker, TrackerConfig
 
 KINDS = ("correct", "correct_measured", "wrong", "wrong_measured", "neighbour_lock")
@@ -63,9 +63,9 @@ KINDS = ("correct", "correct_measured", "wrong", "wrong_measured", "neighbour_lo
 class CalibrationConfig:
     """What the synthetic calibration draws (metres, degrees) and its targets."""
 
-    train_seeds: tuple[int, int] = (1000, 1032)  # [first, end) scene seeds of each split
-    val_seeds: tuple[int, int] = (2000, 2012)
-    test_seeds: tuple[int, int] = (3000, 3012)
+    train_seeds: tuple[int, int] = (1000, 1128)  # [first, end) scene seeds of each split
+    val_seeds: tuple[int, int] = (2000, 2036)
+    test_seeds: tuple[int, int] = (3000, 3036)
     frames_per_seed: int = 4
     neighbour_prob: float = 0.7
     occluder_prob: float = 0.35
@@ -186,56 +186,89 @@ def hypotheses(tracker: Tracker, frame: Frame, T_true: np.ndarray, added: dict, 
     return out
 
 
-def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: ConfidenceConfig,
-                 symmetric: bool, symmetries: np.ndarray) -> dict[str, np.ndarray]:
-    """Features, labels, errors and kinds of every hypothesis of one scene seed's frames."""
-    model = tracker.model
+def seed_poses(tracker: Tracker, seed: int, cfg: CalibrationConfig, symmetric: bool,
+               symmetries: np.ndarray) -> dict[str, np.ndarray]:
+    """Every hypothesis of one scene seed's frames, with the frames themselves: ``depth`` (F, H, W, metres) and
+    ``rgb`` (F, H, W, 3) of the F frames, ``frame`` (their indices in the sequence), and per pose ``slot`` (which
+    of the F frames), ``T`` (4x4), ``T_true``, ``off`` (the label), ``t_err_m``, ``r_err_deg`` and ``kind``
+    (index into KINDS). Features are computed from these by features_of, so a new feature needs no rerun of the
+    tracker's steps."""
     seq = SequenceConfig(n_frames=600)
-    setup = make_setup(model, seq, seed)
+    setup = make_setup(tracker.model, seq, seed)
     rng = np.random.default_rng([seed, 77])
     tracker.intrinsics = seq.intrinsics
-    feats, labels, t_errs, r_errs, kinds, frames = [], [], [], [], [], []
-    for k in np.sort(rng.choice(seq.n_frames, cfg.frames_per_seed, replace=False)):
+    depths, rgbs, ids = [], [], []
+    slots, poses, truths, labels, t_errs, r_errs, kinds = [], [], [], [], [], [], []
+    for slot, k in enumerate(np.sort(rng.choice(seq.n_frames, cfg.frames_per_seed, replace=False))):
         raw = render_frame(setup, int(k))
         scene, added = add_clutter(raw, setup, rng, cfg)
         frame = Frame(int(k), k / seq.fps_hz, scene["rgb"], scene["depth"], seq.intrinsics)
         T_true = raw["T_cam_obj"]
+        depths.append(frame.depth.astype(np.float32))
+        rgbs.append(frame.rgb)
+        ids.append(int(k))
         for kind, T in hypotheses(tracker, frame, T_true, added, rng, cfg):
-            pts, _ = facing_points(tracker.points, tracker.normals, T)
             t_err, r_err = pose_error(T, T_true, tracker.centre, symmetric, symmetries)
-            f = pose_features(pts, frame.depth, seq.intrinsics, ccfg)
-            if cfg.colour:
-                f = np.concatenate([f, colour_features(model, T, frame, seq.intrinsics, tracker.light, ccfg)])
-            feats.append(f)
+            slots.append(slot)
+            poses.append(T)
+            truths.append(T_true)
             labels.append(is_off_label(t_err, r_err, cfg.off_m, cfg.off_deg))
             t_errs.append(t_err)
             r_errs.append(r_err)
             kinds.append(KINDS.index(kind))
-            frames.append(int(k))
-    return {"features": np.array(feats), "off": np.array(labels), "t_err_m": np.array(t_errs),
-            "r_err_deg": np.array(r_errs), "kind": np.array(kinds), "frame": np.array(frames)}
+    return {"depth": np.array(depths), "rgb": np.array(rgbs), "frame_ids": np.array(ids), "slot": np.array(slots),
+            "T": np.array(poses), "T_true": np.array(truths), "off": np.array(labels), "t_err_m": np.array(t_errs),
+            "r_err_deg": np.array(r_errs), "kind": np.array(kinds),
+            "frame": np.array(ids)[np.array(slots, dtype=np.int64)]}
+
+
+def features_of(tracker: Tracker, part: dict[str, np.ndarray], ccfg: ConfidenceConfig, colour: bool,
+                intrinsics: Intrinsics | None = None) -> np.ndarray:
+    """The detector's features (FEATURES, then COLOUR_FEATURES with ``colour``) of every pose of a seed_poses
+    record, on its frames (the hand scene's intrinsics unless given)."""
+    cam = intrinsics or SequenceConfig().intrinsics
+    out = []
+    for slot, T in zip(part["slot"], part["T"], strict=True):
+        frame = Frame(0, 0.0, part["rgb"][slot], part["depth"][slot], cam)
+        out.append(pose_frame_features(tracker.model, tracker.points, tracker.normals, T, frame, cam, tracker.light,
+                                       ccfg, colour))
+    return np.array(out)
+
+
+def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: ConfidenceConfig,
+                 symmetric: bool, symmetries: np.ndarray) -> dict[str, np.ndarray]:
+    """seed_poses of one scene seed with their ``features`` (features_of)."""
+    part = seed_poses(tracker, seed, cfg, symmetric, symmetries)
+    part["features"] = features_of(tracker, part, ccfg, cfg.colour)
+    return part
 
 
 def split_samples(tracker: Tracker, seeds: tuple[int, int], cache: Path, cfg: CalibrationConfig,
                   ccfg: ConfidenceConfig, symmetric: bool, symmetries: np.ndarray,
                   name: str) -> dict[str, np.ndarray]:
-    """All samples of a split's seeds, each seed's read from ``cache`` when there (else computed and saved)."""
+    """All samples of a split's seeds: each seed's poses and frames read from ``cache`` when there (else drawn
+    and saved, compressed), their features computed now."""
     parts = []
     for i, seed in enumerate(range(*seeds)):
-        path = cache / f"{name}_{seed}.npz"
+        path = cache / f"{name}_{seed}_poses.npz"
         t0 = time.perf_counter()
         if path.is_file():
             with np.load(path) as z:
                 part = {k: z[k] for k in z.files}
             how = "cached"
         else:
-            part = seed_samples(tracker, seed, cfg, ccfg, symmetric, symmetries)
-            atomic_write(path, lambda p, part=part: np.savez(p, **part))  # the temporary's name ends in .npz
+            part = seed_poses(tracker, seed, cfg, symmetric, symmetries)
+            atomic_write(path, lambda p, part=part: np.savez_compressed(p, **part))  # the temporary ends in .npz
             how = f"{time.perf_counter() - t0:.1f} s"
+        t1 = time.perf_counter()
+        part["features"] = features_of(tracker, part, ccfg, cfg.colour)
+        for k in ("depth", "rgb"):  # the frames are not needed once the features are
+            part.pop(k)
         parts.append(part)
         print(f"{name}: seed {seed} ({i + 1}/{seeds[1] - seeds[0]}): {len(part['off'])} poses, "
-              f"{int(part['off'].sum())} off ({how})", flush=True)
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+              f"{int(part['off'].sum())} off ({how}; features {time.perf_counter() - t1:.1f} s)", flush=True)
+    keys = [k for k in parts[0] if k not in ("frame_ids",)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
 def rates(p: np.ndarray, off: np.ndarray, threshold: float) -> dict[str, float]:
@@ -357,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--colour", action="store_true",
                     help="also compare the object's colours (a textured object; colour registered to depth)")
     ap.add_argument("--seeds-per-split", type=int, default=None,
-                    help="scene seeds of train (val and test get half as many); default 32 / 12 / 12")
+                    help="scene seeds of train (validation and test get a quarter as many each); default 128 / 36 / 36")
     ap.add_argument("--track-seed", type=int, default=None,
                     help="instead: track this hand-scene sequence seed with and without the installed detector "
                          "and write track_<seed>.json under --out")
@@ -377,8 +410,8 @@ def main(argv: list[str] | None = None) -> int:
         n = args.seeds_per_split
         if n < 2:
             raise InputError(f"--seeds-per-split {n}: give at least 2")
-        cfg = replace(cfg, train_seeds=(1000, 1000 + n), val_seeds=(2000, 2000 + max(1, n // 2)),
-                      test_seeds=(3000, 3000 + max(1, n // 2)))
+        cfg = replace(cfg, train_seeds=(1000, 1000 + n), val_seeds=(2000, 2000 + max(1, n // 4)),
+                      test_seeds=(3000, 3000 + max(1, n // 4)))
     record = calibrate(model_dir, Path(args.out), cfg, ConfidenceConfig())
     for split in ("train", "validation", "test"):
         r = record[split]

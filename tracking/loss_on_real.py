@@ -28,17 +28,22 @@ from scipy.spatial import cKDTree
 from qgait.errors import InputError, run_cli
 from qgait.io import write_json
 from synth_data.objects.mesh import load_model
+from synth_data.renderer.raycast import Light
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.calibrate_loss import CalibrationConfig, rates, rotate_about
 from tracking.realfit import read_visp_camera, read_visp_depth
 from tracking.runtime.confidence import (
     DETECTOR_NAME,
+    crop_features,
     detector_from_record,
     is_off_label,
+    normal_features,
     pose_error,
     pose_features,
+    pose_frame_features,
     shape_symmetries,
 )
+from tracking.runtime.frame import Frame
 from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 from tracking.runtime.registration import RegistrationConfig, Workspace, register
 
@@ -69,11 +74,13 @@ def icp_near(T: np.ndarray, depth: np.ndarray, cam: Intrinsics, pts: np.ndarray,
     return result.T_cam_obj if result.converged else T
 
 
-def feature_cost(pts: np.ndarray, nrm: np.ndarray, poses: list[np.ndarray], depth: np.ndarray, cam: Intrinsics,
+def feature_cost(model, pts: np.ndarray, nrm: np.ndarray, poses: list[np.ndarray], frame: Frame, cam: Intrinsics,
                  det, repeats: int = 100) -> dict[str, float]:
-    """Milliseconds per call of what the tracker adds per frame (facing points, features, the verifier) and of
-    the depth agreement it already computes, on one frame at the given poses (the ratio is the load-proof
-    figure)."""
+    """Milliseconds per call of what the tracker adds per frame (the detector: its features and the verifier;
+    and each feature group alone) and of the depth agreement it already computes, on one frame at the given
+    poses (the ratio is the load-proof figure)."""
+    light = Light()
+
     def per_call(fn) -> float:
         t0 = time.perf_counter()
         for _ in range(repeats):
@@ -81,9 +88,16 @@ def feature_cost(pts: np.ndarray, nrm: np.ndarray, poses: list[np.ndarray], dept
                 fn(T)
         return (time.perf_counter() - t0) / (repeats * len(poses)) * 1e3
 
-    detector = per_call(lambda T: det.p_off(pose_features(facing_points(pts, nrm, T)[0], depth, cam, det.cfg)))
-    agreement = per_call(lambda T: depth_agreement(facing_points(pts, nrm, T)[0], depth, cam))
-    return {"detector": detector, "depth_agreement": agreement, "ratio": detector / agreement}
+    def normals(T: np.ndarray) -> list[float]:
+        return normal_features(*facing_points(pts, nrm, T), frame.depth, cam, det.cfg)
+
+    detector = per_call(lambda T: det.p_off(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg)))
+    agreement = per_call(lambda T: depth_agreement(facing_points(pts, nrm, T)[0], frame.depth, cam))
+    return {"detector": detector, "depth_agreement": agreement, "ratio": detector / agreement,
+            "sample_features": per_call(lambda T: pose_features(facing_points(pts, nrm, T)[0], frame.depth, cam,
+                                                                det.cfg)),
+            "normal_features": per_call(normals),
+            "crop_features": per_call(lambda T: crop_features(model, T, frame, cam, light, det.cfg))}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,10 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     centre = model.bounding_sphere[0]
     syms = shape_symmetries(pts, centre)
     cfg = CalibrationConfig()
+    light = Light()
     feats, offs, kinds, agrees, refs = [], [], [], [], []
     for i, path in enumerate(files):
         depth = read_visp_depth(path)
         cam = read_visp_camera(frames_dir / "cube_depth.xml", depth.shape[1], depth.shape[0])
+        frame = Frame(i, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, cam)  # colour not registered: unused
         T_ref, agreement = fit_reference(depth, cam, pts, nrm, i)
         refs.append({"frame": path.name, "T_cam_obj": T_ref.tolist(), "agreement": agreement})
         rng = np.random.default_rng([i, 5])
@@ -135,13 +151,13 @@ def main(argv: list[str] | None = None) -> int:
         for kind, T in hyps:
             facing, _ = facing_points(pts, nrm, T)
             t_err, r_err = pose_error(T, T_ref, centre, False, syms)
-            feats.append(pose_features(facing, depth, cam, det.cfg))
+            feats.append(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg))
             offs.append(is_off_label(t_err, r_err, cfg.off_m, cfg.off_deg))
             kinds.append(kind)
             agrees.append(depth_agreement(facing, depth, cam))
         print(f"{path.name}: reference agreement {agreement:.2f}, {len(hyps)} hypotheses", flush=True)
     off, kinds_a = np.array(offs), np.array(kinds)
-    cost = feature_cost(pts, nrm, [np.array(r["T_cam_obj"]) for r in refs], depth, cam, det)
+    cost = feature_cost(model, pts, nrm, [np.array(r["T_cam_obj"]) for r in refs], frame, cam, det)
     p = np.asarray(det.p_off(np.array(feats)))
     report = {
         "frames": str(frames_dir), "detector": str(det_path), "detector_object": det.record.get("object"),
@@ -161,8 +177,9 @@ def main(argv: list[str] | None = None) -> int:
         r = report[name]
         print(f"{name}: precision {r['precision']:.3f}, recall {r['recall']:.3f} ({r['n_off']} off), "
               f"false alarms {r['false_alarm']:.3f} ({r['n_correct']} correct)")
-    print(f"cost: detector {cost['detector']:.3f} ms per frame, depth agreement {cost['depth_agreement']:.3f} ms "
-          f"(ratio {cost['ratio']:.2f})")
+    print(f"cost: detector {cost['detector']:.3f} ms per frame (sample features {cost['sample_features']:.3f}, "
+          f"normals {cost['normal_features']:.3f}, crop {cost['crop_features']:.3f}), depth agreement "
+          f"{cost['depth_agreement']:.3f} ms (ratio {cost['ratio']:.2f})")
     return 0
 
 
