@@ -29,6 +29,7 @@ from synth_data.sensor.intrinsics import Intrinsics
 from tracking.calibrate_loss import CalibrationConfig, seed_samples
 from tracking.runtime.confidence import (
     COLOUR_FEATURES,
+    CROP_FEATURES,
     DETECTOR_NAME,
     FEATURES,
     SAMPLE_FEATURES,
@@ -335,3 +336,22 @@ def test_a_detector_calibrated_with_colour_reads_the_colour_features(record, tra
                        CAM, tracker_model.light)
     assert f.shape == (len(FEATURES) + extra,)
     assert det.p_off(f) == pytest.approx(tracker_model.loss_detector.p_off(f[:len(FEATURES)]))
+
+
+@needs_detector
+def test_a_detector_calibrated_with_the_crop_reads_the_crop_features(record, tracker_model, scene):
+    """A record over FEATURES + CROP_FEATURES loads as a crop detector (the tracker then renders the pose), and
+    the features it is given have one value per name; the features it shares with the installed one agree."""
+    extra = len(CROP_FEATURES)
+    rec = {**record, "features": list(FEATURES + CROP_FEATURES), "mean": record["mean"] + [0.0] * extra,
+           "scale": record["scale"] + [1.0] * extra, "w1": record["w1"] + [[0.0] * len(record["b1"])] * extra}
+    det = detector_from_record(rec)
+    assert det.crop and not det.colour and not tracker_model.loss_detector.crop
+    frame = make_frame(tracker_model, scene, cube_pose(), 0)
+    args = (tracker_model.model, tracker_model.points, tracker_model.normals, cube_pose(), frame, CAM,
+            tracker_model.light)
+    f = frame_features(det, *args)
+    assert f.shape == (len(FEATURES) + extra,)
+    assert np.array_equal(f[:len(FEATURES)], frame_features(tracker_model.loss_detector, *args))
+    with pytest.raises(InputError, match="recalibrate"):
+        detector_from_record({**rec, "features": list(CROP_FEATURES + FEATURES)})

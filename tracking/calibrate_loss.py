@@ -42,6 +42,7 @@ from synth_data.sensor.d415 import noisy_depth
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.runtime.confidence import (
     COLOUR_FEATURES,
+    CROP_FEATURES,
     DETECTOR_NAME,
     FEATURES,
     FORMAT,
@@ -69,6 +70,10 @@ class CalibrationConfig:
     frames_per_seed: int = 4
     neighbour_prob: float = 0.7
     occluder_prob: float = 0.35
+    support_seeds: tuple[tuple[int, int], ...] = ((1500, 1524), (2500, 2508), (3500, 3508))  # further seeds of
+    # train, validation and test whose frames all have the object resting on a large surface (a slab flush
+    # with one of its sides, as a table under it), with probability support_prob
+    support_prob: float = 1.0
     correct_per_frame: int = 4
     correct_measured_per_frame: int = 6
     wrong_per_frame: int = 4
@@ -82,6 +87,7 @@ class CalibrationConfig:
     off_deg: float = 20.0
     target_recall: float = 0.95
     max_false_alarm: float = 0.01
+    crop: bool = False  # also the CROP_FEATURES (a rendering of the object per pose)
     colour: bool = False  # also the COLOUR_FEATURES (a textured object, colour registered to depth)
     hidden: int = 16  # units of the verifier's hidden layer
     l2: float = 1e-3
@@ -110,14 +116,39 @@ def _box(rng: np.random.Generator) -> tuple[object, np.ndarray]:
     return clutter._solid("neighbour_box", trimesh.creation.box(extents=extents), rng.uniform(0.1, 0.9, 3)), extents
 
 
-def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationConfig) -> tuple[dict, dict]:
+def _support(T: np.ndarray, c: np.ndarray, model, rng: np.random.Generator) -> tuple[object, np.ndarray] | None:
+    """A 30 x 30 x 1 cm slab flush (0-2 mm gap) against the side of the object (at pose T, centre c, camera
+    frame) along one of its model axes that points away from the camera (as a table under an object seen from
+    above): (slab model, pose), or None when no axis does."""
+    import trimesh
+
+    ray = c / np.linalg.norm(c)
+    axes = [s * T[:3, i] for i in range(3) for s in (1.0, -1.0)]
+    ok = [d for d in axes if 0.05 < d @ ray < 0.8]
+    if not ok:
+        return None
+    d = ok[int(rng.integers(len(ok)))]
+    reach = float(np.max((model.vertices @ T[:3, :3].T + T[:3, 3] - c) @ d))  # the object's extent along d
+    slab = clutter._solid("support_slab", trimesh.creation.box(extents=(0.3, 0.3, 0.01)), rng.uniform(0.1, 0.9, 3))
+    Ts = np.eye(4)
+    z = d
+    x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    Ts[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    Ts[:3, 3] = c + d * (reach + rng.uniform(0.0, 0.002) + 0.005)
+    return slab, Ts
+
+
+def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationConfig,
+                support: bool = False) -> tuple[dict, dict]:
     """The frame with, by chance, a neighbouring box beside the object and extra fingers over it (z-buffered
-    into the sensor's depth and colour, the new parts through the D415 model); returns it and what was added."""
+    into the sensor's depth and colour, the new parts through the D415 model), and with ``support`` a slab under
+    it (_support); returns it and what was added."""
     cam, model = setup.cfg.intrinsics, setup.model
     T = frame["T_cam_obj"]
     centre_obj, radius = model.bounding_sphere
     c = T[:3, :3] @ centre_obj + T[:3, 3]
-    models, poses, added = [], [], {"neighbour": None, "occluders": 0}
+    models, poses, added = [], [], {"neighbour": None, "occluders": 0, "support": None}
     if rng.random() < cfg.neighbour_prob:
         box, extents = _box(rng)
         ray = c / np.linalg.norm(c)
@@ -130,6 +161,12 @@ def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationCo
         models.append(box)
         poses.append(Tb)
         added["neighbour"] = (Tb, extents)
+    if support and rng.random() < cfg.support_prob:
+        slab = _support(T, c, model, rng)
+        if slab is not None:
+            models.append(slab[0])
+            poses.append(slab[1])
+            added["support"] = slab[1]
     if rng.random() < cfg.occluder_prob:
         for _ in range(int(rng.integers(1, 4))):
             toward = -c / np.linalg.norm(c) + 0.6 * _unit(rng)
@@ -187,7 +224,7 @@ def hypotheses(tracker: Tracker, frame: Frame, T_true: np.ndarray, added: dict, 
 
 
 def seed_poses(tracker: Tracker, seed: int, cfg: CalibrationConfig, symmetric: bool,
-               symmetries: np.ndarray) -> dict[str, np.ndarray]:
+               symmetries: np.ndarray, support: bool = False) -> dict[str, np.ndarray]:
     """Every hypothesis of one scene seed's frames, with the frames themselves: ``depth`` (F, H, W, metres) and
     ``rgb`` (F, H, W, 3) of the F frames, ``frame`` (their indices in the sequence), and per pose ``slot`` (which
     of the F frames), ``T`` (4x4), ``T_true``, ``off`` (the label), ``t_err_m``, ``r_err_deg`` and ``kind``
@@ -201,7 +238,7 @@ def seed_poses(tracker: Tracker, seed: int, cfg: CalibrationConfig, symmetric: b
     slots, poses, truths, labels, t_errs, r_errs, kinds = [], [], [], [], [], [], []
     for slot, k in enumerate(np.sort(rng.choice(seq.n_frames, cfg.frames_per_seed, replace=False))):
         raw = render_frame(setup, int(k))
-        scene, added = add_clutter(raw, setup, rng, cfg)
+        scene, added = add_clutter(raw, setup, rng, cfg, support)
         frame = Frame(int(k), k / seq.fps_hz, scene["rgb"], scene["depth"], seq.intrinsics)
         T_true = raw["T_cam_obj"]
         depths.append(frame.depth.astype(np.float32))
@@ -223,15 +260,15 @@ def seed_poses(tracker: Tracker, seed: int, cfg: CalibrationConfig, symmetric: b
 
 
 def features_of(tracker: Tracker, part: dict[str, np.ndarray], ccfg: ConfidenceConfig, colour: bool,
-                intrinsics: Intrinsics | None = None) -> np.ndarray:
-    """The detector's features (FEATURES, then COLOUR_FEATURES with ``colour``) of every pose of a seed_poses
-    record, on its frames (the hand scene's intrinsics unless given)."""
+                intrinsics: Intrinsics | None = None, crop: bool = False) -> np.ndarray:
+    """The detector's features (FEATURES, CROP_FEATURES with ``crop``, COLOUR_FEATURES with ``colour``) of every
+    pose of a seed_poses record, on its frames (the hand scene's intrinsics unless given)."""
     cam = intrinsics or SequenceConfig().intrinsics
     out = []
     for slot, T in zip(part["slot"], part["T"], strict=True):
         frame = Frame(0, 0.0, part["rgb"][slot], part["depth"][slot], cam)
         out.append(pose_frame_features(tracker.model, tracker.points, tracker.normals, T, frame, cam, tracker.light,
-                                       ccfg, colour))
+                                       ccfg, colour, crop))
     return np.array(out)
 
 
@@ -239,17 +276,18 @@ def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: Conf
                  symmetric: bool, symmetries: np.ndarray) -> dict[str, np.ndarray]:
     """seed_poses of one scene seed with their ``features`` (features_of)."""
     part = seed_poses(tracker, seed, cfg, symmetric, symmetries)
-    part["features"] = features_of(tracker, part, ccfg, cfg.colour)
+    part["features"] = features_of(tracker, part, ccfg, cfg.colour, crop=cfg.crop)
     return part
 
 
 def split_samples(tracker: Tracker, seeds: tuple[int, int], cache: Path, cfg: CalibrationConfig,
                   ccfg: ConfidenceConfig, symmetric: bool, symmetries: np.ndarray,
-                  name: str) -> dict[str, np.ndarray]:
-    """All samples of a split's seeds: each seed's poses and frames read from ``cache`` when there (else drawn
-    and saved, compressed), their features computed now."""
+                  name: str, support_seeds: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
+    """All samples of a split's seeds (and its ``support_seeds``, the object on a slab): each seed's poses and
+    frames read from ``cache`` when there (else drawn and saved, compressed), their features computed now."""
     parts = []
-    for i, seed in enumerate(range(*seeds)):
+    todo = [(seed, False) for seed in range(*seeds)] + [(seed, True) for seed in range(*support_seeds)]
+    for i, (seed, support) in enumerate(todo):
         path = cache / f"{name}_{seed}_poses.npz"
         t0 = time.perf_counter()
         if path.is_file():
@@ -257,16 +295,17 @@ def split_samples(tracker: Tracker, seeds: tuple[int, int], cache: Path, cfg: Ca
                 part = {k: z[k] for k in z.files}
             how = "cached"
         else:
-            part = seed_poses(tracker, seed, cfg, symmetric, symmetries)
+            part = seed_poses(tracker, seed, cfg, symmetric, symmetries, support)
             atomic_write(path, lambda p, part=part: np.savez_compressed(p, **part))  # the temporary ends in .npz
             how = f"{time.perf_counter() - t0:.1f} s"
         t1 = time.perf_counter()
-        part["features"] = features_of(tracker, part, ccfg, cfg.colour)
+        part["features"] = features_of(tracker, part, ccfg, cfg.colour, crop=cfg.crop)
         for k in ("depth", "rgb"):  # the frames are not needed once the features are
             part.pop(k)
         parts.append(part)
-        print(f"{name}: seed {seed} ({i + 1}/{seeds[1] - seeds[0]}): {len(part['off'])} poses, "
-              f"{int(part['off'].sum())} off ({how}; features {time.perf_counter() - t1:.1f} s)", flush=True)
+        print(f"{name}: seed {seed}{' (on a slab)' if support else ''} ({i + 1}/{len(todo)}): "
+              f"{len(part['off'])} poses, {int(part['off'].sum())} off ({how}; "
+              f"features {time.perf_counter() - t1:.1f} s)", flush=True)
     keys = [k for k in parts[0] if k not in ("frame_ids",)]
     return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
@@ -318,8 +357,10 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
     symmetric = bool(tracker.model.symmetric)
     symmetries = shape_symmetries(tracker.points, tracker.centre)
     out.mkdir(parents=True, exist_ok=True)
-    splits = {name: split_samples(tracker, seeds, out, cfg, ccfg, symmetric, symmetries, name)
-              for name, seeds in (("train", cfg.train_seeds), ("val", cfg.val_seeds), ("test", cfg.test_seeds))}
+    splits = {name: split_samples(tracker, seeds, out, cfg, ccfg, symmetric, symmetries, name, support)
+              for name, seeds, support in zip(("train", "val", "test"), (cfg.train_seeds, cfg.val_seeds,
+                                                                          cfg.test_seeds), cfg.support_seeds,
+                                              strict=True)}
     tr = splits["train"]
     n_off, n_ok = int(tr["off"].sum()), int((~tr["off"]).sum())
     if n_off == 0 or n_ok == 0:
@@ -335,7 +376,7 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
     threshold = choose_threshold(prob(splits["val"]), splits["val"]["off"], cfg)
     record = {
         "format": FORMAT, "object": tracker.tm.card.get("object"), "mesh_sha256": tracker.model.sha256,
-        "features": list(FEATURES + (COLOUR_FEATURES if cfg.colour else ())),
+        "features": list(FEATURES + (CROP_FEATURES if cfg.crop else ()) + (COLOUR_FEATURES if cfg.colour else ())),
         "mean": mean.tolist(), "scale": scale.tolist(), "w1": params[0].tolist(),
         "b1": params[1].tolist(), "w2": params[2].tolist(), "b2": params[3], "threshold": threshold,
         "config": asdict(ccfg),
@@ -344,7 +385,7 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
                   "rotation_of": "the nearest of the poses the shape cannot tell apart (shape_symmetries)",
                   "translation_of": "the object's centre (bounding sphere)"},
         "tracker_samples": tracker.cfg.samples,
-        "calibration": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+        "calibration": {k: (np.asarray(v).tolist() if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "train": rates(prob(tr), tr["off"], threshold),
         "validation": rates(prob(splits["val"]), splits["val"]["off"], threshold),
         "test": rates(prob(splits["test"]), splits["test"]["off"], threshold),
@@ -389,6 +430,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--install", action="store_true", help="also write loss_detector.json into the model folder")
     ap.add_argument("--colour", action="store_true",
                     help="also compare the object's colours (a textured object; colour registered to depth)")
+    ap.add_argument("--crop", action="store_true",
+                    help="also compare the object rendered at the pose with the depth crop (CROP_FEATURES)")
     ap.add_argument("--seeds-per-split", type=int, default=None,
                     help="scene seeds of train (validation and test get a quarter as many each); default 128 / 36 / 36")
     ap.add_argument("--track-seed", type=int, default=None,
@@ -398,14 +441,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     model_dir = Path(args.model)
     if args.track_seed is not None:
-        used = [range(*r) for r in (CalibrationConfig().train_seeds, CalibrationConfig().val_seeds,
-                                    CalibrationConfig().test_seeds)]
+        c = CalibrationConfig()
+        used = [range(*r) for r in (c.train_seeds, c.val_seeds, c.test_seeds) + c.support_seeds]
         if any(args.track_seed in r for r in used):
             raise InputError(f"--track-seed {args.track_seed}: a calibration seed; give one outside them")
         write_json(Path(args.out) / f"track_{args.track_seed}.json",
                    track_sequence(model_dir, args.track_seed, args.track_frames))
         return 0
-    cfg = CalibrationConfig(colour=args.colour)
+    cfg = CalibrationConfig(colour=args.colour, crop=args.crop)
     if args.seeds_per_split is not None:
         n = args.seeds_per_split
         if n < 2:

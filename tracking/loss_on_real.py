@@ -11,7 +11,8 @@ or pulls them back); each is labelled by its distance to the reference, to the n
 symmetric poses (a cube's 24). The detector (a model folder's ``loss_detector.json``) is run on every
 hypothesis with the real object's own surface samples; the detector's recorded mesh need not be this object's
 (it is reported). The depth-agreement rule the tracker had before (agreement < 0.2: off) is scored beside it.
-Writes ``report.json`` under ``--out`` and prints one line per frame.
+Writes ``report.json`` (and every hypothesis's features, label and kind in ``features.npz``) under ``--out``
+and prints one line per frame.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from qgait.errors import InputError, run_cli
-from qgait.io import write_json
+from qgait.io import atomic_write, write_json
 from synth_data.objects.mesh import load_model
 from synth_data.renderer.raycast import Light
 from synth_data.sensor.intrinsics import Intrinsics
@@ -91,13 +92,15 @@ def feature_cost(model, pts: np.ndarray, nrm: np.ndarray, poses: list[np.ndarray
     def normals(T: np.ndarray) -> list[float]:
         return normal_features(*facing_points(pts, nrm, T), frame.depth, cam, det.cfg)
 
-    detector = per_call(lambda T: det.p_off(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg)))
+    detector = per_call(lambda T: det.p_off(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg,
+                                                                crop=det.crop)))
     agreement = per_call(lambda T: depth_agreement(facing_points(pts, nrm, T)[0], frame.depth, cam))
     return {"detector": detector, "depth_agreement": agreement, "ratio": detector / agreement,
             "sample_features": per_call(lambda T: pose_features(facing_points(pts, nrm, T)[0], frame.depth, cam,
                                                                 det.cfg)),
             "normal_features": per_call(normals),
-            "crop_features": per_call(lambda T: crop_features(model, T, frame, cam, light, det.cfg))}
+            "crop_features": per_call(lambda T: crop_features(model, T, frame, cam, light, det.cfg)) if det.crop
+            else 0.0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         for kind, T in hyps:
             facing, _ = facing_points(pts, nrm, T)
             t_err, r_err = pose_error(T, T_ref, centre, False, syms)
-            feats.append(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg))
+            feats.append(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg, crop=det.crop))
             offs.append(is_off_label(t_err, r_err, cfg.off_m, cfg.off_deg))
             kinds.append(kind)
             agrees.append(depth_agreement(facing, depth, cam))
@@ -173,12 +176,14 @@ def main(argv: list[str] | None = None) -> int:
     }
     out = Path(args.out)
     write_json(out / "report.json", report)
+    atomic_write(out / "features.npz", lambda f: np.savez(f, features=np.array(feats), off=off, kind=kinds_a,
+                                                          names=np.array(det.record["features"])))
     for name in ("detector_rates", "depth_agreement_below_0.2"):
         r = report[name]
         print(f"{name}: precision {r['precision']:.3f}, recall {r['recall']:.3f} ({r['n_off']} off), "
               f"false alarms {r['false_alarm']:.3f} ({r['n_correct']} correct)")
     print(f"cost: detector {cost['detector']:.3f} ms per frame (sample features {cost['sample_features']:.3f}, "
-          f"normals {cost['normal_features']:.3f}, crop {cost['crop_features']:.3f}), depth agreement "
+          f"normals {cost['normal_features']:.3f}, crop {cost['crop_features']:.3f} (0: not read)), depth agreement "
           f"{cost['depth_agreement']:.3f} ms (ratio {cost['ratio']:.2f})")
     return 0
 

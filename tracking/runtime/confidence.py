@@ -61,7 +61,9 @@ NORMAL_FEATURES = ("normal_valid", "normal_median", "normal_over_15", "normal_ov
 CROP_FEATURES = ("edge_within_1", "edge_within_3", "edge_distance", "crop_agree", "crop_continues", "crop_iou",
                  "crop_front")
 """crop_features: the object rendered at the pose in the tracker's crop against the observed depth crop."""
-FEATURES = SAMPLE_FEATURES + NORMAL_FEATURES + CROP_FEATURES
+FEATURES = SAMPLE_FEATURES + NORMAL_FEATURES
+"""What every detector reads; one calibrated with --crop reads CROP_FEATURES after them, with --colour
+COLOUR_FEATURES last."""
 COLOUR_FEATURES = ("colour_ncc", "colour_contrast", "colour_visible")
 """Added for a textured object when its detector was calibrated with colour (see colour_features)."""
 
@@ -78,6 +80,7 @@ class ConfidenceConfig:
     colour_crop_px: int = 48
     normal_step_px: int = 4  # half the pixel baseline of the observed surface's normal
     normal_band_m: float = 0.015  # ... whose four neighbours lie within this of its depth (not across an edge)
+    normal_samples: int = 400  # about this many of the facing samples are compared (every k-th)
     crop_px: int = 64  # the crop of the rendering (the tracker network's crop size)
     edge_jump_m: float = 0.008  # an observed depth edge: the depth spans more than this over 3 x 3 pixels
     crop_ring_px: int = 3  # the ring outside the rendered silhouette (crop pixels)
@@ -159,33 +162,45 @@ def colour_features(model: ObjectModel, T: np.ndarray, frame: Frame, intrinsics:
 def normal_features(points_cam: np.ndarray, normals_cam: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
                     cfg: ConfidenceConfig = ConfidenceConfig()) -> list[float]:
     """NORMAL_FEATURES of a pose (``points_cam``, ``normals_cam``: its camera-facing samples and their normals,
-    camera frame): at each sample whose pixel's depth agrees (within ``tolerance_m``) and whose four neighbours
-    ``normal_step_px`` away lie within ``normal_band_m`` of it, the observed surface normal (cross product of the
-    back-projected neighbours' differences) against the model's: the fraction of samples compared, the median
-    angle (over 45 deg) and the fractions above 15 and 30 deg. A pose turned about a right centre puts its faces
-    at the observed surface's depth but not its slant."""
-    u, v, z = _project(points_cam, intrinsics)
-    n_model = normals_cam[points_cam[:, 2] > 1e-3]
+    camera frame; every k-th of them, about ``normal_samples``): at each sample whose pixel's depth agrees
+    (within ``tolerance_m``) and whose four neighbours ``normal_step_px`` away lie within ``normal_band_m`` of
+    it, the observed surface normal (cross product of the back-projected neighbours' differences) against the
+    model's: the fraction of samples compared, the median angle (over 45 deg) and the fractions above 15 and
+    30 deg. A pose turned about a right centre puts its faces at the observed surface's depth but not its
+    slant."""
+    keep = points_cam[:, 2] > 1e-3
+    stride = max(1, int(keep.sum()) // cfg.normal_samples)  # the median needs no more samples than this
+    pts, n_model = points_cam[keep][::stride], normals_cam[keep][::stride]
+    u, v, z = _project(pts, intrinsics)
     if len(z) < 10:
         return [0.0, 1.0, 1.0, 1.0]
     s = cfg.normal_step_px
-    d0 = _lookup(depth, u, v)
-    around = [_lookup(depth, u + du, v + dv) for du, dv in ((s, 0), (-s, 0), (0, s), (0, -s))]
-    good = (d0 > 0) & (np.abs(d0 - z) < cfg.tolerance_m)
-    for d in around:
+    h, w = depth.shape
+    ui, vi = np.rint(u).astype(np.intp), np.rint(v).astype(np.intp)
+    inside = np.nonzero((ui >= s) & (ui < w - s) & (vi >= s) & (vi < h - s))[0]
+    ui, vi = ui[inside], vi[inside]
+    d0 = depth[vi, ui].astype(np.float64)
+    on = (d0 > 0) & (np.abs(d0 - z[inside]) < cfg.tolerance_m)
+    idx, ui, vi, d0 = inside[on], ui[on], vi[on], d0[on]
+    xp, xm = depth[vi, ui + s].astype(np.float64), depth[vi, ui - s].astype(np.float64)
+    yp, ym = depth[vi + s, ui].astype(np.float64), depth[vi - s, ui].astype(np.float64)
+    good = np.ones(len(idx), bool)
+    for d in (xp, xm, yp, ym):
         good &= (d > 0) & (np.abs(d - d0) < cfg.normal_band_m)
-    if good.sum() < 10:
-        return [float(good.sum()) / len(points_cam), 1.0, 1.0, 1.0]
-    u, v = u[good], v[good]
-    xp, xm, yp, ym = (d[good] for d in around)
+    n_good = int(good.sum())
+    if n_good < 10:
+        return [n_good / len(z), 1.0, 1.0, 1.0]
+    u, v = ui[good].astype(np.float64), vi[good].astype(np.float64)
+    xp, xm, yp, ym = xp[good], xm[good], yp[good], ym[good]
+    n_model = n_model[idx[good]]
 
     def back(uu: np.ndarray, vv: np.ndarray, d: np.ndarray) -> np.ndarray:
         return np.stack([(uu - intrinsics.cx) / intrinsics.fx * d, (vv - intrinsics.cy) / intrinsics.fy * d, d], 1)
 
     n_obs = np.cross(back(u + s, v, xp) - back(u - s, v, xm), back(u, v + s, yp) - back(u, v - s, ym))
     n_obs /= np.linalg.norm(n_obs, axis=1, keepdims=True) + 1e-12
-    angle = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n_obs, n_model[good])), 0.0, 1.0)))
-    return [float(good.sum()) / len(points_cam), float(np.median(angle)) / 45.0, float((angle > 15).mean()),
+    angle = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n_obs, n_model)), 0.0, 1.0)))
+    return [n_good / len(z), float(np.median(angle)) / 45.0, float((angle > 15).mean()),
             float((angle > 30).mean())]
 
 
@@ -231,13 +246,14 @@ def crop_features(model: ObjectModel, T: np.ndarray, frame: Frame, intrinsics: I
 
 def pose_frame_features(model: ObjectModel, points: np.ndarray, normals: np.ndarray, T: np.ndarray, frame: Frame,
                         intrinsics: Intrinsics, light: Light, cfg: ConfidenceConfig = ConfidenceConfig(),
-                        colour: bool = False) -> np.ndarray:
+                        colour: bool = False, crop: bool = False) -> np.ndarray:
     """FEATURES of pose T on a frame (pose_features and normal_features of the model's samples, model frame as
-    the tracker's; crop_features of its rendering), then COLOUR_FEATURES when ``colour``."""
+    the tracker's), then CROP_FEATURES of its rendering when ``crop``, then COLOUR_FEATURES when ``colour``."""
     facing, facing_normals = facing_points(points, normals, T)
     f = np.concatenate([pose_features(facing, frame.depth, intrinsics, cfg),
-                        normal_features(facing, facing_normals, frame.depth, intrinsics, cfg),
-                        crop_features(model, T, frame, intrinsics, light, cfg)])
+                        normal_features(facing, facing_normals, frame.depth, intrinsics, cfg)])
+    if crop:
+        f = np.concatenate([f, crop_features(model, T, frame, intrinsics, light, cfg)])
     if colour:
         f = np.concatenate([f, colour_features(model, T, frame, intrinsics, light, cfg)])
     return f
@@ -246,7 +262,7 @@ def pose_frame_features(model: ObjectModel, points: np.ndarray, normals: np.ndar
 def frame_features(det: LossDetector, model: ObjectModel, points: np.ndarray, normals: np.ndarray, T: np.ndarray,
                    frame: Frame, intrinsics: Intrinsics, light: Light) -> np.ndarray:
     """The features ``det`` reads for pose T on a frame (pose_frame_features with the detector's settings)."""
-    return pose_frame_features(model, points, normals, T, frame, intrinsics, light, det.cfg, det.colour)
+    return pose_frame_features(model, points, normals, T, frame, intrinsics, light, det.cfg, det.colour, det.crop)
 
 
 class _Grid:
@@ -316,7 +332,8 @@ class LossDetector:
     threshold: float
     cfg: ConfidenceConfig
     record: dict
-    colour: bool = False  # reads COLOUR_FEATURES after FEATURES
+    colour: bool = False  # reads COLOUR_FEATURES last
+    crop: bool = False  # reads CROP_FEATURES after FEATURES
 
     def p_off(self, features: np.ndarray) -> np.ndarray | float:
         """Probability that the pose(s) (features (..., F)) are off by more than the calibration's bound."""
@@ -342,8 +359,10 @@ def mlp_forward(params: tuple[np.ndarray, np.ndarray, np.ndarray, float], x: np.
 def detector_from_record(record: dict, where: str = "loss detector") -> LossDetector:
     """A LossDetector from its JSON record (InputError naming ``where`` when malformed)."""
     try:
-        colour = tuple(record["features"]) == FEATURES + COLOUR_FEATURES
-        if record.get("format") != FORMAT or not (colour or tuple(record["features"]) == FEATURES):
+        names = tuple(record["features"])
+        colour, crop = names[-len(COLOUR_FEATURES):] == COLOUR_FEATURES, CROP_FEATURES[0] in names
+        want = FEATURES + (CROP_FEATURES if crop else ()) + (COLOUR_FEATURES if colour else ())
+        if record.get("format") != FORMAT or names != want:
             raise ValueError(f"format {record.get('format')!r} / features {record.get('features')!r}")
         mean, scale, b1, w2 = (np.asarray(record[k], float) for k in ("mean", "scale", "b1", "w2"))
         w1 = np.asarray(record["w1"], float)
@@ -352,7 +371,7 @@ def detector_from_record(record: dict, where: str = "loss detector") -> LossDete
             raise ValueError("mean and scale need one value per feature (scale > 0), w1 features x hidden, w2 hidden")
         cfg = ConfidenceConfig(**record.get("config", {}))
         return LossDetector(mean, scale, w1, b1, w2, float(record["b2"]), float(record["threshold"]), cfg, record,
-                            colour)
+                            colour, crop)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{where}: not a loss detector this version reads ({exc}); recalibrate with "
                          "python -m tracking.calibrate_loss") from None
