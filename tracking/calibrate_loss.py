@@ -90,7 +90,7 @@ class CalibrationConfig:
     crop: bool = False  # also the CROP_FEATURES (a rendering of the object per pose)
     colour: bool = False  # also the COLOUR_FEATURES (a textured object, colour registered to depth)
     hidden: int = 16  # units of the verifier's hidden layer
-    l2: float = 1e-3
+    l2: float = 1e-2  # weight decay; at 1e-3 the verifier learnt "no finger in front: off" from the hand scenes
 
 
 def rotate_about(T: np.ndarray, centre_obj: np.ndarray, rotvec: np.ndarray, shift: np.ndarray) -> np.ndarray:
