@@ -1,10 +1,11 @@
 """Calibrate the tracker's loss detector (tracking.runtime.confidence) on synthetic failures of one model.
 
-    python -m tracking.calibrate_loss --model models/cube --out runs/loss_cube [--install]
+    python -m tracking.calibrate_loss --model models/cube --out runs/loss_cube [--install] [--crop] [--colour]
 
 Frames are hand scenes (synth_data.scene.hand_scene: the object held by four fingers over the palm, table and
 wall, through the D415 model), some with a neighbouring box beside the object and some with extra fingers over
-it (heavy occlusion). Per frame, pose hypotheses are drawn and labelled by their true error (off = more than
+it (heavy occlusion); the frames of a few further seeds per split have the object resting on a large slab (a
+table under it). Per frame, pose hypotheses are drawn and labelled by their true error (off = more than
 2 cm at the object's centre or 20 degrees; rotation ignored for a symmetric object):
 
 - correct: the truth with tracker-like noise (a few mm, a few degrees), as drawn and after the tracker's own

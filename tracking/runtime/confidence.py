@@ -18,10 +18,11 @@ camera at the pose (the tracker's own samples):
 - ``normal_*`` (normal_features): the observed surface's normal at each agreeing sample (from the depth four
   pixels around it) against the model's: a pose turned about a right centre has its faces at the right depth
   but at the wrong slant;
-- ``edge_*``, ``crop_*`` (crop_features): the object rendered at the pose in the tracker's 64 px crop against
-  the depth in that crop: whether the observed depth has an edge along the rendered outline (a pose on a
-  larger surface, a neighbouring box's face, has none there), how much of the rendering the depth agrees with,
-  and whether the surface goes on past the outline (an IoU of the two silhouettes).
+- ``edge_*``, ``crop_*`` (crop_features; read only by a detector calibrated with --crop, CROP_FEATURES): the
+  object rendered at the pose in the tracker's 64 px crop against the depth in that crop: whether the observed
+  depth has an edge along the rendered outline (a pose on a larger surface, a neighbouring box's face, has none
+  there), how much of the rendering the depth agrees with, and whether the surface goes on past the outline
+  (an IoU of the two silhouettes). They flag an object standing on a table (no edge where it meets it).
 
 A small verifier on these FEATURES (one hidden layer of 16 units; weights, standardization and the decision
 threshold in a small JSON beside the model's card, ``loss_detector.json``, written by python -m
