@@ -337,15 +337,17 @@ def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames, projective
 
     open3d's ICP (pairs near the stale rendering) cannot reach it: the stale pose scores 0.12, a bad frame each.
     Projective ICP's wide first pairing bound slides the measurement part of the way (depth agreement 0.5), and
-    the filter's gate rejects it twice, then re-seeds at it (turned 90 deg): each counts as a bad frame, or the
-    track would go on from there."""
+    the filter's gate rejects it twice, then re-seeds at it (turned 90 deg): each counts as a bad frame (its depth
+    agreement is well below the track's), or the track would go on from there."""
     cfg = TrackerConfig(projective_icp=projective)
     tracker = Tracker(model_dir, CAM, cfg)
     tracker.init(frames[0], true_pose(0))
-    moved = true_pose(0)
+    for f in frames[1:]:  # a few good frames first: the jump is judged against the track's depth agreement
+        assert tracker.update(f).state == "tracking"
+    moved = true_pose(len(frames) - 1)
     moved[0, 3] += 0.04
     states = []
-    for k in range(1, 9):
+    for k in range(len(frames), len(frames) + 8):
         est = tracker.update(make_frame(cube, wall, moved, k))
         states.append(est.state)
         if est.state == "recovered":
@@ -360,6 +362,25 @@ def test_a_jump_is_lost_then_recovered(model_dir, cube, wall, frames, projective
         nxt = tracker.update(make_frame(cube, wall, moved, j))
         assert nxt.state == "tracking"
     assert errors(nxt.T_cam_obj, moved)[0] < 1.0 and errors(nxt.T_cam_obj, moved)[1] < 1.0
+
+
+def test_a_jump_the_depth_confirms_is_followed_not_lost(model_dir, cube, wall, frames):
+    """A regrasp's jump (the cube turned 15 deg at once): the filter's gate rejects the measurement, which the
+    depth confirms as well as the track's good frames: not a bad frame, never lost, on the turned cube."""
+    tracker = Tracker(model_dir, CAM, TrackerConfig())
+    tracker.init(frames[0], true_pose(0))
+    for f in frames[1:]:
+        tracker.update(f)
+    moved = true_pose(len(frames) - 1)
+    moved[:3, :3] = Rotation.from_euler("x", 15.0, degrees=True).as_matrix() @ moved[:3, :3]
+    flags = set()
+    for k in range(len(frames), len(frames) + 8):
+        est = tracker.update(make_frame(cube, wall, moved, k))
+        assert est.state == "tracking" and tracker.bad_frames == 0, (k, est.flags)
+        flags |= set(est.flags)
+    assert "gated" in flags  # the gate did reject the jump
+    t_mm, r_deg = errors(est.T_cam_obj, moved)
+    assert t_mm < 1.0 and r_deg < 3.0, (t_mm, r_deg)
 
 
 def test_card_mesh_lookup_in_a_folder_under_the_root(tmp_path, monkeypatch):

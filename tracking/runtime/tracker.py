@@ -14,9 +14,9 @@ uncertainty follows where the first pose came from (``init(..., source=...)``). 
 object has its rotation aligned to the frame's colours (tracking.runtime.photometric); when its network learnt
 no rotation (its card), the network step is left out: one albedo rendering at the prediction serves
 ICP and the colour alignment, and the network's translation runs only on frames whose depth agreement
-drops. A pose the depth does not confirm, a measurement the filter's gate rejects, or a pose that the model's
-calibrated loss detector (tracking.runtime.confidence) says is off, for a few of the last frames makes the
-track ``lost``; the
+drops. A pose the depth does not confirm, a measurement the filter's gate rejects that the depth confirms less
+than the track's good frames, or a pose that the model's calibrated loss detector (tracking.runtime.confidence)
+says is off, for a few of the last frames makes the track ``lost``; the
 tracker then searches the workspace by global registration each frame until it finds the object
 again (``recovered``), then goes on ``tracking``.
 """
@@ -72,6 +72,9 @@ class TrackerConfig:
     min_score: float = 0.2  # depth agreement below this is a bad frame
     lost_after: int = 3  # bad frames in a row before the track is declared lost
     lost_window: int = 5  # ... or this many bad frames among the last lost_window
+    gated_confirm_frac: float = 0.8  # a measurement the filter's gate rejects is a bad frame unless its depth
+    # agreement reaches this fraction of the running mean of the track's good frames (the object really moved:
+    # a regrasp's jump, confirmed by the depth); with no good frame yet it is a bad frame
     use_loss_detector: bool = True  # a frame whose pose the model's calibrated loss detector (loss_detector.json,
     # tracking.runtime.confidence) says is off counts as bad, and a re-initialization it rejects is not taken
     workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
@@ -131,7 +134,8 @@ class Tracker:
         self.last: PoseEstimate | None = None
         self.last_good_T: np.ndarray | None = None
         self.bad_frames = 0
-        self.typical_score: float | None = None  # running mean of the depth agreement of good frames
+        self.typical_score: float | None = None  # running mean of the depth agreement of good frames (no network)
+        self.confirmed_score: float | None = None  # running mean of the depth agreement of the good frames
         self.loss_detector = load_detector(self.tm.folder, self.model.sha256) if cfg.use_loss_detector else None
         self.recent_bad: deque[bool] = deque(maxlen=max(1, cfg.lost_window))
         self.p_off: float | None = None
@@ -182,6 +186,7 @@ class Tracker:
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
         self.recent_bad.clear()
         self.typical_score = None
+        self.confirmed_score = None
         self.last = PoseEstimate(frame.t, T_cam_obj, self.kf.pose_covariance(), state, score, frame.index,
                                  (f"init:{source}",))
         return self.last
@@ -231,13 +236,19 @@ class Tracker:
         if off:
             flags += ("off",)
         # a measurement the filter's gate rejects leaves the output coasting on the prediction, or (after
-        # KalmanConfig.reset_after_rejections of them) jumping to a measurement nothing confirms: a bad frame
-        self.recent_bad.append(score < self.cfg.min_score or off or gated)
+        # KalmanConfig.reset_after_rejections of them) jumping to it: a bad frame unless the depth confirms it as
+        # well as it confirms the track's good frames
+        unconfirmed = gated and (self.confirmed_score is None
+                                 or score < self.cfg.gated_confirm_frac * self.confirmed_score)
+        self.recent_bad.append(score < self.cfg.min_score or off or unconfirmed)
         if self.recent_bad[-1]:
             self.bad_frames += 1
         else:
             self.bad_frames = 0
             self.last_good_T = T_out
+            if not gated:
+                self.confirmed_score = score if self.confirmed_score is None else \
+                    0.9 * self.confirmed_score + 0.1 * score
         lost = self.bad_frames >= self.cfg.lost_after or sum(self.recent_bad) >= self.cfg.lost_after
         state = "lost" if lost else "tracking"
         timings["total"] = time.perf_counter() - t_start
@@ -466,6 +477,7 @@ class Tracker:
                 self.bad_frames = 0
                 self.recent_bad.clear()
                 self.typical_score = None
+                self.confirmed_score = None
                 self.last_good_T = T_out
         timings["total"] = time.perf_counter() - t_start
         cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
