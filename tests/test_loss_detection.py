@@ -29,16 +29,12 @@ from synth_data.sensor.intrinsics import Intrinsics
 from tracking.calibrate_loss import CalibrationConfig, seed_samples
 from tracking.runtime.confidence import (
     COLOUR_FEATURES,
-    CROP_FEATURES,
     DETECTOR_NAME,
     FEATURES,
-    SAMPLE_FEATURES,
     colour_features,
-    crop_features,
     detector_from_record,
     frame_features,
     load_detector,
-    normal_features,
     pose_error,
     pose_features,
     shape_symmetries,
@@ -94,57 +90,10 @@ def test_the_object_seen_through_and_a_surface_going_on_past_it_are_features():
     pts = np.array([[x, y, 0.4] for x in g for y in g])
     wall = np.full((480, 640), 0.6, np.float32)
     plane = np.full((480, 640), 0.4, np.float32)
-    f_wall = dict(zip(SAMPLE_FEATURES, pose_features(pts, wall, CAM), strict=True))
-    f_plane = dict(zip(SAMPLE_FEATURES, pose_features(pts, plane, CAM), strict=True))
+    f_wall = dict(zip(FEATURES, pose_features(pts, wall, CAM), strict=True))
+    f_plane = dict(zip(FEATURES, pose_features(pts, plane, CAM), strict=True))
     assert f_wall["seen_through"] == 1.0 and f_wall["agree"] == 0.0 and f_wall["ring_behind"] == 1.0
     assert f_plane["agree"] == 1.0 and f_plane["ring_continues"] == 1.0 and f_plane["far_continues_side"] == 1.0
-
-
-def tilted_plane(deg: float, z0: float = 0.4) -> np.ndarray:
-    """Depth (m) of a plane through (0, 0, z0) turned ``deg`` about the camera's y axis."""
-    u = np.arange(640, dtype=np.float64)[None, :].repeat(480, 0)
-    x = (u - CAM.cx) / CAM.fx  # ray x / z; on the plane z = z0 + tan(deg) x z
-    return (z0 / (1 - np.tan(np.radians(deg)) * x)).astype(np.float32)
-
-
-def test_normal_features_see_a_surface_at_the_right_depth_but_the_wrong_slant():
-    """Samples of a patch facing the camera, on a plane facing it (0 deg) and on one turned 30 deg about the
-    patch's centre (the samples' depths still agree near the centre): the turned plane's normals are off."""
-    g = np.linspace(-0.006, 0.006, 25)
-    pts = np.array([[x, y, 0.4] for x in g for y in g])
-    nrm = np.tile([0.0, 0.0, -1.0], (len(pts), 1))
-    flat = dict(zip(("valid", "median", "over_15", "over_30"), normal_features(pts, nrm, tilted_plane(0), CAM),
-                    strict=True))
-    turned = dict(zip(("valid", "median", "over_15", "over_30"), normal_features(pts, nrm, tilted_plane(30), CAM),
-                      strict=True))
-    assert flat["valid"] > 0.9 and turned["valid"] > 0.9  # the depth agrees within 1 cm on both
-    assert flat["median"] * 45 < 3 and flat["over_15"] == 0.0
-    assert abs(turned["median"] * 45 - 30) < 3 and turned["over_15"] == 1.0
-
-
-def test_crop_features_see_the_outline_on_the_object_and_not_on_a_larger_surface(scene):
-    """The cube rendered before the wall: the depth has an edge along its outline and stops there. The same
-    pose on a frame whose depth is a 20 cm box's face through the cube's front corner: no edge along most of
-    the outline, and the surface goes on past it."""
-    from synth_data.objects.mesh import load_model
-    from synth_data.renderer.raycast import Light
-
-    cube = load_model("cube")
-    T = cube_pose()
-    ren = render([cube, scene["wall"][0]], [T, scene["wall"][1]], CAM, nthreads=1)
-    names = ("edge_within_1", "edge_within_3", "edge_distance", "agree", "continues", "iou", "front")
-    own = dict(zip(names, crop_features(cube, T, Frame(0, 0.0, ren.rgb, ren.depth, CAM), CAM, Light()), strict=True))
-    big = clutter._solid("big", trimesh.creation.box(extents=(0.2, 0.2, 0.2)), np.ones(3))
-    centre = T[:3, :3] @ cube.bounding_sphere[0] + T[:3, 3]
-    T_big = T.copy()  # the big box's visible corner on the cube's: both share the corner nearest the camera
-    corner = np.sign(T[:3, :3].T @ -centre)  # the cube's corner facing the camera, in its own axes
-    T_big[:3, 3] = centre + T[:3, :3] @ (corner * (0.025 - 0.1))
-    ren_big = render([big], [T_big], CAM, nthreads=1)
-    on_big = dict(zip(names, crop_features(cube, T, Frame(0, 0.0, ren_big.rgb, ren_big.depth, CAM), CAM, Light()),
-                      strict=True))
-    assert own["edge_within_1"] > 0.9 and own["continues"] < 0.05 and own["agree"] > 0.95
-    assert on_big["edge_within_1"] < 0.5 and on_big["continues"] > 0.5 and on_big["agree"] > 0.9
-    assert on_big["iou"] < own["iou"] - 0.1  # (the ring is 3 px wide: the union grows by its size)
 
 
 @needs_detector
@@ -336,22 +285,3 @@ def test_a_detector_calibrated_with_colour_reads_the_colour_features(record, tra
                        CAM, tracker_model.light)
     assert f.shape == (len(FEATURES) + extra,)
     assert det.p_off(f) == pytest.approx(tracker_model.loss_detector.p_off(f[:len(FEATURES)]))
-
-
-@needs_detector
-def test_a_detector_calibrated_with_the_crop_reads_the_crop_features(record, tracker_model, scene):
-    """A record over FEATURES + CROP_FEATURES loads as a crop detector (the tracker then renders the pose), and
-    the features it is given have one value per name; the features it shares with the installed one agree."""
-    extra = len(CROP_FEATURES)
-    rec = {**record, "features": list(FEATURES + CROP_FEATURES), "mean": record["mean"] + [0.0] * extra,
-           "scale": record["scale"] + [1.0] * extra, "w1": record["w1"] + [[0.0] * len(record["b1"])] * extra}
-    det = detector_from_record(rec)
-    assert det.crop and not det.colour and not tracker_model.loss_detector.crop
-    frame = make_frame(tracker_model, scene, cube_pose(), 0)
-    args = (tracker_model.model, tracker_model.points, tracker_model.normals, cube_pose(), frame, CAM,
-            tracker_model.light)
-    f = frame_features(det, *args)
-    assert f.shape == (len(FEATURES) + extra,)
-    assert np.array_equal(f[:len(FEATURES)], frame_features(tracker_model.loss_detector, *args))
-    with pytest.raises(InputError, match="recalibrate"):
-        detector_from_record({**rec, "features": list(CROP_FEATURES + FEATURES)})

@@ -1,11 +1,10 @@
 """Calibrate the tracker's loss detector (tracking.runtime.confidence) on synthetic failures of one model.
 
-    python -m tracking.calibrate_loss --model models/cube --out runs/loss_cube [--install] [--crop] [--colour]
+    python -m tracking.calibrate_loss --model models/cube --out runs/loss_cube [--install]
 
 Frames are hand scenes (synth_data.scene.hand_scene: the object held by four fingers over the palm, table and
 wall, through the D415 model), some with a neighbouring box beside the object and some with extra fingers over
-it (heavy occlusion); the frames of a few further seeds per split have the object resting on a large slab (a
-table under it). Per frame, pose hypotheses are drawn and labelled by their true error (off = more than
+it (heavy occlusion). Per frame, pose hypotheses are drawn and labelled by their true error (off = more than
 2 cm at the object's centre or 20 degrees; rotation ignored for a symmetric object):
 
 - correct: the truth with tracker-like noise (a few mm, a few degrees), as drawn and after the tracker's own
@@ -14,12 +13,11 @@ table under it). Per frame, pose hypotheses are drawn and labelled by their true
   over the palm, a finger or the box, or pull it back: then it is labelled correct);
 - neighbour locks: started on the neighbouring box and measured three times, so that ICP settles on its face.
 
-Seeds of the three splits differ (train 1000-1127, validation 2000-2035, test 3000-3035). A small verifier
-(tracking.runtime.confidence) is fitted on train, its threshold chosen on validation for recall >= 95 % of
-wrong poses at <= 1 % false alarms on correct ones, and both rates are reported on test. Each scene seed's
-frames and poses are cached under ``--out`` (``<split>_<seed>_poses.npz``: a rerun resumes, and new features
-are computed from the cache without rerunning the tracker's steps). ``--install`` writes the detector beside
-the model's card (``loss_detector.json``), where the tracker finds it.
+Seeds of the three splits differ (train, validation, test). A small verifier (tracking.runtime.confidence) is
+fitted on train, its threshold chosen on validation for recall >= 95 % of wrong poses at <= 1 % false alarms on
+correct ones, and both rates are reported on test. Features of each scene seed are cached under ``--out`` (a
+rerun resumes). ``--install`` writes the detector beside the model's card (``loss_detector.json``), where the
+tracker finds it.
 """
 
 from __future__ import annotations
@@ -40,22 +38,22 @@ from synth_data.scene import clutter
 from synth_data.scene.hand_scene import make_setup, render_frame
 from synth_data.scene.motion import SequenceConfig
 from synth_data.sensor.d415 import noisy_depth
-from synth_data.sensor.intrinsics import Intrinsics
 from tracking.runtime.confidence import (
     COLOUR_FEATURES,
-    CROP_FEATURES,
     DETECTOR_NAME,
     FEATURES,
     FORMAT,
     ConfidenceConfig,
+    colour_features,
     fit_verifier,
     is_off_label,
     mlp_forward,
     pose_error,
-    pose_frame_features,
+    pose_features,
     shape_symmetries,
 )
 from tracking.runtime.frame import Frame
+from tracking.runtime.icp import facing_points
 from tracking.runtime.tracker import Tracker, TrackerConfig
 
 KINDS = ("correct", "correct_measured", "wrong", "wrong_measured", "neighbour_lock")
@@ -65,16 +63,12 @@ KINDS = ("correct", "correct_measured", "wrong", "wrong_measured", "neighbour_lo
 class CalibrationConfig:
     """What the synthetic calibration draws (metres, degrees) and its targets."""
 
-    train_seeds: tuple[int, int] = (1000, 1128)  # [first, end) scene seeds of each split
-    val_seeds: tuple[int, int] = (2000, 2036)
-    test_seeds: tuple[int, int] = (3000, 3036)
+    train_seeds: tuple[int, int] = (1000, 1032)  # [first, end) scene seeds of each split
+    val_seeds: tuple[int, int] = (2000, 2012)
+    test_seeds: tuple[int, int] = (3000, 3012)
     frames_per_seed: int = 4
     neighbour_prob: float = 0.7
     occluder_prob: float = 0.35
-    support_seeds: tuple[tuple[int, int], ...] = ((1500, 1524), (2500, 2508), (3500, 3508))  # further seeds of
-    # train, validation and test whose frames all have the object resting on a large surface (a slab flush
-    # with one of its sides, as a table under it), with probability support_prob
-    support_prob: float = 1.0
     correct_per_frame: int = 4
     correct_measured_per_frame: int = 6
     wrong_per_frame: int = 4
@@ -88,10 +82,9 @@ class CalibrationConfig:
     off_deg: float = 20.0
     target_recall: float = 0.95
     max_false_alarm: float = 0.01
-    crop: bool = False  # also the CROP_FEATURES (a rendering of the object per pose)
     colour: bool = False  # also the COLOUR_FEATURES (a textured object, colour registered to depth)
     hidden: int = 16  # units of the verifier's hidden layer
-    l2: float = 1e-2  # weight decay; at 1e-3 the verifier learnt "no finger in front: off" from the hand scenes
+    l2: float = 1e-3
 
 
 def rotate_about(T: np.ndarray, centre_obj: np.ndarray, rotvec: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -117,39 +110,14 @@ def _box(rng: np.random.Generator) -> tuple[object, np.ndarray]:
     return clutter._solid("neighbour_box", trimesh.creation.box(extents=extents), rng.uniform(0.1, 0.9, 3)), extents
 
 
-def _support(T: np.ndarray, c: np.ndarray, model, rng: np.random.Generator) -> tuple[object, np.ndarray] | None:
-    """A 30 x 30 x 1 cm slab flush (0-2 mm gap) against the side of the object (at pose T, centre c, camera
-    frame) along one of its model axes that points away from the camera (as a table under an object seen from
-    above): (slab model, pose), or None when no axis does."""
-    import trimesh
-
-    ray = c / np.linalg.norm(c)
-    axes = [s * T[:3, i] for i in range(3) for s in (1.0, -1.0)]
-    ok = [d for d in axes if 0.05 < d @ ray < 0.8]
-    if not ok:
-        return None
-    d = ok[int(rng.integers(len(ok)))]
-    reach = float(np.max((model.vertices @ T[:3, :3].T + T[:3, 3] - c) @ d))  # the object's extent along d
-    slab = clutter._solid("support_slab", trimesh.creation.box(extents=(0.3, 0.3, 0.01)), rng.uniform(0.1, 0.9, 3))
-    Ts = np.eye(4)
-    z = d
-    x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    Ts[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
-    Ts[:3, 3] = c + d * (reach + rng.uniform(0.0, 0.002) + 0.005)
-    return slab, Ts
-
-
-def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationConfig,
-                support: bool = False) -> tuple[dict, dict]:
+def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationConfig) -> tuple[dict, dict]:
     """The frame with, by chance, a neighbouring box beside the object and extra fingers over it (z-buffered
-    into the sensor's depth and colour, the new parts through the D415 model), and with ``support`` a slab under
-    it (_support); returns it and what was added."""
+    into the sensor's depth and colour, the new parts through the D415 model); returns it and what was added."""
     cam, model = setup.cfg.intrinsics, setup.model
     T = frame["T_cam_obj"]
     centre_obj, radius = model.bounding_sphere
     c = T[:3, :3] @ centre_obj + T[:3, 3]
-    models, poses, added = [], [], {"neighbour": None, "occluders": 0, "support": None}
+    models, poses, added = [], [], {"neighbour": None, "occluders": 0}
     if rng.random() < cfg.neighbour_prob:
         box, extents = _box(rng)
         ray = c / np.linalg.norm(c)
@@ -162,12 +130,6 @@ def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationCo
         models.append(box)
         poses.append(Tb)
         added["neighbour"] = (Tb, extents)
-    if support and rng.random() < cfg.support_prob:
-        slab = _support(T, c, model, rng)
-        if slab is not None:
-            models.append(slab[0])
-            poses.append(slab[1])
-            added["support"] = slab[1]
     if rng.random() < cfg.occluder_prob:
         for _ in range(int(rng.integers(1, 4))):
             toward = -c / np.linalg.norm(c) + 0.6 * _unit(rng)
@@ -224,91 +186,56 @@ def hypotheses(tracker: Tracker, frame: Frame, T_true: np.ndarray, added: dict, 
     return out
 
 
-def seed_poses(tracker: Tracker, seed: int, cfg: CalibrationConfig, symmetric: bool,
-               symmetries: np.ndarray, support: bool = False) -> dict[str, np.ndarray]:
-    """Every hypothesis of one scene seed's frames, with the frames themselves: ``depth`` (F, H, W, metres) and
-    ``rgb`` (F, H, W, 3) of the F frames, ``frame`` (their indices in the sequence), and per pose ``slot`` (which
-    of the F frames), ``T`` (4x4), ``T_true``, ``off`` (the label), ``t_err_m``, ``r_err_deg`` and ``kind``
-    (index into KINDS). Features are computed from these by features_of, so a new feature needs no rerun of the
-    tracker's steps."""
+def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: ConfidenceConfig,
+                 symmetric: bool, symmetries: np.ndarray) -> dict[str, np.ndarray]:
+    """Features, labels, errors and kinds of every hypothesis of one scene seed's frames."""
+    model = tracker.model
     seq = SequenceConfig(n_frames=600)
-    setup = make_setup(tracker.model, seq, seed)
+    setup = make_setup(model, seq, seed)
     rng = np.random.default_rng([seed, 77])
     tracker.intrinsics = seq.intrinsics
-    depths, rgbs, ids = [], [], []
-    slots, poses, truths, labels, t_errs, r_errs, kinds = [], [], [], [], [], [], []
-    for slot, k in enumerate(np.sort(rng.choice(seq.n_frames, cfg.frames_per_seed, replace=False))):
+    feats, labels, t_errs, r_errs, kinds, frames = [], [], [], [], [], []
+    for k in np.sort(rng.choice(seq.n_frames, cfg.frames_per_seed, replace=False)):
         raw = render_frame(setup, int(k))
-        scene, added = add_clutter(raw, setup, rng, cfg, support)
+        scene, added = add_clutter(raw, setup, rng, cfg)
         frame = Frame(int(k), k / seq.fps_hz, scene["rgb"], scene["depth"], seq.intrinsics)
         T_true = raw["T_cam_obj"]
-        depths.append(frame.depth.astype(np.float32))
-        rgbs.append(frame.rgb)
-        ids.append(int(k))
         for kind, T in hypotheses(tracker, frame, T_true, added, rng, cfg):
+            pts, _ = facing_points(tracker.points, tracker.normals, T)
             t_err, r_err = pose_error(T, T_true, tracker.centre, symmetric, symmetries)
-            slots.append(slot)
-            poses.append(T)
-            truths.append(T_true)
+            f = pose_features(pts, frame.depth, seq.intrinsics, ccfg)
+            if cfg.colour:
+                f = np.concatenate([f, colour_features(model, T, frame, seq.intrinsics, tracker.light, ccfg)])
+            feats.append(f)
             labels.append(is_off_label(t_err, r_err, cfg.off_m, cfg.off_deg))
             t_errs.append(t_err)
             r_errs.append(r_err)
             kinds.append(KINDS.index(kind))
-    return {"depth": np.array(depths), "rgb": np.array(rgbs), "frame_ids": np.array(ids), "slot": np.array(slots),
-            "T": np.array(poses), "T_true": np.array(truths), "off": np.array(labels), "t_err_m": np.array(t_errs),
-            "r_err_deg": np.array(r_errs), "kind": np.array(kinds),
-            "frame": np.array(ids)[np.array(slots, dtype=np.int64)]}
-
-
-def features_of(tracker: Tracker, part: dict[str, np.ndarray], ccfg: ConfidenceConfig, colour: bool,
-                intrinsics: Intrinsics | None = None, crop: bool = False) -> np.ndarray:
-    """The detector's features (FEATURES, CROP_FEATURES with ``crop``, COLOUR_FEATURES with ``colour``) of every
-    pose of a seed_poses record, on its frames (the hand scene's intrinsics unless given)."""
-    cam = intrinsics or SequenceConfig().intrinsics
-    out = []
-    for slot, T in zip(part["slot"], part["T"], strict=True):
-        frame = Frame(0, 0.0, part["rgb"][slot], part["depth"][slot], cam)
-        out.append(pose_frame_features(tracker.model, tracker.points, tracker.normals, T, frame, cam, tracker.light,
-                                       ccfg, colour, crop))
-    return np.array(out)
-
-
-def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: ConfidenceConfig,
-                 symmetric: bool, symmetries: np.ndarray) -> dict[str, np.ndarray]:
-    """seed_poses of one scene seed with their ``features`` (features_of)."""
-    part = seed_poses(tracker, seed, cfg, symmetric, symmetries)
-    part["features"] = features_of(tracker, part, ccfg, cfg.colour, crop=cfg.crop)
-    return part
+            frames.append(int(k))
+    return {"features": np.array(feats), "off": np.array(labels), "t_err_m": np.array(t_errs),
+            "r_err_deg": np.array(r_errs), "kind": np.array(kinds), "frame": np.array(frames)}
 
 
 def split_samples(tracker: Tracker, seeds: tuple[int, int], cache: Path, cfg: CalibrationConfig,
                   ccfg: ConfidenceConfig, symmetric: bool, symmetries: np.ndarray,
-                  name: str, support_seeds: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
-    """All samples of a split's seeds (and its ``support_seeds``, the object on a slab): each seed's poses and
-    frames read from ``cache`` when there (else drawn and saved, compressed), their features computed now."""
+                  name: str) -> dict[str, np.ndarray]:
+    """All samples of a split's seeds, each seed's read from ``cache`` when there (else computed and saved)."""
     parts = []
-    todo = [(seed, False) for seed in range(*seeds)] + [(seed, True) for seed in range(*support_seeds)]
-    for i, (seed, support) in enumerate(todo):
-        path = cache / f"{name}_{seed}_poses.npz"
+    for i, seed in enumerate(range(*seeds)):
+        path = cache / f"{name}_{seed}.npz"
         t0 = time.perf_counter()
         if path.is_file():
             with np.load(path) as z:
                 part = {k: z[k] for k in z.files}
             how = "cached"
         else:
-            part = seed_poses(tracker, seed, cfg, symmetric, symmetries, support)
-            atomic_write(path, lambda p, part=part: np.savez_compressed(p, **part))  # the temporary ends in .npz
+            part = seed_samples(tracker, seed, cfg, ccfg, symmetric, symmetries)
+            atomic_write(path, lambda p, part=part: np.savez(p, **part))  # the temporary's name ends in .npz
             how = f"{time.perf_counter() - t0:.1f} s"
-        t1 = time.perf_counter()
-        part["features"] = features_of(tracker, part, ccfg, cfg.colour, crop=cfg.crop)
-        for k in ("depth", "rgb"):  # the frames are not needed once the features are
-            part.pop(k)
         parts.append(part)
-        print(f"{name}: seed {seed}{' (on a slab)' if support else ''} ({i + 1}/{len(todo)}): "
-              f"{len(part['off'])} poses, {int(part['off'].sum())} off ({how}; "
-              f"features {time.perf_counter() - t1:.1f} s)", flush=True)
-    keys = [k for k in parts[0] if k not in ("frame_ids",)]
-    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
+        print(f"{name}: seed {seed} ({i + 1}/{seeds[1] - seeds[0]}): {len(part['off'])} poses, "
+              f"{int(part['off'].sum())} off ({how})", flush=True)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
 def rates(p: np.ndarray, off: np.ndarray, threshold: float) -> dict[str, float]:
@@ -358,10 +285,8 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
     symmetric = bool(tracker.model.symmetric)
     symmetries = shape_symmetries(tracker.points, tracker.centre)
     out.mkdir(parents=True, exist_ok=True)
-    splits = {name: split_samples(tracker, seeds, out, cfg, ccfg, symmetric, symmetries, name, support)
-              for name, seeds, support in zip(("train", "val", "test"), (cfg.train_seeds, cfg.val_seeds,
-                                                                          cfg.test_seeds), cfg.support_seeds,
-                                              strict=True)}
+    splits = {name: split_samples(tracker, seeds, out, cfg, ccfg, symmetric, symmetries, name)
+              for name, seeds in (("train", cfg.train_seeds), ("val", cfg.val_seeds), ("test", cfg.test_seeds))}
     tr = splits["train"]
     n_off, n_ok = int(tr["off"].sum()), int((~tr["off"]).sum())
     if n_off == 0 or n_ok == 0:
@@ -377,7 +302,7 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
     threshold = choose_threshold(prob(splits["val"]), splits["val"]["off"], cfg)
     record = {
         "format": FORMAT, "object": tracker.tm.card.get("object"), "mesh_sha256": tracker.model.sha256,
-        "features": list(FEATURES + (CROP_FEATURES if cfg.crop else ()) + (COLOUR_FEATURES if cfg.colour else ())),
+        "features": list(FEATURES + (COLOUR_FEATURES if cfg.colour else ())),
         "mean": mean.tolist(), "scale": scale.tolist(), "w1": params[0].tolist(),
         "b1": params[1].tolist(), "w2": params[2].tolist(), "b2": params[3], "threshold": threshold,
         "config": asdict(ccfg),
@@ -386,7 +311,7 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
                   "rotation_of": "the nearest of the poses the shape cannot tell apart (shape_symmetries)",
                   "translation_of": "the object's centre (bounding sphere)"},
         "tracker_samples": tracker.cfg.samples,
-        "calibration": {k: (np.asarray(v).tolist() if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+        "calibration": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "train": rates(prob(tr), tr["off"], threshold),
         "validation": rates(prob(splits["val"]), splits["val"]["off"], threshold),
         "test": rates(prob(splits["test"]), splits["test"]["off"], threshold),
@@ -431,10 +356,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--install", action="store_true", help="also write loss_detector.json into the model folder")
     ap.add_argument("--colour", action="store_true",
                     help="also compare the object's colours (a textured object; colour registered to depth)")
-    ap.add_argument("--crop", action="store_true",
-                    help="also compare the object rendered at the pose with the depth crop (CROP_FEATURES)")
     ap.add_argument("--seeds-per-split", type=int, default=None,
-                    help="scene seeds of train (validation and test get a quarter as many each); default 128 / 36 / 36")
+                    help="scene seeds of train (val and test get half as many); default 32 / 12 / 12")
     ap.add_argument("--track-seed", type=int, default=None,
                     help="instead: track this hand-scene sequence seed with and without the installed detector "
                          "and write track_<seed>.json under --out")
@@ -442,20 +365,20 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     model_dir = Path(args.model)
     if args.track_seed is not None:
-        c = CalibrationConfig()
-        used = [range(*r) for r in (c.train_seeds, c.val_seeds, c.test_seeds) + c.support_seeds]
+        used = [range(*r) for r in (CalibrationConfig().train_seeds, CalibrationConfig().val_seeds,
+                                    CalibrationConfig().test_seeds)]
         if any(args.track_seed in r for r in used):
             raise InputError(f"--track-seed {args.track_seed}: a calibration seed; give one outside them")
         write_json(Path(args.out) / f"track_{args.track_seed}.json",
                    track_sequence(model_dir, args.track_seed, args.track_frames))
         return 0
-    cfg = CalibrationConfig(colour=args.colour, crop=args.crop)
+    cfg = CalibrationConfig(colour=args.colour)
     if args.seeds_per_split is not None:
         n = args.seeds_per_split
         if n < 2:
             raise InputError(f"--seeds-per-split {n}: give at least 2")
-        cfg = replace(cfg, train_seeds=(1000, 1000 + n), val_seeds=(2000, 2000 + max(1, n // 4)),
-                      test_seeds=(3000, 3000 + max(1, n // 4)))
+        cfg = replace(cfg, train_seeds=(1000, 1000 + n), val_seeds=(2000, 2000 + max(1, n // 2)),
+                      test_seeds=(3000, 3000 + max(1, n // 2)))
     record = calibrate(model_dir, Path(args.out), cfg, ConfidenceConfig())
     for split in ("train", "validation", "test"):
         r = record[split]

@@ -11,8 +11,7 @@ or pulls them back); each is labelled by its distance to the reference, to the n
 symmetric poses (a cube's 24). The detector (a model folder's ``loss_detector.json``) is run on every
 hypothesis with the real object's own surface samples; the detector's recorded mesh need not be this object's
 (it is reported). The depth-agreement rule the tracker had before (agreement < 0.2: off) is scored beside it.
-Writes ``report.json`` (and every hypothesis's features, label and kind in ``features.npz``) under ``--out``
-and prints one line per frame.
+Writes ``report.json`` under ``--out`` and prints one line per frame.
 """
 
 from __future__ import annotations
@@ -27,24 +26,19 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from qgait.errors import InputError, run_cli
-from qgait.io import atomic_write, write_json
+from qgait.io import write_json
 from synth_data.objects.mesh import load_model
-from synth_data.renderer.raycast import Light
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.calibrate_loss import CalibrationConfig, rates, rotate_about
 from tracking.realfit import read_visp_camera, read_visp_depth
 from tracking.runtime.confidence import (
     DETECTOR_NAME,
-    crop_features,
     detector_from_record,
     is_off_label,
-    normal_features,
     pose_error,
     pose_features,
-    pose_frame_features,
     shape_symmetries,
 )
-from tracking.runtime.frame import Frame
 from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, refine
 from tracking.runtime.registration import RegistrationConfig, Workspace, register
 
@@ -75,13 +69,11 @@ def icp_near(T: np.ndarray, depth: np.ndarray, cam: Intrinsics, pts: np.ndarray,
     return result.T_cam_obj if result.converged else T
 
 
-def feature_cost(model, pts: np.ndarray, nrm: np.ndarray, poses: list[np.ndarray], frame: Frame, cam: Intrinsics,
+def feature_cost(pts: np.ndarray, nrm: np.ndarray, poses: list[np.ndarray], depth: np.ndarray, cam: Intrinsics,
                  det, repeats: int = 100) -> dict[str, float]:
-    """Milliseconds per call of what the tracker adds per frame (the detector: its features and the verifier;
-    and each feature group alone) and of the depth agreement it already computes, on one frame at the given
-    poses (the ratio is the load-proof figure)."""
-    light = Light()
-
+    """Milliseconds per call of what the tracker adds per frame (facing points, features, the verifier) and of
+    the depth agreement it already computes, on one frame at the given poses (the ratio is the load-proof
+    figure)."""
     def per_call(fn) -> float:
         t0 = time.perf_counter()
         for _ in range(repeats):
@@ -89,18 +81,9 @@ def feature_cost(model, pts: np.ndarray, nrm: np.ndarray, poses: list[np.ndarray
                 fn(T)
         return (time.perf_counter() - t0) / (repeats * len(poses)) * 1e3
 
-    def normals(T: np.ndarray) -> list[float]:
-        return normal_features(*facing_points(pts, nrm, T), frame.depth, cam, det.cfg)
-
-    detector = per_call(lambda T: det.p_off(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg,
-                                                                crop=det.crop)))
-    agreement = per_call(lambda T: depth_agreement(facing_points(pts, nrm, T)[0], frame.depth, cam))
-    return {"detector": detector, "depth_agreement": agreement, "ratio": detector / agreement,
-            "sample_features": per_call(lambda T: pose_features(facing_points(pts, nrm, T)[0], frame.depth, cam,
-                                                                det.cfg)),
-            "normal_features": per_call(normals),
-            "crop_features": per_call(lambda T: crop_features(model, T, frame, cam, light, det.cfg)) if det.crop
-            else 0.0}
+    detector = per_call(lambda T: det.p_off(pose_features(facing_points(pts, nrm, T)[0], depth, cam, det.cfg)))
+    agreement = per_call(lambda T: depth_agreement(facing_points(pts, nrm, T)[0], depth, cam))
+    return {"detector": detector, "depth_agreement": agreement, "ratio": detector / agreement}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,12 +109,10 @@ def main(argv: list[str] | None = None) -> int:
     centre = model.bounding_sphere[0]
     syms = shape_symmetries(pts, centre)
     cfg = CalibrationConfig()
-    light = Light()
     feats, offs, kinds, agrees, refs = [], [], [], [], []
     for i, path in enumerate(files):
         depth = read_visp_depth(path)
         cam = read_visp_camera(frames_dir / "cube_depth.xml", depth.shape[1], depth.shape[0])
-        frame = Frame(i, 0.0, np.zeros(depth.shape + (3,), np.uint8), depth, cam)  # colour not registered: unused
         T_ref, agreement = fit_reference(depth, cam, pts, nrm, i)
         refs.append({"frame": path.name, "T_cam_obj": T_ref.tolist(), "agreement": agreement})
         rng = np.random.default_rng([i, 5])
@@ -154,13 +135,13 @@ def main(argv: list[str] | None = None) -> int:
         for kind, T in hyps:
             facing, _ = facing_points(pts, nrm, T)
             t_err, r_err = pose_error(T, T_ref, centre, False, syms)
-            feats.append(pose_frame_features(model, pts, nrm, T, frame, cam, light, det.cfg, crop=det.crop))
+            feats.append(pose_features(facing, depth, cam, det.cfg))
             offs.append(is_off_label(t_err, r_err, cfg.off_m, cfg.off_deg))
             kinds.append(kind)
             agrees.append(depth_agreement(facing, depth, cam))
         print(f"{path.name}: reference agreement {agreement:.2f}, {len(hyps)} hypotheses", flush=True)
     off, kinds_a = np.array(offs), np.array(kinds)
-    cost = feature_cost(model, pts, nrm, [np.array(r["T_cam_obj"]) for r in refs], frame, cam, det)
+    cost = feature_cost(pts, nrm, [np.array(r["T_cam_obj"]) for r in refs], depth, cam, det)
     p = np.asarray(det.p_off(np.array(feats)))
     report = {
         "frames": str(frames_dir), "detector": str(det_path), "detector_object": det.record.get("object"),
@@ -176,15 +157,12 @@ def main(argv: list[str] | None = None) -> int:
     }
     out = Path(args.out)
     write_json(out / "report.json", report)
-    atomic_write(out / "features.npz", lambda f: np.savez(f, features=np.array(feats), off=off, kind=kinds_a,
-                                                          names=np.array(det.record["features"])))
     for name in ("detector_rates", "depth_agreement_below_0.2"):
         r = report[name]
         print(f"{name}: precision {r['precision']:.3f}, recall {r['recall']:.3f} ({r['n_off']} off), "
               f"false alarms {r['false_alarm']:.3f} ({r['n_correct']} correct)")
-    print(f"cost: detector {cost['detector']:.3f} ms per frame (sample features {cost['sample_features']:.3f}, "
-          f"normals {cost['normal_features']:.3f}, crop {cost['crop_features']:.3f} (0: not read)), depth agreement "
-          f"{cost['depth_agreement']:.3f} ms (ratio {cost['ratio']:.2f})")
+    print(f"cost: detector {cost['detector']:.3f} ms per frame, depth agreement {cost['depth_agreement']:.3f} ms "
+          f"(ratio {cost['ratio']:.2f})")
     return 0
 
 

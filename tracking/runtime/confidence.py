@@ -14,17 +14,9 @@ camera at the pose (the tracker's own samples):
   pixels, ~20 across the object) to give the pose's silhouette; the cells of a ring one to two cells outside
   it are looked up in the observed depth: at a correct pose they see something else (the background behind,
   ``ring_behind``; an occluder in front, ``ring_front``), while a pose that slid over a larger surface (the
-  palm, a neighbouring box's face) has that surface go on past its outline (``ring_continues``);
-- ``normal_*`` (normal_features): the observed surface's normal at each agreeing sample (from the depth four
-  pixels around it) against the model's: a pose turned about a right centre has its faces at the right depth
-  but at the wrong slant;
-- ``edge_*``, ``crop_*`` (crop_features; read only by a detector calibrated with --crop, CROP_FEATURES): the
-  object rendered at the pose in the tracker's 64 px crop against the depth in that crop: whether the observed
-  depth has an edge along the rendered outline (a pose on a larger surface, a neighbouring box's face, has none
-  there), how much of the rendering the depth agrees with, and whether the surface goes on past the outline
-  (an IoU of the two silhouettes). They flag an object standing on a table (no edge where it meets it).
+  palm, a neighbouring box's face) has that surface go on past its outline (``ring_continues``).
 
-A small verifier on these FEATURES (one hidden layer of 16 units; weights, standardization and the decision
+A small verifier on these features (one hidden layer of 16 units; weights, standardization and the decision
 threshold in a small JSON beside the model's card, ``loss_detector.json``, written by python -m
 tracking.calibrate_loss) turns them into the probability that the pose is off; the threshold was chosen on
 synthetic validation frames for recall >= 95 % of wrong poses at <= 1 % false alarms on correct ones (false
@@ -51,20 +43,11 @@ from tracking.runtime.frame import Frame, crop_frame
 from tracking.runtime.icp import facing_points
 
 DETECTOR_NAME = "loss_detector.json"
-FORMAT = "qgait-loss-detector/2"
-SAMPLE_FEATURES = ("agree", "agree_tight", "seen_through", "in_front", "missing", "residual", "inner_agree",
-                   "inner_seen_through", "near_tight", "near_behind", "near_front", "ring_continues", "ring_behind",
-                   "ring_front", "ring_missing", "ring_continues_side", "ring_continues_tight", "ring_tight_side",
-                   "far_continues", "far_continues_side", "far_tight_side")
-"""pose_features: the model's samples against the frame's depth, and the coarse silhouette ring."""
-NORMAL_FEATURES = ("normal_valid", "normal_median", "normal_over_15", "normal_over_30")
-"""normal_features: the observed surface's orientation against the model's normals at the pose."""
-CROP_FEATURES = ("edge_within_1", "edge_within_3", "edge_distance", "crop_agree", "crop_continues", "crop_iou",
-                 "crop_front")
-"""crop_features: the object rendered at the pose in the tracker's crop against the observed depth crop."""
-FEATURES = SAMPLE_FEATURES + NORMAL_FEATURES
-"""What every detector reads; one calibrated with --crop reads CROP_FEATURES after them, with --colour
-COLOUR_FEATURES last."""
+FORMAT = "qgait-loss-detector/1"
+FEATURES = ("agree", "agree_tight", "seen_through", "in_front", "missing", "residual", "inner_agree",
+            "inner_seen_through", "near_tight", "near_behind", "near_front", "ring_continues", "ring_behind",
+            "ring_front", "ring_missing", "ring_continues_side", "ring_continues_tight", "ring_tight_side",
+            "far_continues", "far_continues_side", "far_tight_side")
 COLOUR_FEATURES = ("colour_ncc", "colour_contrast", "colour_visible")
 """Added for a textured object when its detector was calibrated with colour (see colour_features)."""
 
@@ -79,12 +62,6 @@ class ConfidenceConfig:
     ring_tolerance_m: float = 0.01
     cells_across: int = 20
     colour_crop_px: int = 48
-    normal_step_px: int = 4  # half the pixel baseline of the observed surface's normal
-    normal_band_m: float = 0.015  # ... whose four neighbours lie within this of its depth (not across an edge)
-    normal_samples: int = 400  # about this many of the facing samples are compared (every k-th)
-    crop_px: int = 64  # the crop of the rendering (the tracker network's crop size)
-    edge_jump_m: float = 0.008  # an observed depth edge: the depth spans more than this over 3 x 3 pixels
-    crop_ring_px: int = 3  # the ring outside the rendered silhouette (crop pixels)
 
 
 def _project(points: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -107,7 +84,7 @@ def _lookup(depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 def pose_features(points_cam: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
                   cfg: ConfidenceConfig = ConfidenceConfig()) -> np.ndarray:
-    """The SAMPLE_FEATURES of a pose: ``points_cam`` are the model's camera-facing samples at the pose (N, 3, camera
+    """The FEATURES of a pose: ``points_cam`` are the model's camera-facing samples at the pose (N, 3, camera
     frame, metres; tracking.runtime.icp.facing_points), ``depth`` the frame's depth (m, 0 = none)."""
     u, v, z = _project(points_cam, intrinsics)
     if len(z) < 3:
@@ -160,110 +137,15 @@ def colour_features(model: ObjectModel, T: np.ndarray, frame: Frame, intrinsics:
     return [ncc, sb / (sa + 1.0), float(vis.sum()) / n_mask]
 
 
-def normal_features(points_cam: np.ndarray, normals_cam: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics,
-                    cfg: ConfidenceConfig = ConfidenceConfig()) -> list[float]:
-    """NORMAL_FEATURES of a pose (``points_cam``, ``normals_cam``: its camera-facing samples and their normals,
-    camera frame; every k-th of them, about ``normal_samples``): at each sample whose pixel's depth agrees
-    (within ``tolerance_m``) and whose four neighbours ``normal_step_px`` away lie within ``normal_band_m`` of
-    it, the observed surface normal (cross product of the back-projected neighbours' differences) against the
-    model's: the fraction of samples compared, the median angle (over 45 deg) and the fractions above 15 and
-    30 deg. A pose turned about a right centre puts its faces at the observed surface's depth but not its
-    slant."""
-    keep = points_cam[:, 2] > 1e-3
-    stride = max(1, int(keep.sum()) // cfg.normal_samples)  # the median needs no more samples than this
-    pts, n_model = points_cam[keep][::stride], normals_cam[keep][::stride]
-    u, v, z = _project(pts, intrinsics)
-    if len(z) < 10:
-        return [0.0, 1.0, 1.0, 1.0]
-    s = cfg.normal_step_px
-    h, w = depth.shape
-    ui, vi = np.rint(u).astype(np.intp), np.rint(v).astype(np.intp)
-    inside = np.nonzero((ui >= s) & (ui < w - s) & (vi >= s) & (vi < h - s))[0]
-    ui, vi = ui[inside], vi[inside]
-    d0 = depth[vi, ui].astype(np.float64)
-    on = (d0 > 0) & (np.abs(d0 - z[inside]) < cfg.tolerance_m)
-    idx, ui, vi, d0 = inside[on], ui[on], vi[on], d0[on]
-    xp, xm = depth[vi, ui + s].astype(np.float64), depth[vi, ui - s].astype(np.float64)
-    yp, ym = depth[vi + s, ui].astype(np.float64), depth[vi - s, ui].astype(np.float64)
-    good = np.ones(len(idx), bool)
-    for d in (xp, xm, yp, ym):
-        good &= (d > 0) & (np.abs(d - d0) < cfg.normal_band_m)
-    n_good = int(good.sum())
-    if n_good < 10:
-        return [n_good / len(z), 1.0, 1.0, 1.0]
-    u, v = ui[good].astype(np.float64), vi[good].astype(np.float64)
-    xp, xm, yp, ym = xp[good], xm[good], yp[good], ym[good]
-    n_model = n_model[idx[good]]
-
-    def back(uu: np.ndarray, vv: np.ndarray, d: np.ndarray) -> np.ndarray:
-        return np.stack([(uu - intrinsics.cx) / intrinsics.fx * d, (vv - intrinsics.cy) / intrinsics.fy * d, d], 1)
-
-    n_obs = np.cross(back(u + s, v, xp) - back(u - s, v, xm), back(u, v + s, yp) - back(u, v - s, ym))
-    n_obs /= np.linalg.norm(n_obs, axis=1, keepdims=True) + 1e-12
-    angle = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", n_obs, n_model)), 0.0, 1.0)))
-    return [n_good / len(z), float(np.median(angle)) / 45.0, float((angle > 15).mean()),
-            float((angle > 30).mean())]
-
-
-_K3 = np.ones((3, 3), np.uint8)
-
-
-def crop_features(model: ObjectModel, T: np.ndarray, frame: Frame, intrinsics: Intrinsics, light: Light,
-                  cfg: ConfidenceConfig = ConfidenceConfig()) -> list[float]:
-    """CROP_FEATURES of a pose: the object rendered at T in the tracker's crop about it (``crop_px``, the crop
-    window of its network step) against the frame's depth in that crop. Observed depth edges (the depth spans
-    more than ``edge_jump_m`` over 3 x 3 pixels; no depth counts as far) are looked up along the rendered
-    silhouette's boundary: the fractions of its pixels with an edge within 1.5 and 3 px and their mean distance
-    to one (up to 8 px, over 8): a pose off the object, or on a larger surface (a neighbouring box, the palm),
-    has its outline where the depth has none. Then the fraction of the rendered pixels whose depth agrees
-    (``tolerance_m``), the fraction of a ``crop_ring_px`` ring outside the silhouette whose depth continues the
-    nearest rendered depth or lies in front of it, and the agreeing pixels over the rendering and the ring's
-    continuing pixels together (an IoU of the pose's silhouette with the observed surface)."""
-    window = crop_window(T, model.bounding_sphere[0], model.diameter, intrinsics)
-    cam = intrinsics.crop(*window, cfg.crop_px)
-    ren = render(model, T, cam, light=light, nthreads=1)
-    obs = crop_frame(frame, window, cfg.crop_px)[1].astype(np.float32)
-    mask = ren.mask > 0
-    if mask.sum() < 10:
-        return [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
-    m8 = mask.astype(np.uint8)
-    boundary = mask & (cv2.erode(m8, _K3) == 0)
-    far = np.where(obs > 0, obs, np.float32(10.0))
-    edges = (cv2.dilate(far, _K3) - cv2.erode(far, _K3)) > cfg.edge_jump_m
-    dist = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 3)[boundary]
-    rendered = np.where(mask, ren.depth, np.float32(10.0)).astype(np.float32)
-    agree = mask & (obs > 0) & (np.abs(obs - rendered) < cfg.tolerance_m)
-    k = 2 * cfg.crop_ring_px + 1
-    nearest = cv2.erode(rendered, np.ones((k, k), np.uint8))  # the nearest rendered depth around each pixel
-    ring = (cv2.dilate(m8, _K3, iterations=cfg.crop_ring_px) > 0) & ~mask
-    n_ring = max(1, int(ring.sum()))
-    continues = ring & (obs > 0) & (np.abs(obs - nearest) < cfg.tolerance_m)
-    front = ring & (obs > 0) & (obs < nearest - cfg.tolerance_m)
-    n_mask = float(mask.sum())
-    return [float((dist <= 1.5).mean()), float((dist <= 3).mean()), float(np.minimum(dist, 8).mean() / 8),
-            float(agree.sum()) / n_mask, float(continues.sum()) / n_ring,
-            float(agree.sum()) / (n_mask + float(continues.sum())), float(front.sum()) / n_ring]
-
-
-def pose_frame_features(model: ObjectModel, points: np.ndarray, normals: np.ndarray, T: np.ndarray, frame: Frame,
-                        intrinsics: Intrinsics, light: Light, cfg: ConfidenceConfig = ConfidenceConfig(),
-                        colour: bool = False, crop: bool = False) -> np.ndarray:
-    """FEATURES of pose T on a frame (pose_features and normal_features of the model's samples, model frame as
-    the tracker's), then CROP_FEATURES of its rendering when ``crop``, then COLOUR_FEATURES when ``colour``."""
-    facing, facing_normals = facing_points(points, normals, T)
-    f = np.concatenate([pose_features(facing, frame.depth, intrinsics, cfg),
-                        normal_features(facing, facing_normals, frame.depth, intrinsics, cfg)])
-    if crop:
-        f = np.concatenate([f, crop_features(model, T, frame, intrinsics, light, cfg)])
-    if colour:
-        f = np.concatenate([f, colour_features(model, T, frame, intrinsics, light, cfg)])
-    return f
-
-
 def frame_features(det: LossDetector, model: ObjectModel, points: np.ndarray, normals: np.ndarray, T: np.ndarray,
                    frame: Frame, intrinsics: Intrinsics, light: Light) -> np.ndarray:
-    """The features ``det`` reads for pose T on a frame (pose_frame_features with the detector's settings)."""
-    return pose_frame_features(model, points, normals, T, frame, intrinsics, light, det.cfg, det.colour, det.crop)
+    """The features ``det`` reads for pose T on a frame: pose_features of the model's samples (model frame, as
+    the tracker's), and colour_features when the detector was calibrated with colour."""
+    facing, _ = facing_points(points, normals, T)
+    f = pose_features(facing, frame.depth, intrinsics, det.cfg)
+    if det.colour:
+        f = np.concatenate([f, colour_features(model, T, frame, intrinsics, light, det.cfg)])
+    return f
 
 
 class _Grid:
@@ -333,8 +215,7 @@ class LossDetector:
     threshold: float
     cfg: ConfidenceConfig
     record: dict
-    colour: bool = False  # reads COLOUR_FEATURES last
-    crop: bool = False  # reads CROP_FEATURES after FEATURES
+    colour: bool = False  # reads COLOUR_FEATURES after FEATURES
 
     def p_off(self, features: np.ndarray) -> np.ndarray | float:
         """Probability that the pose(s) (features (..., F)) are off by more than the calibration's bound."""
@@ -360,10 +241,8 @@ def mlp_forward(params: tuple[np.ndarray, np.ndarray, np.ndarray, float], x: np.
 def detector_from_record(record: dict, where: str = "loss detector") -> LossDetector:
     """A LossDetector from its JSON record (InputError naming ``where`` when malformed)."""
     try:
-        names = tuple(record["features"])
-        colour, crop = names[-len(COLOUR_FEATURES):] == COLOUR_FEATURES, CROP_FEATURES[0] in names
-        want = FEATURES + (CROP_FEATURES if crop else ()) + (COLOUR_FEATURES if colour else ())
-        if record.get("format") != FORMAT or names != want:
+        colour = tuple(record["features"]) == FEATURES + COLOUR_FEATURES
+        if record.get("format") != FORMAT or not (colour or tuple(record["features"]) == FEATURES):
             raise ValueError(f"format {record.get('format')!r} / features {record.get('features')!r}")
         mean, scale, b1, w2 = (np.asarray(record[k], float) for k in ("mean", "scale", "b1", "w2"))
         w1 = np.asarray(record["w1"], float)
@@ -372,7 +251,7 @@ def detector_from_record(record: dict, where: str = "loss detector") -> LossDete
             raise ValueError("mean and scale need one value per feature (scale > 0), w1 features x hidden, w2 hidden")
         cfg = ConfidenceConfig(**record.get("config", {}))
         return LossDetector(mean, scale, w1, b1, w2, float(record["b2"]), float(record["threshold"]), cfg, record,
-                            colour, crop)
+                            colour)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{where}: not a loss detector this version reads ({exc}); recalibrate with "
                          "python -m tracking.calibrate_loss") from None
