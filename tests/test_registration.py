@@ -19,6 +19,7 @@ from tracking.runtime.registration import (
     planar_extent,
     register,
     seen_through,
+    visible_mask,
 )
 
 CAM = D415_640x480
@@ -51,16 +52,17 @@ def rotation_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.degrees(Rotation.from_matrix(R_a @ R_b.T).magnitude()))
 
 
-def as_tracker_does(cube, samples, frame: Frame, T_found: np.ndarray) -> np.ndarray:
+def as_tracker_does(cube, samples, frame: Frame, T_found: np.ndarray, visible: bool = True) -> np.ndarray:
     """disambiguate with the depth score and the colour appearance Tracker._by_appearance uses."""
     centre = cube.bounding_sphere[0]
     window = crop_window(T_found, centre, cube.diameter, CAM)
     crop_cam = CAM.crop(*window, 64)
-    obs_rgb, _ = crop_frame(frame, window, 64)
+    obs_rgb, obs_depth = crop_frame(frame, window, 64)
 
     def appearance(T: np.ndarray) -> float:
         ren = render(cube, T, crop_cam, light=Light(), nthreads=1)
-        return colour_error(obs_rgb, ren.rgb, ren.mask > 0)
+        return colour_error(obs_rgb, ren.rgb, visible_mask(ren.mask > 0, ren.depth, obs_depth) if visible
+                            else ren.mask > 0)
 
     def depth_score(T: np.ndarray) -> float:
         return depth_agreement(facing_points(*samples, T)[0], frame.depth, CAM, 0.01)
@@ -194,6 +196,29 @@ def test_disambiguate_undoes_a_face_swap(cube, samples, scene, k):
     T_final = as_tracker_does(cube, samples, frame, T_swapped)
     assert rotation_deg(T_final[:3, :3], T_true[:3, :3]) < 1.0
     np.testing.assert_allclose(T_final[:3, 3], T_true[:3, 3], atol=1e-9)
+
+
+def test_disambiguate_leaves_out_what_a_finger_hides(cube, samples, plane):
+    """A 3.5 cm plate 4 cm in front hides a fifth of the cube: compared over the whole rendered silhouette the
+    plate's colours pick a wrong face for every swap; over the pixels where the depth shows the cube, the right
+    one (the tracker's appearance, registration.visible_mask)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=2).as_matrix()
+    T[:3, 3] = [0.02, -0.01, 0.45]
+    off = np.random.default_rng(2).uniform(-0.025, 0.025, 2)
+    plate = clutter.textured_plane(clutter.random_texture(np.random.default_rng(7)), side_m=0.035)
+    plate_pose = plane_pose(0.41)
+    plate_pose[:2, 3] = [0.02 + off[0], -0.01 + off[1]]
+    ren = render([cube, plane, plate], [T, plane_pose(0.6), plate_pose], CAM)
+    frame = Frame(0, 0.0, ren.rgb, ren.depth, CAM)
+    wrong = 0
+    for k in (1, 9, 17):
+        T_swapped = T.copy()
+        T_swapped[:3, :3] = T[:3, :3] @ octahedral_rotations()[k]
+        assert rotation_deg(as_tracker_does(cube, samples, frame, T_swapped)[:3, :3], T[:3, :3]) < 1.0, k
+        wrong += rotation_deg(as_tracker_does(cube, samples, frame, T_swapped, visible=False)[:3, :3],
+                              T[:3, :3]) > 1.0
+    assert wrong == 3  # the old comparison, over the whole silhouette, is fooled here
 
 
 def test_disambiguate_keeps_only_what_the_depth_confirms():

@@ -187,6 +187,15 @@ def colour_error(observed_rgb: np.ndarray, rendered_rgb: np.ndarray, mask: np.nd
     return float(np.abs((a - a.mean(0)) - (b - b.mean(0))).mean())
 
 
+def visible_mask(rendered_mask: np.ndarray, rendered_depth: np.ndarray, observed_depth: np.ndarray,
+                 tolerance_m: float = 0.01, min_fraction: float = 0.2) -> np.ndarray:
+    """The rendered object's pixels where the observed depth lies within ``tolerance_m`` of the rendering (not
+    hidden by a finger in front, not a hole), so that a colour comparison sees the object and not its occluders;
+    the whole rendered mask when fewer than ``min_fraction`` of its pixels are visible."""
+    visible = rendered_mask & (observed_depth > 0) & (np.abs(observed_depth - rendered_depth) < tolerance_m)
+    return visible if visible.sum() >= min_fraction * rendered_mask.sum() else rendered_mask
+
+
 def disambiguate(T_cam_obj: np.ndarray, depth_score: Callable[[np.ndarray], float],
                  appearance: Callable[[np.ndarray], float], centre_obj: np.ndarray,
                  keep_fraction: float = 0.85) -> np.ndarray:

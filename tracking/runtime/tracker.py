@@ -49,7 +49,14 @@ from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig, PoseKalman
 from tracking.runtime.model_card import load_tracker_model, rotation_learnt
 from tracking.runtime.network import decode_output, encode_rgbd_tensor, inference_net
 from tracking.runtime.photometric import PhotometricConfig, Template, albedo_template, has_texture, refine_rotation
-from tracking.runtime.registration import RegistrationConfig, Workspace, colour_error, disambiguate, register
+from tracking.runtime.registration import (
+    RegistrationConfig,
+    Workspace,
+    colour_error,
+    disambiguate,
+    register,
+    visible_mask,
+)
 
 STATES = ("tracking", "lost", "recovered")
 
@@ -362,15 +369,16 @@ class Tracker:
 
     def _by_appearance(self, frame: Frame, T: np.ndarray) -> np.ndarray:
         """Of T and its axis-permuted variants that the depth confirms, the one whose rendering matches the
-        frame's colours best (depth alone cannot tell a cube's faces apart)."""
+        frame's colours best where the object is seen (depth alone cannot tell a cube's faces apart; pixels a
+        finger hides are left out, registration.visible_mask)."""
         cfg = self.tm.cfg
         window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
         crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
-        obs_rgb, _ = crop_frame(frame, window, cfg.crop_px, self.tm.crop_scheme)
+        obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px, self.tm.crop_scheme)
 
-        def appearance(T_candidate: np.ndarray) -> float:
+        def appearance(T_candidate: np.ndarray) -> float:  # on the pixels where the object is seen, not a finger
             ren = render(self.model, T_candidate, crop_cam, light=self.light, nthreads=1)
-            return colour_error(obs_rgb, ren.rgb, ren.mask > 0)
+            return colour_error(obs_rgb, ren.rgb, visible_mask(ren.mask > 0, ren.depth, obs_depth))
 
         return disambiguate(T, lambda T_c: self._score(frame, T_c), appearance, self.centre)
 
