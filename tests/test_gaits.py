@@ -22,7 +22,6 @@ from hand.modelq.gaits import (
     TOUCH,
     GaitParams,
     GaitState,
-    check_slip,
     plan_action,
     plan_home,
     plan_open,
@@ -35,7 +34,7 @@ P = GaitParams(
     rotary_min_rad=math.radians(-55.0), rotary_max_rad=math.radians(55.0), pair_grasp=0.55, pair_clear=0.35,
     finger_grasp=0.50, finger_contact=0.42, finger_clear=0.25, push_stroke_m=0.020, push_lever_arm_m=0.030,
     tip_travel_per_unit_m=0.12, trans_y_max_m=0.012, squeeze_stroke=0.15, squeeze_z_per_unit_m=0.06,
-    trans_z_max_m=0.020, trans_z_slip_relax=0.05, trans_z_slip_m=0.001, rot_speed_rad_s=0.6, trans_speed_m_s=0.02,
+    trans_z_max_m=0.020, rot_speed_rad_s=0.6, trans_speed_m_s=0.02,
     actuator_speed_per_s={1: 1.0, 2: 1.2, 3: 1.0, 4: 1.0}, switch_settle_s=0.15, min_waypoint_s=0.05,
 )
 
@@ -164,56 +163,6 @@ def test_trans_z_squeezes_and_regrasps_per_stroke():
     assert two.state.squeeze_34 == pytest.approx(0.001 / 0.06)
     clipped = plan_action(Action("trans_z", 0.050), GaitState(pair=HOLD, finger_3=HOLD, finger_4=HOLD), P)
     assert clipped.achieved == pytest.approx(0.020)
-
-
-def test_trans_z_away_from_the_palm_relaxes_then_slips_without_a_regrasp():
-    squeezed = plan_action(Action("trans_z", -0.006), GaitState(), P).state  # squeeze 0.1
-    plan = plan_action(Action("trans_z", 0.0085), squeezed, P)
-    # 6 mm by relaxing the squeeze to 0, then 2.5 mm in coordinated slips of 1 mm: two full, one half as deep
-    assert kinds(plan, "trans_z_regrasp") == [] and len(kinds(plan, "trans_z_slip")) == 1
-    assert plan.waypoints[0].targets[1] == pytest.approx(0.55) and plan.waypoints[0].state.z_offset_m == \
-        pytest.approx(0.0)
-    slips = [w for w in plan.waypoints if "slips out" in w.label]
-    assert [w.targets[1] for w in slips] == pytest.approx([0.50, 0.50, 0.525])
-    assert [w.targets[3] for w in slips] == pytest.approx([0.45, 0.45, 0.475])
-    assert plan.state.z_offset_m == pytest.approx(0.0025) and plan.achieved == pytest.approx(0.0085)
-    assert plan.state.squeeze_pair == 0.0 and plan.state.squeeze_34 == 0.0  # closed back to the grasp
-    with pytest.raises(ValueError, match="trans_z_slip_relax"):
-        check_slip(replace(P, trans_z_slip_relax=0.09))  # below finger_contact 0.42: a finger would let go
-
-
-def test_trans_z_away_from_the_palm_never_closes_tighter_nor_lets_go():
-    # the shipped file's numbers (they drive the real hand): from states a random gait leaves, every waypoint of a
-    # +z action commands no finger tighter than the state it starts from (nor its grasp), and once all fingers hold
-    # none goes below grasp - trans_z_slip_relax (which stays above its contact) nor lets go; no regrasp
-    params = load_description().gait
-    rng = np.random.default_rng(3)
-    steps = {"rot_x": 1.2, "rot_z": 2.5, "trans_y": 0.02, "trans_z": 0.03}
-    modes = sorted(steps)
-    state, checked = GaitState(), 0
-    for _ in range(400):
-        mode = modes[rng.integers(len(modes))]
-        step = float(rng.uniform(-1.0, 1.0)) * steps[mode]
-        plan = plan_action(Action(mode, step), state, params)
-        if mode == "trans_z" and step > 0:
-            checked += 1
-            assert kinds(plan, "trans_z_regrasp") == [] and plan.achieved >= -1e-12
-            dy = state.y_offset_m / params.tip_travel_per_unit_m  # closures relative to the object (contact.py)
-            top_pair = params.pair_grasp + max(state.squeeze_pair, 0.0)
-            top_34 = params.finger_grasp + max(state.squeeze_34, 0.0)
-            low = params.trans_z_slip_relax
-            assert params.finger_grasp - low > params.finger_contact and params.pair_grasp - low > params.pair_clear
-            holding = False
-            for w in plan.waypoints:
-                u = w.targets
-                assert u[1] <= top_pair + 1e-9 and u[3] + dy <= top_34 + 1e-9 and u[4] - dy <= top_34 + 1e-9, w
-                if holding:
-                    assert (w.state.pair, w.state.finger_3, w.state.finger_4) == (HOLD, HOLD, HOLD), w
-                    assert u[1] >= params.pair_grasp - low - 1e-9, w
-                    assert min(u[3] + dy, u[4] - dy) >= params.finger_grasp - low - 1e-9, w
-                holding = holding or (w.state.pair, w.state.finger_3, w.state.finger_4) == (HOLD, HOLD, HOLD)
-        state = plan.state
-    assert checked >= 40
 
 
 def test_every_mode_stays_in_range_over_a_long_random_sequence():

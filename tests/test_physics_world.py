@@ -351,43 +351,12 @@ def test_each_mode_moves_the_cube_its_planned_way_by_the_stated_fraction(cube_mo
         assert row["kept"] >= checks["rot_x_kept_min_fraction"]
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall: from the settled grasp (squeeze 0) trans_z away from the "
-                   "palm is coordinated slips, and on the twin a slip's relax lets the cube out ~1 mm and closing back "
-                   "to the grasp draws it back in: net ~0 (README, physics twin); below it the same +z from a squeezed "
-                   "grasp, which works")
+@pytest.mark.xfail(strict=True, reason="known shortfall: trans_z away from the palm starts at squeeze 0 with a "
+                   "regrasp at the full squeeze stroke, which on the twin draws the cube toward the palm by more than "
+                   "the relax that follows lets it out (README, physics twin)")
 def test_trans_z_away_from_the_palm_moves_the_cube_away(cube_mode_table):
     row = cube_mode_table[("trans_z", True)]
     assert row["mean"] >= physics_file()["mode_checks"]["trans_z_min_fraction"]
-
-
-def test_trans_z_away_from_the_palm_relaxes_a_squeeze_and_its_slips_no_longer_draw_the_cube_in():
-    # +z never closes tighter than it starts (hand.modelq.gaits): after two squeezes toward the palm the first +z
-    # relaxes the squeeze and moves the cube out by at least [mode_checks] trans_z_min_fraction of its step; a +z
-    # from the grasp itself is coordinated slips, which must not draw the cube toward the palm by more than one
-    # slip's planned travel (the regrasp at full squeeze this replaced drew it in 6.4 mm per 4 mm step)
-    checks, gait = physics_file()["mode_checks"], hand_file()["gait"]
-    world, hand = grasped()
-    world.advance(0.5)
-
-    def centre_z() -> float:
-        T = world.object_pose()
-        return float((T[:3, :3] @ world.body.bbox_centre_m + T[:3, 3])[2])
-
-    def step(mm: float) -> tuple[float, float]:
-        z0 = centre_z()
-        result = hand.mode_action(Action("trans_z", mm * 1e-3))
-        world.advance(0.3)
-        return centre_z() - z0, result.planned
-
-    for _ in range(2):
-        step(-4.0)
-    moved, planned = step(4.0)
-    assert planned > 0 and moved / planned >= checks["trans_z_min_fraction"]
-    while hand.state.squeeze_pair > 1e-9:  # relax what is left of the squeeze
-        step(4.0)
-    moved, planned = step(4.0)  # slips alone
-    assert planned > 0 and moved > -gait["trans_z_slip_m"]
-    assert not world.dropped()
 
 
 def test_the_mode_table_cli_refuses_zero_seeds(capsys):

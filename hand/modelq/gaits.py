@@ -14,12 +14,7 @@ Kinematics are a first-order approximation, stated here once:
 - trans_y: fingers 3 and 4 move antagonistically; the object follows their tips (``tip_travel_per_unit_m``
   per unit closure) and the pair's flexures comply.
 - trans_z: squeezing all four fingers beyond their grasp closure draws the object toward the palm by
-  ``squeeze_z_per_unit_m`` per unit, and relaxing the squeeze lets it back out. Toward the palm (-z) a regrasp
-  re-takes the object at squeeze 0 when the stroke is used up. Away from the palm (+z) the gait never closes
-  tighter than it started and never regrasps: it relaxes the squeeze, and once at the holding grasp it slips the
-  object out in small coordinated slips, all grasping fingers relaxing together by at most
-  ``trans_z_slip_relax`` below the grasp (still touching) and closing back to the grasp; a full slip is planned
-  to let the object out by ``trans_z_slip_m``, a partial one in proportion to its depth.
+  ``squeeze_z_per_unit_m`` per unit; a regrasp re-takes the object at the other end of the squeeze stroke.
 Flexure deflection, slip and the dependence of contact closure on object size are ignored.
 """
 
@@ -71,8 +66,6 @@ class GaitParams:
     squeeze_stroke: float = 0.15
     squeeze_z_per_unit_m: float = 0.06
     trans_z_max_m: float = 0.020
-    trans_z_slip_relax: float = 0.05
-    trans_z_slip_m: float = 0.001
     rot_speed_rad_s: float = 0.6
     trans_speed_m_s: float = 0.02
     actuator_speed_per_s: dict[int, float] = field(
@@ -328,72 +321,35 @@ def _squeeze_regrasp(b: _Builder, squeeze: float) -> None:
     b.go("fingers 3+4 regrasp", switch=True, finger_3=HOLD, finger_4=HOLD, squeeze_34=squeeze)
 
 
-def check_slip(params: GaitParams) -> None:
-    """Raise ValueError unless a coordinated slip keeps every grasping finger on the object: 0 <
-    ``trans_z_slip_relax`` < the gap from each grasp closure down to its contact (fingers 3/4: ``finger_contact``;
-    the pair: ``pair_clear``, where a regrasp lets go), and ``trans_z_slip_m`` > 0."""
-    gap = min(params.finger_grasp - params.finger_contact, params.pair_grasp - params.pair_clear)
-    if not 0.0 < params.trans_z_slip_relax < gap or params.trans_z_slip_m <= 0.0:
-        raise ValueError(f"gait trans_z_slip_relax {params.trans_z_slip_relax} must lie in (0, {gap:.3f}) (the "
-                         "fingers must still touch) and trans_z_slip_m must be > 0")
-
-
-def _relax_out(b: _Builder, travel: float) -> None:
-    """Move the held object ``travel`` (m, > 0) away from the palm without closing tighter or regrasping: relax
-    the squeeze toward 0, then coordinated slips below the grasp, each closing back to the grasp (squeeze 0)."""
-    p = b.params
-    s = b.state.squeeze_pair
-    if s > _EPS:
-        part = min(travel, s * p.squeeze_z_per_unit_m)
-        new_s = max(s - part / p.squeeze_z_per_unit_m, 0.0)
-        b.go("fingers relax", motion=part, speed=p.trans_speed_m_s, squeeze_pair=new_s, squeeze_34=new_s,
-             z_offset_m=b.state.z_offset_m + part)
-        travel -= part
-    slips = 0
-    while travel > _EPS:
-        part = min(travel, p.trans_z_slip_m)
-        depth = p.trans_z_slip_relax * part / p.trans_z_slip_m
-        b.go("all fingers relax: the object slips out", switch=True, motion=part, speed=p.trans_speed_m_s,
-             squeeze_pair=-depth, squeeze_34=-depth, z_offset_m=b.state.z_offset_m + part)
-        b.go("all fingers close back to the grasp", squeeze_pair=0.0, squeeze_34=0.0)
-        travel -= part
-        slips += 1
-    if slips:
-        b.event("trans_z_slip", f"{slips} coordinated slip(s) of up to {p.trans_z_slip_relax:.3f} below the grasp")
-
-
 def plan_trans_z(step_m: float, state: GaitState, params: GaitParams) -> GaitPlan:
-    """Translate the object along hand z: squeeze toward the palm (-z), regrasping per stroke, or relax and slip
-    it out (+z) without ever closing tighter than the state it starts from (module docstring)."""
-    check_slip(params)
+    """Translate the object along hand z: squeeze (toward the palm, -z) or relax (+z), regrasping per stroke."""
     b = _Builder(state, params)
     _grasp_with(b, (PAIR, FINGER_3, FINGER_4))
     if abs(b.state.squeeze_pair - b.state.squeeze_34) > _EPS:  # left unequal by an interrupted regrasp
-        level = b.state.squeeze_pair if step_m < 0 else min(b.state.squeeze_pair, b.state.squeeze_34)
-        _squeeze_regrasp(b, level)
+        _squeeze_regrasp(b, b.state.squeeze_pair)
     target = min(max(b.state.z_offset_m + step_m, -params.trans_z_max_m), params.trans_z_max_m)
     achieved = target - b.state.z_offset_m
-    if achieved > _EPS:
-        _relax_out(b, achieved)
-        return b.plan(achieved)
     k = params.squeeze_z_per_unit_m
-    remaining = -achieved  # toward the palm (m, >= 0)
-    while remaining > _EPS:
+    remaining = achieved
+    while abs(remaining) > _EPS:
         s = b.state.squeeze_pair
-        room = params.squeeze_stroke - s  # normalized squeeze available
-        need = remaining / k
+        room = (params.squeeze_stroke - s) if remaining < 0 else s  # normalized squeeze available
+        need = abs(remaining) / k
+        sign = 1.0 if remaining < 0 else -1.0  # squeezing (+) moves the object toward the palm (-z)
         if need <= room + _EPS:
-            b.go("fingers squeeze", motion=remaining, speed=params.trans_speed_m_s,
-                 squeeze_pair=min(s + need, params.squeeze_stroke), squeeze_34=min(s + need, params.squeeze_stroke),
-                 z_offset_m=target)
+            new_s = min(max(s + sign * need, 0.0), params.squeeze_stroke)
+            b.go("fingers squeeze" if sign > 0 else "fingers relax", motion=abs(remaining),
+                 speed=params.trans_speed_m_s, squeeze_pair=new_s, squeeze_34=new_s, z_offset_m=target)
             break
         if room > _EPS:
-            b.go("fingers squeeze to the end of the stroke", motion=room * k, speed=params.trans_speed_m_s,
-                 squeeze_pair=params.squeeze_stroke, squeeze_34=params.squeeze_stroke,
-                 z_offset_m=b.state.z_offset_m - room * k)
-            remaining -= room * k
-        _squeeze_regrasp(b, 0.0)
-        b.event("trans_z_regrasp", "regrasp at the end of the squeeze stroke, squeeze reset to 0.00")
+            z_new = b.state.z_offset_m - sign * room * k
+            b.go("fingers squeeze to the end of the stroke" if sign > 0 else "fingers relax fully",
+                 motion=room * k, speed=params.trans_speed_m_s, squeeze_pair=s + sign * room,
+                 squeeze_34=s + sign * room, z_offset_m=z_new)
+            remaining -= -sign * room * k
+        reset = 0.0 if sign > 0 else params.squeeze_stroke
+        _squeeze_regrasp(b, reset)
+        b.event("trans_z_regrasp", f"regrasp at the end of the squeeze stroke, squeeze reset to {reset:.2f}")
     return b.plan(achieved)
 
 

@@ -6,17 +6,12 @@ size those closures assume. With ``y`` the object's offset along hand y produced
 finger 3's closure relative to the object is ``u3 + y / tip_travel_per_unit_m`` and finger 4's
 ``u4 - y / tip_travel_per_unit_m`` (+y moves the object toward finger 3).
 
-- The pair touches when ``u1 >= pair_grasp - trans_z_slip_relax`` (a coordinated slip relaxes it that far and it
-  still holds); finger 3 or 4 when its relative closure ``>= finger_contact``.
+- The pair touches when ``u1 >= pair_grasp``; finger 3 or 4 when its relative closure ``>= finger_contact``.
 - Between two positions, with the pair touching before and after: the palm rotary turns the object by the
   rotary's angle; one of fingers 3/4 touching before and after, closing, while the other touches at neither rolls it
   about hand x by its tip travel over ``push_lever_arm_m`` (finger ``rot_x_positive_finger`` positive).
 - Fingers 3 and 4 both touching before and after shift it along y by half their antagonistic tip travel and,
-  with the pair touching too, move it along z with their common closure ``c`` (the mean of the pair's and of
-  fingers 3+4's closure over its grasp closure): above the grasp (``c > 0``) a squeeze draws it toward the palm by
-  ``squeeze_z_per_unit_m`` per unit and a relax lets it back out; below the grasp (a coordinated slip) relaxing
-  lets it slip out by ``trans_z_slip_m`` per ``trans_z_slip_relax`` of depth and closing back to the grasp
-  leaves it where it slipped to (the gait library's trans_z, hand.modelq.gaits).
+  with the pair touching too, squeeze it toward the palm by ``squeeze_z_per_unit_m`` per unit of common closure.
 - A finger that touches after but not before (re)takes the object: a contact switch.
 """
 
@@ -76,22 +71,7 @@ def contacts_of(u: dict[int, float], y_m: float, params: GaitParams) -> Contacts
     """Which fingers touch the object at actuator positions ``u`` (normalized) and object offset ``y_m`` (m)."""
     r3, r4 = relative_closures(u, y_m, params)
     touch = params.finger_contact - CONTACT_TOLERANCE
-    pair = u[PAIR] >= params.pair_grasp - params.trans_z_slip_relax - CONTACT_TOLERANCE
-    return Contacts(pair, r3 >= touch, r4 >= touch)
-
-
-def common_closure(u: dict[int, float], params: GaitParams) -> float:
-    """The mean of the pair's and of fingers 3+4's closure over their grasp closures (normalized; 0 at the
-    grasp, > 0 squeezed, < 0 relaxed into a slip); fingers 3 and 4 enter by their mean, which y shifts leave."""
-    return ((u[PAIR] - params.pair_grasp) + ((u[FINGER_3] + u[FINGER_4]) / 2.0 - params.finger_grasp)) / 2.0
-
-
-def squeeze_motion(u_a: dict[int, float], u_b: dict[int, float], params: GaitParams) -> float:
-    """The object's travel along hand z (m) as all fingers holding it go from ``u_a`` to ``u_b`` (module docstring)."""
-    c_a, c_b = common_closure(u_a, params), common_closure(u_b, params)
-    squeeze = -params.squeeze_z_per_unit_m * (max(c_b, 0.0) - max(c_a, 0.0))
-    slip = params.trans_z_slip_m / params.trans_z_slip_relax * max(0.0, min(c_a, 0.0) - min(c_b, 0.0))
-    return squeeze + slip
+    return Contacts(u[PAIR] >= params.pair_grasp - CONTACT_TOLERANCE, r3 >= touch, r4 >= touch)
 
 
 def object_motion(u_a: dict[int, float], u_b: dict[int, float], y_m: float,
@@ -117,7 +97,8 @@ def object_motion(u_a: dict[int, float], u_b: dict[int, float], y_m: float,
     if both:
         m[2] = dy
         if pair:
-            m[3] = squeeze_motion(u_a, u_b, params)
+            squeeze = (d[PAIR] + (d[FINGER_3] + d[FINGER_4]) / 2.0) / 2.0
+            m[3] = -params.squeeze_z_per_unit_m * squeeze
     elif pair:
         for finger, touching, other_touching in (
                 (FINGER_3, (before.finger_3, after.finger_3), (before.finger_4, after.finger_4)),
