@@ -150,7 +150,6 @@ class Tracker:
             if self.model.symmetric else cfg.icp
         torch.set_num_threads(cfg.threads)
         self.net = inference_net(self.tm.net, self.device)  # batch norm folded, traced: the same function, faster
-        self._facing_cache: tuple[bytes, tuple[np.ndarray, np.ndarray]] | None = None
         self._warm_up()
 
     @classmethod
@@ -270,16 +269,17 @@ class Tracker:
         first tracked frame."""
         T = np.eye(4)
         T[:3, 3] = [0.0, 0.0, 0.5] - self.centre
-        render(self.model, T, Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32), light=self.light, nthreads=1)
+        cam = Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32)
+        render(self.model, T, cam, light=self.light, nthreads=1)
         x = torch.zeros((1, 4, self.tm.cfg.crop_px, self.tm.cfg.crop_px), device=self.device)
         x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
             for _ in range(3):  # TorchScript optimizes the graph on its first calls
                 self.net(x, x)
-        cam = Intrinsics(200.0, 200.0, 15.5, 15.5, 32, 32)  # ICP's compiled kernel: loaded (or compiled) now
+        depth = np.full((32, 32), 0.5, np.float32)  # ICP's and the score's compiled kernels: loaded (or compiled)
         pts, nrm = facing_points(self.points, self.normals, T)
-        refine_projective(np.full((32, 32), 0.5, np.float32), cam, pts, nrm, T, self.icp_cfg)
-        pose_agreement(self.points, self.normals, T, np.full((32, 32), 0.5, np.float32), cam)
+        refine_projective(depth, cam, pts, nrm, T, self.icp_cfg)
+        pose_agreement(self.points, self.normals, T, depth, cam)
 
     def _to_centre(self, T_cam_obj: np.ndarray) -> np.ndarray:
         """The pose moved to the object's centre (the Kalman filter's state: a rotation about the centre,
@@ -338,19 +338,11 @@ class Tracker:
                 "z_centre": z_centre}
         return perturb_pose(T, d_t, d_rot if rotation else np.zeros(3)), crop
 
-    def _facing(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The model samples and normals facing the camera at T (icp.facing_points), kept for the last T
-        (the score and ICP of one pose ask for them both)."""
-        key = T.tobytes()
-        if self._facing_cache is None or self._facing_cache[0] != key:
-            self._facing_cache = (key, facing_points(self.points, self.normals, T))
-        return self._facing_cache[1]
-
     def _icp(self, frame: Frame, T: np.ndarray, crop: dict, timings: dict[str, float]) -> np.ndarray:
         """ICP onto the frame's depth of the model at T: by projective association (TrackerConfig.projective_icp),
         else of the crop's depth points near the rendered surface (open3d)."""
         t0 = time.perf_counter()
-        model_pts, model_nrm = self._facing(T)
+        model_pts, model_nrm = facing_points(self.points, self.normals, T)
         if self.cfg.projective_icp:
             result = refine_projective(frame.depth, self.intrinsics, model_pts, model_nrm, T, self.icp_cfg, self.rng)
         else:
