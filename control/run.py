@@ -31,7 +31,9 @@ the wall-clock targets of ``REALTIME_TARGETS`` were met). On every way out the
 hand is left in its safe state (the driver's close()) and the run folder is written up to that point.
 
 Dry-run fault injection (``--emulator`` only): ``--inject occlude@T`` (the camera sees nothing from T s on: a lost
-track), ``--inject hardware-error:ID@T`` (servo ID raises an overload error at T s), ``--inject overheat:ID@T``.
+track), ``--inject occlude@T+D`` (nothing for D s from T s: a track lost and found again, ObjectControl waiting up to
+``object_control.reacquire_s``), ``--inject hardware-error:ID@T`` (servo ID raises an overload error at T s),
+``--inject overheat:ID@T``.
 Exit codes: 0 the goal(s) reached, 1 not reached, 2 a bad input or a hand fault before motion, 128 + the signal.
 """
 
@@ -164,10 +166,11 @@ def truth_frames(clock, fps: float, stats):
         k += 1
 
 
-def occluded_after(frames, t_lost: float):
-    """The frames, blank (black, no depth) from capture time ``t_lost`` (s, the frames' clock) on."""
+def occluded_after(frames, t_lost: float, duration_s: float = math.inf):
+    """The frames, blank (black, no depth) from capture time ``t_lost`` (s, the frames' clock) for ``duration_s``
+    (s; for good by default)."""
     for f in frames:
-        if f.t >= t_lost:
+        if t_lost <= f.t < t_lost + duration_s:
             f = dataclasses.replace(f, rgb=np.zeros_like(f.rgb), depth=np.zeros_like(f.depth))
         yield f
 
@@ -389,7 +392,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--max-actions", type=int, default=None, help="stop after this many actions per goal")
     p.add_argument("--keepalive-s", type=float, default=0.05, help="longest quiet time on the bus (s)")
     p.add_argument("--inject", action="append", default=[], metavar="KIND[:ID]@T",
-                   help="dry-run fault (--emulator): occlude@T, hardware-error:ID@T, overheat:ID@T (T s)")
+                   help="dry-run fault (--emulator): occlude@T, occlude@T+D, hardware-error:ID@T, overheat:ID@T "
+                        "(T, D s)")
     p.add_argument("--config", type=Path, default=None, help="TOML file with [demo] [sim] [runner] "
                                                               "[object_control] [planner_costs] tables")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one config value")
@@ -434,20 +438,25 @@ def _sim(args: argparse.Namespace, argv: list[str] | None) -> int:
     return demo.main(dv)
 
 
-def _injections(items: list[str]) -> list[tuple[str, int | None, float]]:
+def _injections(items: list[str]) -> list[tuple[str, int | None, float, float]]:
+    """(kind, servo ID or None, from T s, for D s) of each --inject item (D infinite unless occlude@T+D)."""
     out = []
+    usage = "write occlude@T, occlude@T+D, hardware-error:ID@T or overheat:ID@T (T, D seconds)"
     for text in items:
         head, _, t = text.partition("@")
         kind, _, sid = head.partition(":")
+        t, plus, d = t.partition("+")
         try:
-            t_s = float(t)
+            t_s, d_s = float(t), float(d) if plus else math.inf
             servo = int(sid) if sid else None
         except ValueError:
-            raise InputError(f"--inject {text!r}: write occlude@T, hardware-error:ID@T or overheat:ID@T") from None
+            raise InputError(f"--inject {text!r}: {usage}") from None
+        if not (math.isfinite(t_s) and d_s > 0) or plus and kind != "occlude":
+            raise InputError(f"--inject {text!r}: {usage}")
         if kind == "occlude" and servo is None or kind in FAULT_BITS and servo is not None:
-            out.append((kind, servo, t_s))
+            out.append((kind, servo, t_s, d_s))
         else:
-            raise InputError(f"--inject {text!r}: write occlude@T, hardware-error:ID@T or overheat:ID@T")
+            raise InputError(f"--inject {text!r}: {usage}")
     return out
 
 
@@ -483,7 +492,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     injections = _injections(args.inject)
     if injections and not args.emulator:
         raise InputError("--inject is for the dry run: use it with --emulator")
-    if any(k == "occlude" for k, _, _ in injections) and camera_kind != "sim":
+    if any(k == "occlude" for k, _, _, _ in injections) and camera_kind != "sim":
         raise InputError("--inject occlude needs --camera sim")
     tracker_kind = args.tracker or "model"
     if tracker_kind == "gt" and camera_kind != "sim":
@@ -635,9 +644,9 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
             frames = camera.frames()
     else:
         frames = camera.frames()
-    for kind, _, t_s in injections:
+    for kind, _, t_s, d_s in injections:
         if kind == "occlude":
-            frames = occluded_after(frames, t_origin + t_s)
+            frames = occluded_after(frames, t_origin + t_s, d_s)
     frames = timed_frames(frames)
 
     old = {sig: signal.signal(sig, _raise_interrupted) for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)}
@@ -694,7 +703,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                                         on_estimate=on_estimate, init_source=init_source)
                     source = TimedSource(StreamPoseSource(stream, T_cam_hand, clock, frame_times_on_clock), clock)
                     loop = RealtimeLoop(stream, modelq_hand, T_cam_hand, clock, source=source)
-                    for kind, servo, t_s in injections:
+                    for kind, servo, t_s, _ in injections:
                         if kind in FAULT_BITS:
                             def fire(kind=kind, servo=servo) -> None:
                                 if kind == "overheat":
@@ -809,6 +818,8 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
         s["realtime"] = realtime_figures(stats, camera, decision_ages(loop), bus, cpu_s, wall, render_cpu[0],
                                          source_ages(source))
         s["realtime"]["pace"] = pace_verdict(s["realtime"])
+        s["reacquisitions"] = [{"t_s": t - t_origin, "waited_s": w} for control in
+                               (loop.controls if loop is not None else []) for t, w in control.reacquisitions]
         title = (f"{model.name}, {tracker_kind} tracker, wall clock: {ended_by} after {len(actions)} actions, "
                  f"{wall:.1f} s")
         run_config = {name: dataclasses.asdict(c) for name, c in cfgs.items() if dataclasses.is_dataclass(c)}

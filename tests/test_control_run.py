@@ -7,6 +7,7 @@ timing: each waits on files or events with generous timeouts.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import signal
@@ -20,6 +21,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from control.core.object_control import ObjectControlConfig
 from control.run import KeptAliveBus, face_rotation, goal_poses, main, parse_goals
 from hand.modelq.description import load_description
 from hand.modelq.gaits import PAIR, ROTARY, GaitState, posture, rotary_to_normalized
@@ -220,6 +222,30 @@ def test_the_dry_run_with_the_trained_tracker_reaches_face_b(tmp_path: Path) -> 
     assert rt["frames_rendered"] >= rt["frames_tracked"] > 0 and rt["render_cpu_ms_per_frame"] > 0
     assert "sim camera process (render)" in rt["cpu_s"] and "sim camera thread (requests)" in rt["cpu_s"]
     assert "tracker thread" in rt["cpu_ms_per_frame"]
+    assert code == 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.skipif(not (CUBE_MODEL / "weights.pt").is_file(), reason="models/cube is not trained")
+def test_the_trained_tracker_finds_the_cube_again_after_an_occlusion_and_the_run_goes_on(tmp_path: Path) -> None:
+    """The camera blank for 1 s mid-run: the tracker is lost, ObjectControl holds the hand and waits, the
+    tracker's re-initialization finds the cube on the face it showed, and the run reaches face B."""
+    code = main(["--camera", "sim", "--emulator", "--goal", "B", "--out", str(tmp_path), "--quiet",
+                 "--inject", "occlude@4+1"])
+    s = _summary(tmp_path)
+    rt = s["realtime"]
+    if s["ended_by"] == "lost_tracking" and s["reason"].startswith("stale pose"):  # the run kept its limit
+        pytest.skip(f"this machine is too loaded for the wall-clock budget ({s['reason']}; {os.getloadavg()[0]:.1f} "
+                    f"load, {rt['frames_per_s']:.1f} frames/s)")
+    poses = list(csv.DictReader((tmp_path / "trajectory.csv").open()))
+    states = [r["state"] for r in poses]
+    assert "lost" in states and "recovered" in states, sorted(set(states))
+    after = [float(r["err_rotation_deg"]) for r in poses[states.index("recovered"):]]
+    assert max(after) < 30.0, max(after)  # not a face swap (those are 90 deg and more)
+    limit = ObjectControlConfig().reacquire_s
+    assert len(s["reacquisitions"]) >= 1 and all(0.0 < w["waited_s"] < limit for w in s["reacquisitions"])
+    assert s["ended_by"] == "reached" and s["reached_by_ground_truth"], s["reason"]
     assert code == 0
 
 

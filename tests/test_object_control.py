@@ -181,7 +181,47 @@ def test_no_action_without_a_usable_pose(make_source, why):
     res = ObjectControl(make_source(clock), hand, clock, CFG).run(np.eye(4))
     assert res.status == "lost_tracking" and why in res.reason
     assert hand.actions == [] and res.T_final is None
-    assert clock.now() <= CFG.max_pose_age_s + 2 * CFG.poll_s  # the wait for a pose is bounded
+    # the wait for a pose is bounded: by max_pose_age_s, or reacquire_s for a tracker that says it is lost
+    limit = CFG.reacquire_s if "lost" in why else CFG.max_pose_age_s
+    assert limit - 2 * CFG.poll_s <= clock.now() <= limit + 2 * CFG.poll_s
+
+
+class _RelostTracker:
+    """FakeTracker's poses, except 'lost' (at a frozen wrong pose) from clock time t_lost for ``lost_s``."""
+
+    def __init__(self, tracker, clock, t_lost, lost_s):
+        self.tracker, self.clock, self.t_lost, self.lost_s = tracker, clock, t_lost, lost_s
+
+    def latest(self):
+        now = self.clock.now()
+        if self.t_lost <= now < self.t_lost + self.lost_s:
+            return PoseSample(self.t_lost, np.eye(4), "lost")
+        return self.tracker.latest()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("lost_s", [1.5, CFG.reacquire_s + 1.0])
+def test_a_lost_track_is_waited_for_up_to_reacquire_s(lost_s):
+    """A track lost between actions holds the run (no action) until the tracker finds the object again, or
+    ends it lost_tracking once reacquire_s has passed."""
+    clock = SimClock()
+    world = FakeWorld(np.eye(4))
+    tracker = FakeTracker(world, clock, np.random.default_rng(0), noise_t=0.0, noise_R=0.0)
+    hand = _RecordingHand(clock)
+    Tg = np.eye(4)
+    Tg[:3, :3] = R_x(1.5)
+    source = _RelostTracker(tracker, clock, t_lost=0.35, lost_s=lost_s)
+    control = ObjectControl(source, hand, clock, CFG)
+    res = control.run(Tg)
+    assert len(hand.actions) >= 3
+    if lost_s < CFG.reacquire_s:
+        assert res.status != "lost_tracking", res.reason
+        assert len(control.reacquisitions) == 1
+        t_wait, waited = control.reacquisitions[0]
+        assert t_wait >= 0.35 and lost_s - 0.35 - 2 * CFG.poll_s < waited <= lost_s + 2 * CFG.poll_s
+    else:
+        assert res.status == "lost_tracking" and "reacquire_s" in res.reason
+        assert control.reacquisitions == []
 
 
 @pytest.mark.timeout(60)

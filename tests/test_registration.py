@@ -235,6 +235,26 @@ def test_disambiguate_keeps_only_what_the_depth_confirms():
     np.testing.assert_allclose(out[:3, :3], Rs[5])
 
 
+@pytest.mark.parametrize("prior_turn_deg,expected", [(30.0, 5), (60.0, 7)])
+def test_disambiguate_takes_the_confirmed_candidate_near_a_recent_rotation(prior_turn_deg, expected):
+    """A prior rotation within 45 deg of a depth-confirmed candidate picks it over what the colours prefer;
+    one farther from every confirmed candidate leaves the choice to the colours."""
+    T0 = np.eye(4)
+    Rs = octahedral_rotations()
+    confirmed = (Rs[5], Rs[7])
+
+    def depth_score(T: np.ndarray) -> float:
+        return 1.0 if any(np.allclose(T[:3, :3], R) for R in confirmed) else 0.5
+
+    def appearance(T: np.ndarray) -> float:  # the colours prefer Rs[7]
+        return 0.0 if np.allclose(T[:3, :3], Rs[7]) else 1.0
+
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    prior = Rs[5] @ Rotation.from_rotvec(np.radians(prior_turn_deg) * axis).as_matrix()
+    out = disambiguate(T0, depth_score, appearance, np.zeros(3), prior_R=prior)
+    np.testing.assert_allclose(out[:3, :3], Rs[expected])
+
+
 def test_disambiguate_keeps_the_centre_in_place():
     T0 = np.eye(4)
     T0[:3, 3] = [0.1, 0.0, 0.5]

@@ -455,3 +455,34 @@ def test_an_imprecise_first_pose_is_corrected_at_once_unless_it_claims_to_be_gro
         assert dt_mm < 0.5 * start_mm and dr_deg < start_deg, (source, dt_mm, dr_deg, start_mm, start_deg)
     dt_mm, dr_deg = errors(first["ground_truth"].T_cam_obj, true_pose(1))
     assert "gated" in first["ground_truth"].flags and dt_mm > 0.8 * start_mm, (dt_mm, start_mm)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_track_turning_faster_than_an_object_in_a_hand_is_lost_then_found(model_dir, cube, wall, frames):
+    """The cube spins at twice ``max_turn_rate`` (a rate no gait turns an object at, the signature of a track
+    run away): flagged too_fast and lost, then, the cube at rest again, re-initialized on the face it shows
+    (the alternative within 45 deg of the last trusted rotation)."""
+    cfg = TrackerConfig()
+    tracker = Tracker(model_dir, CAM, cfg)
+    tracker.init(frames[0], true_pose(0))
+    for f in frames[1:]:
+        assert tracker.update(f).state == "tracking"
+    deg_per_frame = np.degrees(2.0 * cfg.max_turn_rate) * DT
+    k0 = len(frames) - 1
+    states, flags = [], set()
+    for k in range(len(frames), len(frames) + cfg.motion_window + cfg.lost_after + 2):
+        est = tracker.update(make_frame(cube, wall, true_pose(k0 + (k - k0) * deg_per_frame), k))
+        states.append(est.state)
+        flags |= set(est.flags)
+        if est.state == "lost":
+            break
+    assert states[-1] == "lost" and "too_fast" in flags, (states, flags)
+    at_rest = true_pose(k0 + (k - k0) * deg_per_frame)
+    for j in range(k + 1, k + 4):
+        est = tracker.update(make_frame(cube, wall, at_rest, j))
+        if est.state == "recovered":
+            break
+    assert est.state == "recovered"
+    t_mm, r_deg = errors(est.T_cam_obj, at_rest)
+    assert t_mm < 15.0 and r_deg < 5.0, (t_mm, r_deg)

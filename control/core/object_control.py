@@ -45,10 +45,12 @@ tracker's observation when the hand reports none), so tracker noise cannot satur
 
 Guard rails (not in the paper): at most ``max_actions`` actions and ``max_seconds`` of clock time
 (``timeout``); no new best in any progress measure for ``stall_window`` consecutive actions (``stalled``);
-no pose, or only poses that are lost, older than ``max_pose_age_s`` or not newer than the end of the last action
-(``lost_tracking``); the hand reporting a fault (``hand_fault``); the ``dropped`` check given to the
-constructor (a simulated world's: the object left the hand) saying so after an action (``dropped``). Every wait
-for a pose is bounded, so ``run`` always returns.
+no pose, or only poses that are older than ``max_pose_age_s`` or not newer than the end of the last action
+(``lost_tracking``); a tracker that says its track is lost is given ``reacquire_s`` to find the object again
+(its re-initialization), the hand holding still between actions, before the run ends ``lost_tracking`` (each
+such wait is kept in ``ObjectControl.reacquisitions``); the hand reporting a fault (``hand_fault``); the
+``dropped`` check given to the constructor (a simulated world's: the object left the hand) saying so after an
+action (``dropped``). Every wait for a pose is bounded, so ``run`` always returns.
 
 Ports (control.core.ports): the pose source's sample times are on the same ``clock`` (qgait.clock.Clock) that
 ObjectControl reads and waits on; the hand blocks until its action is done and reports what it measured, which
@@ -119,12 +121,13 @@ class ObjectControlConfig:
     stall_eps_R: float = math.radians(1.0)
     stall_eps_T: float = 0.0005
     max_pose_age_s: float = 0.25
+    reacquire_s: float = 5.0
     poll_s: float = 1.0 / 120.0
     settle_s: float = 0.0
 
     def __post_init__(self) -> None:
         positive = ("rho", "rho_hold", "sigma_R", "sigma_T", "tau_R", "tau_T", "plan_sigma", "sigma_R_min",
-                    "sigma_R_max", "max_seconds", "max_pose_age_s", "poll_s")
+                    "sigma_R_max", "max_seconds", "max_pose_age_s", "reacquire_s", "poll_s")
         for name in positive:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -258,14 +261,18 @@ class ObjectControl:
         self.dropped = dropped
         self.saturation = _Saturation(config.saturate_n, config.saturate_frac, config.saturate_block)
         self.pose_ages_s: list[float] = []  # the age (clock s) of each pose a decision took, when it took it
+        self.reacquisitions: list[tuple[float, float]] = []  # (clock s, s waited) of each wait through a lost track
 
     # -------------------------------------------------------------------------------------------- poses
     def _pose(self, newer_than: float) -> tuple[float, np.ndarray]:
-        """Wait (bounded) for a usable pose with timestamp > ``newer_than`` and age <= max_pose_age_s."""
+        """Wait (bounded) for a usable pose with timestamp > ``newer_than`` and age <= max_pose_age_s: at most
+        max_pose_age_s, or reacquire_s once the tracker has said it is lost."""
         cfg = self.cfg
         t0 = self.clock.now()
-        max_polls = int(math.ceil(cfg.max_pose_age_s / cfg.poll_s)) + 2
+        limit_s = cfg.max_pose_age_s
+        max_polls = int(math.ceil(max(cfg.max_pose_age_s, cfg.reacquire_s) / cfg.poll_s)) + 2
         why = "the pose source returned no pose"
+        lost_since: float | None = None
         for i in range(max_polls):
             r = self.source.latest()
             now = self.clock.now()
@@ -273,6 +280,11 @@ class ObjectControl:
                 t_pose, T = float(r.t), np.asarray(r.T_hand_obj, dtype=float)
                 if r.state in UNUSABLE_POSE_STATES:
                     why = f"no pose: the tracker is {r.state!r}"
+                    if r.state == "lost":
+                        if lost_since is None:
+                            lost_since, limit_s = now, max(limit_s, now - t0 + cfg.reacquire_s)
+                        why += f" (waited {now - lost_since:.2f} s of reacquire_s={cfg.reacquire_s} s for it to find " \
+                               "the object again)"
                 elif T.shape != (4, 4) or not np.all(np.isfinite(T)):
                     why = f"the pose source returned an invalid pose (shape {T.shape} or non-finite values)"
                 elif now - t_pose > cfg.max_pose_age_s:
@@ -281,8 +293,10 @@ class ObjectControl:
                     why = "no pose newer than the end of the last action"
                 else:
                     self.pose_ages_s.append(now - t_pose)
+                    if lost_since is not None:
+                        self.reacquisitions.append((lost_since, now - lost_since))
                     return t_pose, T
-            if i + 1 < max_polls and now - t0 < cfg.max_pose_age_s:
+            if i + 1 < max_polls and now - t0 < limit_s:
                 self.clock.wait(cfg.poll_s)
             else:
                 break

@@ -20,6 +20,7 @@ import open3d as o3d
 
 from synth_data.sensor.intrinsics import Intrinsics
 from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, open3d_single_thread, refine
+from tracking.runtime.motion import rotation_angle
 from tracking.runtime.ransac import NearGrid, apply, facing, feature_ransac, plane_ransac
 
 _REG = o3d.pipelines.registration
@@ -198,11 +199,12 @@ def visible_mask(rendered_mask: np.ndarray, rendered_depth: np.ndarray, observed
 
 def disambiguate(T_cam_obj: np.ndarray, depth_score: Callable[[np.ndarray], float],
                  appearance: Callable[[np.ndarray], float], centre_obj: np.ndarray,
-                 keep_fraction: float = 0.85) -> np.ndarray:
-    """Among the pose and its 24 axis-permuting rotations about the object's centre, the one that looks
-    most like the image (``appearance``: lower is better) of those the depth confirms almost as well as
-    the best (``depth_score`` at least ``keep_fraction`` of the best). Resolves what depth alone cannot:
-    a cube's faces, a box's ends."""
+                 keep_fraction: float = 0.85, prior_R: np.ndarray | None = None) -> np.ndarray:
+    """Among the pose and its 24 axis-permuting rotations about the object's centre, those the depth confirms
+    almost as well as the best (``depth_score`` at least ``keep_fraction`` of the best): the one within 45 deg
+    of ``prior_R`` (a rotation the object had a moment ago) where one is (the 24 lie at least 90 deg apart, so at
+    most one is), else the one that looks most like the image (``appearance``: lower is better). Resolves what
+    depth alone cannot: a cube's faces, a box's ends."""
     candidates = []
     c = np.asarray(centre_obj, float)
     for S in octahedral_rotations():
@@ -212,4 +214,8 @@ def disambiguate(T_cam_obj: np.ndarray, depth_score: Callable[[np.ndarray], floa
         candidates.append(T)
     scores = np.array([depth_score(T) for T in candidates])
     good = [T for T, s in zip(candidates, scores, strict=True) if s >= keep_fraction * scores.max()]
+    if prior_R is not None:
+        near = [T for T in good if rotation_angle(np.asarray(prior_R, float), T[:3, :3]) <= np.pi / 4]
+        if near:
+            return near[0]
     return min(good, key=appearance)

@@ -23,6 +23,7 @@ again (``recovered``), then goes on ``tracking``.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -47,6 +48,7 @@ from tracking.runtime.icp import (
 )
 from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig, PoseKalman
 from tracking.runtime.model_card import load_tracker_model, rotation_learnt
+from tracking.runtime.motion import MotionWindow
 from tracking.runtime.network import decode_output, encode_rgbd_tensor, inference_net
 from tracking.runtime.photometric import PhotometricConfig, Template, albedo_template, has_texture, refine_rotation
 from tracking.runtime.registration import (
@@ -82,6 +84,14 @@ class TrackerConfig:
     gated_confirm_frac: float = 0.8  # a measurement the filter's gate rejects is a bad frame unless its depth
     # agreement reaches this fraction of the running mean of the track's good frames (the object really moved:
     # a regrasp's jump, confirmed by the depth); with no good frame yet it is a bad frame
+    max_turn_rate: float = 3.5  # rad/s: a frame whose track turned faster than this over the last motion_window
+    # frames is bad (tracking.runtime.motion: the dry runs' tracks turn at most ~2.3 rad/s, a runaway 4-30)
+    motion_window: int = 10  # frames
+    reinit_prior_s: float = 5.0  # a re-initialization within this long (s) of the last good frame takes, of the
+    # symmetric alternatives the depth confirms, the one within 45 deg of that frame's rotation where one is
+    # (an object held in a hand has not turned over; colour decides otherwise), and searches only a box of half
+    # side half the object's diameter + reinit_margin_m around that frame's centre (not the fingers beside it)
+    reinit_margin_m: float = 0.02
     use_loss_detector: bool = True  # a frame whose pose the model's calibrated loss detector (loss_detector.json,
     # tracking.runtime.confidence) says is off counts as bad, and a re-initialization it rejects is not taken
     workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
@@ -140,6 +150,8 @@ class Tracker:
         self.kf: PoseKalman | None = None
         self.last: PoseEstimate | None = None
         self.last_good_T: np.ndarray | None = None
+        self.last_good_t = -math.inf  # its time (s)
+        self.motion = MotionWindow(cfg.motion_window)
         self.bad_frames = 0
         self.typical_score: float | None = None  # running mean of the depth agreement of good frames (no network)
         self.confirmed_score: float | None = None  # running mean of the depth agreement of the good frames
@@ -189,6 +201,10 @@ class Tracker:
         self.kf = PoseKalman(self._to_centre(T_cam_obj), self.cfg.kalman, source=source)
         self.init_source = source
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
+        self.last_good_t = frame.t if state == "tracking" else -math.inf
+        self.motion.clear()
+        if state == "tracking":
+            self.motion.push(frame.t, T_cam_obj)
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
         self.recent_bad.clear()
         self.typical_score = None
@@ -246,12 +262,18 @@ class Tracker:
         # well as it confirms the track's good frames
         unconfirmed = gated and (self.confirmed_score is None
                                  or score < self.cfg.gated_confirm_frac * self.confirmed_score)
-        self.recent_bad.append(score < self.cfg.min_score or off or unconfirmed)
+        too_fast = self.motion.push(frame.t, T_out) > self.cfg.max_turn_rate
+        if too_fast:  # the window's frames may be the runaway's: its oldest pose is the last one to trust
+            flags += ("too_fast",)
+            t_old, T_old = self.motion.oldest()
+            if self.last_good_t > t_old:
+                self.last_good_T, self.last_good_t = T_old, t_old
+        self.recent_bad.append(score < self.cfg.min_score or off or unconfirmed or too_fast)
         if self.recent_bad[-1]:
             self.bad_frames += 1
         else:
             self.bad_frames = 0
-            self.last_good_T = T_out
+            self.last_good_T, self.last_good_t = T_out, frame.t
             if not gated:
                 self.confirmed_score = score if self.confirmed_score is None else \
                     0.9 * self.confirmed_score + 0.1 * score
@@ -359,10 +381,11 @@ class Tracker:
         timings["icp"] = timings.get("icp", 0.0) + time.perf_counter() - t0
         return T_new
 
-    def _by_appearance(self, frame: Frame, T: np.ndarray) -> np.ndarray:
-        """Of T and its axis-permuted variants that the depth confirms, the one whose rendering matches the
-        frame's colours best where the object is seen (depth alone cannot tell a cube's faces apart; pixels a
-        finger hides are left out, registration.visible_mask)."""
+    def _by_appearance(self, frame: Frame, T: np.ndarray, prior_R: np.ndarray | None = None) -> np.ndarray:
+        """Of T and its axis-permuted variants that the depth confirms, the one within 45 deg of ``prior_R``
+        (a recent good frame's rotation) where there is one, else the one whose rendering matches the frame's
+        colours best where the object is seen (depth alone cannot tell a cube's faces apart; pixels a finger
+        hides are left out, registration.visible_mask)."""
         cfg = self.tm.cfg
         window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
         crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
@@ -372,7 +395,7 @@ class Tracker:
             ren = render(self.model, T_candidate, crop_cam, light=self.light, nthreads=1)
             return colour_error(obs_rgb, ren.rgb, visible_mask(ren.mask > 0, ren.depth, obs_depth))
 
-        return disambiguate(T, lambda T_c: self._score(frame, T_c), appearance, self.centre)
+        return disambiguate(T, lambda T_c: self._score(frame, T_c), appearance, self.centre, prior_R=prior_R)
 
     def _score(self, frame: Frame, T: np.ndarray) -> float:
         """Depth agreement of the model's camera-facing samples at T with the frame's depth."""
@@ -463,14 +486,19 @@ class Tracker:
         self.p_off = None
         if "no_depth" not in flags:
             t0 = time.perf_counter()
+            recent = self.last_good_T is not None and frame.t - self.last_good_t <= self.cfg.reinit_prior_s
+            prior = self.last_good_T[:3, :3] if recent else None
             ws = self.workspace
-            if ws is None:
+            if recent:
+                half = 0.5 * self.model.diameter + self.cfg.reinit_margin_m
+                ws = Workspace(tuple(self._to_centre(self.last_good_T)[:3, 3]), (half,) * 3)
+            elif ws is None:
                 centre = (self.last_good_T if self.last_good_T is not None else T_prior)[:3, 3]
                 ws = Workspace(tuple(centre), (self.cfg.workspace_half_m,) * 3)
             found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
                              self.rng)
             timings["registration"] = time.perf_counter() - t0
-            T_found = self._by_appearance(frame, found.T_cam_obj) if found.success else None
+            T_found = self._by_appearance(frame, found.T_cam_obj, prior) if found.success else None
             if T_found is not None and not self._off(frame, T_found, timings):
                 state, T_out, score = "recovered", T_found, found.agreement
                 self.kf.reset(self._to_centre(T_out), source="registration")
@@ -478,7 +506,9 @@ class Tracker:
                 self.recent_bad.clear()
                 self.typical_score = None
                 self.confirmed_score = None
-                self.last_good_T = T_out
+                self.last_good_T, self.last_good_t = T_out, frame.t
+                self.motion.clear()
+                self.motion.push(frame.t, T_out)
         timings["total"] = time.perf_counter() - t_start
         cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
         self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings, self.p_off)

@@ -1,0 +1,50 @@
+"""Motion plausibility of a track: an object held in a hand does not spin at hundreds of degrees a second.
+
+A track that ICP and the network drag off the object (a finger sweeping through the view during a regrasp, a
+face that depth alone cannot pin) can keep a fair depth agreement while its rotation runs away, the Kalman
+filter's velocity feeding the next frame's prior. Seen over a short window of output poses, such a track turns
+far faster than in-hand motion does: the dry runs' tracks turn at most about 130 deg/s over 5 frames, a
+runaway at 240-1800 deg/s. :class:`MotionWindow` keeps the last poses and says how fast the track turns; the
+tracker counts a frame whose window turns faster than its bound as bad, and re-initializes from the pose at the
+start of the window (:meth:`MotionWindow.oldest`), the last one before the runaway.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+
+def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """The angle (rad, in [0, pi]) of the rotation that takes R_a to R_b."""
+    c = (float(np.trace(R_a.T @ R_b)) - 1.0) / 2.0
+    return math.acos(min(1.0, max(-1.0, c)))
+
+
+class MotionWindow:
+    """The last ``frames`` output poses (time s, 4x4) of a track and how fast it turns over them."""
+
+    def __init__(self, frames: int) -> None:
+        if frames < 2:
+            raise ValueError(f"MotionWindow needs at least 2 frames, got {frames}")
+        self.poses: deque[tuple[float, np.ndarray]] = deque(maxlen=frames)
+
+    def clear(self) -> None:
+        """Forget every pose (after an initialization or a re-initialization)."""
+        self.poses.clear()
+
+    def push(self, t: float, T: np.ndarray) -> float:
+        """Add the pose at time ``t`` (s); return the track's angular speed (rad/s) from the window's oldest pose
+        to this one (0 while the window holds one pose or no time has passed)."""
+        self.poses.append((float(t), np.array(T, float)))
+        t0, T0 = self.poses[0]
+        dt = float(t) - t0
+        if len(self.poses) < 2 or dt <= 0.0:
+            return 0.0
+        return rotation_angle(T0[:3, :3], np.asarray(T, float)[:3, :3]) / dt
+
+    def oldest(self) -> tuple[float, np.ndarray] | None:
+        """The window's oldest (time s, pose), None when empty."""
+        return self.poses[0] if self.poses else None
