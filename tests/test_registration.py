@@ -199,9 +199,8 @@ def test_disambiguate_undoes_a_face_swap(cube, samples, scene, k):
 
 
 def test_disambiguate_leaves_out_what_a_finger_hides(cube, samples, plane):
-    """A 3.5 cm plate 4 cm in front hides a fifth of the cube: compared over the whole rendered silhouette the
-    plate's colours pick a wrong face for every swap; over the pixels where the depth shows the cube, the right
-    one (the tracker's appearance, registration.visible_mask)."""
+    """A 3.5 cm plate 4 cm in front hides a fifth of the cube: the colours are compared only where the depth shows
+    the cube (the tracker's appearance, registration.visible_mask), and the right face is found for every swap."""
     T = np.eye(4)
     T[:3, :3] = Rotation.random(random_state=2).as_matrix()
     T[:3, 3] = [0.02, -0.01, 0.45]
@@ -211,14 +210,13 @@ def test_disambiguate_leaves_out_what_a_finger_hides(cube, samples, plane):
     plate_pose[:2, 3] = [0.02 + off[0], -0.01 + off[1]]
     ren = render([cube, plane, plate], [T, plane_pose(0.6), plate_pose], CAM)
     frame = Frame(0, 0.0, ren.rgb, ren.depth, CAM)
-    wrong = 0
     for k in (1, 9, 17):
         T_swapped = T.copy()
         T_swapped[:3, :3] = T[:3, :3] @ octahedral_rotations()[k]
         assert rotation_deg(as_tracker_does(cube, samples, frame, T_swapped)[:3, :3], T[:3, :3]) < 1.0, k
-        wrong += rotation_deg(as_tracker_does(cube, samples, frame, T_swapped, visible=False)[:3, :3],
-                              T[:3, :3]) > 1.0
-    assert wrong == 3  # the old comparison, over the whole silhouette, is fooled here
+    alone = render(cube, T, CAM)  # the plate's pixels are left out of the comparison
+    seen = visible_mask(alone.mask > 0, alone.depth, frame.depth)
+    assert 0.1 < 1.0 - seen.sum() / (alone.mask > 0).sum() < 0.5
 
 
 def test_disambiguate_keeps_only_what_the_depth_confirms():
@@ -266,20 +264,22 @@ def test_disambiguate_keeps_the_centre_in_place():
 
 # ------------------------------------------------------------------------------------------ colour_error
 
-def test_colour_error_zero_for_the_same_image_and_a_brightness_offset():
+def test_colour_error_zero_for_the_same_image_a_brightness_gain_and_shading():
     rng = np.random.default_rng(0)
-    img = rng.integers(40, 200, (8, 8, 3)).astype(np.uint8)
+    img = rng.integers(40, 200, (8, 8, 3)).astype(np.float32)
     mask = np.ones((8, 8), bool)
     assert colour_error(img, img, mask) == 0.0
-    assert colour_error(img + 30, img, mask) == pytest.approx(0.0, abs=1e-4)
-    assert colour_error(img, rng.integers(40, 200, (8, 8, 3)).astype(np.uint8), mask) > 10
+    shade = rng.uniform(0.5, 1.0, (8, 8, 1))  # per-pixel shading, and the dark offset scaled with it
+    assert colour_error((img + 8.0) * shade - 8.0, img, mask) == pytest.approx(0.0, abs=1e-5)
+    assert colour_error(img, rng.integers(40, 200, (8, 8, 3)).astype(np.float32), mask) > 0.1
 
 
 def test_colour_error_by_hand():
-    a = np.array([[[10, 10, 10], [30, 30, 30]]], np.uint8)
-    b = np.array([[[30, 30, 30], [10, 10, 10]]], np.uint8)
-    # zero-mean per channel: a -> (-10, +10), b -> (+10, -10): |difference| 20 everywhere
-    assert colour_error(a, b, np.ones((1, 2), bool)) == pytest.approx(20.0)
-    only_first = np.array([[True, False]])
-    assert colour_error(a, b, only_first) == 0.0  # one pixel: both are their own mean
-    assert colour_error(a, b, np.zeros((1, 2), bool)) == float("inf")
+    red = np.array([[[247, 0, 0]]], np.float32)  # + 8: (255, 8, 8), chromaticity (0.944, 0.030, 0.030)
+    blue = np.array([[[0, 0, 247]]], np.float32)
+    grey = np.array([[[100, 100, 100]]], np.float32)
+    one = np.ones((1, 1), bool)
+    assert colour_error(red, blue, one) == pytest.approx(2 * (255 - 8) / 271)
+    assert colour_error(red, grey, one) == pytest.approx(abs(255 / 271 - 1 / 3) + 2 * abs(8 / 271 - 1 / 3))
+    assert colour_error(grey, grey * 0.5, one) < colour_error(grey, red, one) / 10  # (near) black stays grey
+    assert colour_error(red, blue, np.zeros((1, 1), bool)) == float("inf")

@@ -486,3 +486,31 @@ def test_a_track_turning_faster_than_an_object_in_a_hand_is_lost_then_found(mode
     assert est.state == "recovered"
     t_mm, r_deg = errors(est.T_cam_obj, at_rest)
     assert t_mm < 15.0 and r_deg < 5.0, (t_mm, r_deg)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_track_on_the_wrong_face_is_turned_onto_the_right_one(model_dir, cube, wall):
+    """Started on the cube turned 90 deg about an axis (the same depth image, other colours: ICP and the depth
+    agreement are content with it), the face check turns the track onto the face the camera sees within one
+    round of the 23 alternatives; a track on the right face is never turned."""
+    cfg = TrackerConfig()
+    truth = true_pose(0)
+    frames_needed = cfg.face_check_every * 24 + cfg.face_check_confirm + 2
+    still = [make_frame(cube, wall, truth, k) for k in range(2)]  # the cube at rest: two frames, replayed
+    for start, should_turn in [(truth, False), (None, True)]:
+        tracker = Tracker(model_dir, CAM, cfg)
+        if start is None:
+            S = Rotation.from_euler("x", 90, degrees=True).as_matrix()
+            start = truth.copy()
+            start[:3, :3] = truth[:3, :3] @ S  # the cube's centre is its origin
+        tracker.init(still[0], start)
+        turned_at = None
+        for k in range(1, frames_needed):
+            f = still[k % 2]
+            est = tracker.update(Frame(k, k * DT, f.rgb, f.depth, CAM))
+            if "face_turned" in est.flags:
+                turned_at = k if turned_at is None else turned_at
+        assert (turned_at is not None) == should_turn, (turned_at, should_turn)
+        t_mm, r_deg = errors(est.T_cam_obj, truth)
+        assert est.state == "tracking" and t_mm < 1.0 and r_deg < 2.0, (t_mm, r_deg)

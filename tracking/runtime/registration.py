@@ -178,14 +178,18 @@ def octahedral_rotations() -> np.ndarray:
     return np.array(out)
 
 
-def colour_error(observed_rgb: np.ndarray, rendered_rgb: np.ndarray, mask: np.ndarray) -> float:
-    """Mean absolute colour difference (0-255) over a mask, each image normalized to zero mean per channel
-    inside the mask (so a global exposure change does not count); inf for an empty mask."""
+def colour_error(observed_rgb: np.ndarray, rendered_rgb: np.ndarray, mask: np.ndarray, dark: float = 8.0) -> float:
+    """Mean absolute difference of chromaticity over a mask: each pixel's (r, g, b) divided by r + g + b, after
+    ``dark`` (0-255 units) is added to every channel so that black stays defined (as grey). In [0, 4/3], inf for
+    an empty mask. A brightness gain and shading (a face turned from the light) do not change it, so it compares
+    what the object's colours are, not how brightly they are lit: on the cube's benchmark sequence every other
+    face's rendering scores at least 1.28x the true pose's (zero-mean RGB differences, the measure before it,
+    let some wrong faces score 0.90x)."""
     if not mask.any():
         return float("inf")
-    a = observed_rgb[mask].astype(np.float32)
-    b = rendered_rgb[mask].astype(np.float32)
-    return float(np.abs((a - a.mean(0)) - (b - b.mean(0))).mean())
+    a = observed_rgb[mask].astype(np.float32) + dark
+    b = rendered_rgb[mask].astype(np.float32) + dark
+    return float(np.abs(a / a.sum(1, keepdims=True) - b / b.sum(1, keepdims=True)).sum(1).mean())
 
 
 def visible_mask(rendered_mask: np.ndarray, rendered_depth: np.ndarray, observed_depth: np.ndarray,

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -37,6 +38,7 @@ from synth_data.renderer.raycast import Light, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
 from synth_data.training.pairs import perturb_pose
 from tracking.runtime.confidence import frame_features, load_detector
+from tracking.runtime.faces import FaceCheck, depth_ambiguous_rotations, turned_about_centre
 from tracking.runtime.frame import Frame, crop_frame
 from tracking.runtime.icp import (
     ICPConfig,
@@ -87,11 +89,21 @@ class TrackerConfig:
     max_turn_rate: float = 3.5  # rad/s: a frame whose track turned faster than this over the last motion_window
     # frames is bad (tracking.runtime.motion: the dry runs' tracks turn at most ~2.3 rad/s, a runaway 4-30)
     motion_window: int = 10  # frames
-    reinit_prior_s: float = 5.0  # a re-initialization within this long (s) of the last good frame takes, of the
-    # symmetric alternatives the depth confirms, the one within 45 deg of that frame's rotation where one is
-    # (an object held in a hand has not turned over; colour decides otherwise), and searches only a box of half
+    reinit_prior_s: float = 5.0  # a re-initialization within this long (s) of the last good frame of a track that
+    # had at least reinit_prior_frames good frames since it started (not one that began on the wrong thing) takes,
+    # of the symmetric alternatives the depth confirms, the one within 45 deg of that frame's rotation where one
+    # is (an object held in a hand has not turned over; colour decides otherwise), and searches only a box of half
     # side half the object's diameter + reinit_margin_m around that frame's centre (not the fingers beside it)
     reinit_margin_m: float = 0.02
+    reinit_prior_frames: int = 30
+    face_check_every: int = 4  # for an object whose faces depth cannot tell apart (a cube; tracking.runtime.faces),
+    # one tracked frame in this many compares the colours of the track with those of one such face in turn
+    # (0: no face check); ...
+    face_check_ratio: float = 0.8  # ... the other face wins with a colour error below this x the track's (on the
+    # cube's benchmark sequence every wrong face scores >= 1.28x the true one, the truth <= 0.78x a wrong one), ...
+    face_check_confirm: int = 2  # ... on this many checks in a row: the track is turned onto it
+    face_ambiguity_m: float = 0.002  # a rotation that moves the surface samples on average less than this from
+    # the nearest sample leaves the depth image as it is
     use_loss_detector: bool = True  # a frame whose pose the model's calibrated loss detector (loss_detector.json,
     # tracking.runtime.confidence) says is off counts as bad, and a re-initialization it rejects is not taken
     workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
@@ -151,7 +163,12 @@ class Tracker:
         self.last: PoseEstimate | None = None
         self.last_good_T: np.ndarray | None = None
         self.last_good_t = -math.inf  # its time (s)
+        self.good_frames = 0  # good frames since the last (re-)initialization
         self.motion = MotionWindow(cfg.motion_window)
+        faces = [] if self.model.symmetric or cfg.face_check_every <= 0 or not has_texture(self.model) else \
+            depth_ambiguous_rotations(self.points, self.centre, cfg.face_ambiguity_m)
+        self.face_check = FaceCheck(faces, cfg.face_check_every, cfg.face_check_ratio, cfg.face_check_confirm) \
+            if faces else None
         self.bad_frames = 0
         self.typical_score: float | None = None  # running mean of the depth agreement of good frames (no network)
         self.confirmed_score: float | None = None  # running mean of the depth agreement of the good frames
@@ -202,7 +219,10 @@ class Tracker:
         self.init_source = source
         self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
         self.last_good_t = frame.t if state == "tracking" else -math.inf
+        self.good_frames = 0
         self.motion.clear()
+        if self.face_check is not None:
+            self.face_check.reset()
         if state == "tracking":
             self.motion.push(frame.t, T_cam_obj)
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
@@ -262,6 +282,14 @@ class Tracker:
         # well as it confirms the track's good frames
         unconfirmed = gated and (self.confirmed_score is None
                                  or score < self.cfg.gated_confirm_frac * self.confirmed_score)
+        if not (score < self.cfg.min_score or off):
+            T_turned = self._face_turn(frame, T_out, timings)
+            if T_turned is not None:  # the same depth, the colours of another face: the filter starts there afresh
+                flags += ("face_turned",)
+                T_out = T_turned
+                self.kf.reset(self._to_centre(T_out), source="registration")
+                self.motion.clear()
+                self.last_good_T, self.last_good_t = T_out, frame.t
         too_fast = self.motion.push(frame.t, T_out) > self.cfg.max_turn_rate
         if too_fast:  # the window's frames may be the runaway's: its oldest pose is the last one to trust
             flags += ("too_fast",)
@@ -273,6 +301,7 @@ class Tracker:
             self.bad_frames += 1
         else:
             self.bad_frames = 0
+            self.good_frames += 1
             self.last_good_T, self.last_good_t = T_out, frame.t
             if not gated:
                 self.confirmed_score = score if self.confirmed_score is None else \
@@ -381,21 +410,40 @@ class Tracker:
         timings["icp"] = timings.get("icp", 0.0) + time.perf_counter() - t0
         return T_new
 
-    def _by_appearance(self, frame: Frame, T: np.ndarray, prior_R: np.ndarray | None = None) -> np.ndarray:
-        """Of T and its axis-permuted variants that the depth confirms, the one within 45 deg of ``prior_R``
-        (a recent good frame's rotation) where there is one, else the one whose rendering matches the frame's
-        colours best where the object is seen (depth alone cannot tell a cube's faces apart; pixels a finger
-        hides are left out, registration.visible_mask)."""
+    def _appearance(self, frame: Frame, T: np.ndarray) -> Callable[[np.ndarray], float]:
+        """The colour error (registration.colour_error, lower is better) of a candidate pose against the frame, in
+        the crop around pose T, on the pixels where the depth shows the object (not a finger in front of it)."""
         cfg = self.tm.cfg
         window = crop_window(T, self.centre, self.model.diameter, self.intrinsics)
         crop_cam = self.intrinsics.crop(*window, cfg.crop_px)
         obs_rgb, obs_depth = crop_frame(frame, window, cfg.crop_px, self.tm.crop_scheme)
 
-        def appearance(T_candidate: np.ndarray) -> float:  # on the pixels where the object is seen, not a finger
+        def appearance(T_candidate: np.ndarray) -> float:
             ren = render(self.model, T_candidate, crop_cam, light=self.light, nthreads=1)
             return colour_error(obs_rgb, ren.rgb, visible_mask(ren.mask > 0, ren.depth, obs_depth))
 
-        return disambiguate(T, lambda T_c: self._score(frame, T_c), appearance, self.centre, prior_R=prior_R)
+        return appearance
+
+    def _by_appearance(self, frame: Frame, T: np.ndarray, prior_R: np.ndarray | None = None) -> np.ndarray:
+        """Of T and its axis-permuted variants that the depth confirms, the one within 45 deg of ``prior_R``
+        (a recent good frame's rotation) where there is one, else the one whose rendering matches the frame's
+        colours best where the object is seen (depth alone cannot tell a cube's faces apart; pixels a finger
+        hides are left out, registration.visible_mask)."""
+        return disambiguate(T, lambda T_c: self._score(frame, T_c), self._appearance(frame, T), self.centre,
+                            prior_R=prior_R)
+
+    def _face_turn(self, frame: Frame, T_out: np.ndarray, timings: dict[str, float]) -> np.ndarray | None:
+        """The track turned onto another face where the face check says the track is on the wrong one (its
+        alternative's colours explain the frame clearly better, ``confirm`` checks in a row), else None."""
+        S = self.face_check.due() if self.face_check is not None else None
+        if S is None:
+            return None
+        t0 = time.perf_counter()
+        T_alt = turned_about_centre(T_out, S, self.centre)
+        appearance = self._appearance(frame, T_out)
+        turn = self.face_check.judge(appearance(T_out), appearance(T_alt))
+        timings["face_check"] = time.perf_counter() - t0
+        return T_alt if turn else None
 
     def _score(self, frame: Frame, T: np.ndarray) -> float:
         """Depth agreement of the model's camera-facing samples at T with the frame's depth."""
@@ -486,7 +534,8 @@ class Tracker:
         self.p_off = None
         if "no_depth" not in flags:
             t0 = time.perf_counter()
-            recent = self.last_good_T is not None and frame.t - self.last_good_t <= self.cfg.reinit_prior_s
+            recent = self.last_good_T is not None and frame.t - self.last_good_t <= self.cfg.reinit_prior_s \
+                and self.good_frames >= self.cfg.reinit_prior_frames
             prior = self.last_good_T[:3, :3] if recent else None
             ws = self.workspace
             if recent:
@@ -507,8 +556,11 @@ class Tracker:
                 self.typical_score = None
                 self.confirmed_score = None
                 self.last_good_T, self.last_good_t = T_out, frame.t
+                self.good_frames = 0
                 self.motion.clear()
                 self.motion.push(frame.t, T_out)
+                if self.face_check is not None:
+                    self.face_check.reset()
         timings["total"] = time.perf_counter() - t_start
         cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
         self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings, self.p_off)
