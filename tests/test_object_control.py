@@ -396,3 +396,47 @@ def test_pose_ages_are_those_of_the_poses_the_decisions_took():
     assert len(ages) >= cfg.n_obs * (res.n_actions + 1)
     assert latency - 1e-9 <= ages[0] <= period + latency + 1e-9
     assert ages[1:].min() >= latency - 1e-9 and ages[1:].max() <= latency + cfg.poll_s + 1e-9, ages
+
+
+class _TiltBiasedSource:
+    """FakeTracker's poses with the tilt misread as a tracker at two views misreads it: turned about the hand's
+    y axis by ``near`` rad while the object's yaw is within ``within`` rad of the goal's, by ``far`` otherwise."""
+
+    def __init__(self, tracker, yaw_goal, within, near, far):
+        self.tracker, self.yaw_goal, self.within, self.near, self.far = tracker, yaw_goal, within, near, far
+
+    def latest(self):
+        from control.core.ports import PoseSample
+        from control.core.rotations import R_axis
+
+        s = self.tracker.latest()
+        if s is None:
+            return None
+        T = np.array(s.T_hand_obj, float)
+        yaw = math.atan2(T[1, 0], T[0, 0])
+        bias = self.near if abs(math.remainder(yaw - self.yaw_goal, 2 * math.pi)) < self.within else self.far
+        T[:3, :3] = R_axis("y", bias) @ T[:3, :3]
+        return PoseSample(s.t, T, s.state)
+
+
+@pytest.mark.timeout(60)
+def test_a_tilt_misread_across_rho_hold_near_the_goal_does_not_flip_the_z_finish():
+    """True tilt 0.052 rad about the hand's y axis (just under rho_hold 0.06); the tracker reads 0.066 (over
+    rho_hold, under the acting tolerance 0.07) within 12 deg of the goal's yaw and 0.043 farther out. Deciding on
+    rho_hold alone, the plan flips to a z-x-z tour whenever the turn comes near (its first z turn, of the other
+    sign, takes it away) and back to the z turn out there: +-0.175 rad turns until the stall guard (81 actions).
+    With the hysteresis the z turn goes on and the run ends reached."""
+    from control.core.rotations import R_axis, R_z
+
+    quiet = FakeHandConfig(gain_range=(1.0, 1.0), drift_rot_frac=0.0, drift_rot_abs=0.0, drift_trans=0.0,
+                           slip_prob=0.0)
+    tilt = 0.052
+    assert tilt < CFG.rho_hold < tilt + 0.014 < CFG.goal_margin * CFG.tau_R  # the case this test is about
+    ctrl, world, hand, tracker, Tg = _scenario(6, CFG, quiet, R_pair=(R_z(0.5) @ R_axis("y", tilt), np.eye(3)),
+                                                noise_t=0.0, noise_R=0.0)
+    source = _TiltBiasedSource(tracker, 0.0, math.radians(12.0), near=0.014, far=-0.009)
+    res = ObjectControl(source, hand, ctrl.clock, CFG).run(Tg)
+    rot = [r for r in res.log if r.mode.startswith("rot")]
+    assert res.status == "reached" and _true_ok(world, Tg), (res.status, [(r.mode, round(r.step, 3)) for r in rot])
+    assert [r.mode for r in rot] == ["rot_z"] * len(rot) and len(rot) <= 4
+    assert all(r.step < 0 for r in rot)  # every turn toward the goal: no flip

@@ -21,12 +21,16 @@ run ends ``reached`` only when the mean of ``n_confirm`` further frames is also 
 the true pose is inside ``tau_R``/``tau_T`` despite tracker noise. Translation errors are measured over y and
 z only: the Model Q cannot move the object along x.
 
-Why these defaults (judgement, the paper gives no numbers to copy). Alg. 1's first-found connection lands at
-the edge of the ``rho`` ball, and the last z turn then drifts the object out of it again, which costs a new
-z-x-z tour (a small tilt about y needs psi and phi near 90 deg). So the connection radius has hysteresis:
-whenever the tilt (the exact distance to the goal manifold, the angle between the hand-z rows of R and R_g)
-is within ``rho_hold``, the plan is the z turn alone ("z-finish"); otherwise Alg. 1 plans with the smaller
-``rho`` so that tours end well inside ``rho_hold``. Both must stay below ``goal_margin * tau_R``. The same
+Why these defaults (judgement, the paper gives no numbers to copy). Alg. 1's first-found connection lands at the
+edge of the ``rho`` ball, and the last z turn then drifts the object out of it again, which costs a new z-x-z tour
+(a small tilt about y needs psi and phi near 90 deg). So the connection radius has hysteresis: whenever the tilt
+(the exact distance to the goal manifold, the angle between the hand-z rows of R and R_g) is within ``rho_hold``,
+the plan is the z turn alone ("z-finish"); otherwise Alg. 1 plans with the smaller ``rho`` so that tours end well
+inside ``rho_hold``. Both must stay below ``goal_margin * tau_R``. Once finishing, the z turn goes on while the tilt
+stays within the acting tolerance ``goal_margin * tau_R`` (where a z turn alone can still end) and the turn left is
+at least ``min_step_R``: the tracked tilt of a cube whose true tilt sits near ``rho_hold`` crosses it from one view
+to the next (in a dry run 2.3-5.2 deg against a true 3.07), and with ``rho_hold`` as the only bound the plan flipped
+between the z turn and a tour at each decision, the z turns alternating in direction near the goal. The same
 z-finish also removes the analytic planner's ill-conditioning near theta = 0 (psi and phi individually
 undetermined). With the fake hand and tracker of control.loop.fakes (2 deg / 1.5 mm noise, 0.7-1.3 gain, 5 %
 cross-axis drift, 2 % slips) the defaults reach the goal in 1,000 of 1,000 seeded runs (median 28 actions).
@@ -323,16 +327,18 @@ class ObjectControl:
 
     # ----------------------------------------------------------------------------------------- planning
     def _plan(self, R: np.ndarray, R_g: np.ndarray, sigma: float,
-              prefer: tuple[float, float, float] | None) -> tuple[RotationPlan, bool]:
-        """A fresh plan from R to R_g warm-started at ``prefer``; True when the search failed (analytic used)."""
+              prefer: tuple[float, float, float] | None, finishing: bool = False) -> tuple[RotationPlan, bool]:
+        """A fresh plan from R to R_g warm-started at ``prefer``; True when the search failed (analytic used).
+        ``finishing``: the last plan was the z turn alone (see the module docstring's hysteresis)."""
         cfg = self.cfg
         # distance from R to the goal manifold {R_z(phi) R_g} is exactly the angle between the hand-z rows
         tilt = math.acos(min(1.0, max(-1.0, float(R[2] @ R_g[2]))))
-        if tilt <= cfg.rho_hold:  # a z turn alone ends within rho_hold: finish with it (hysteresis on rho)
+        if tilt <= (cfg.goal_margin * cfg.tau_R if finishing else cfg.rho_hold):  # finish with a z turn alone
             (psi0, _, phi0), _ = zxz_solutions(R_g @ R.T)
             phi = math.remainder(psi0 + phi0, 2.0 * math.pi)
-            return RotationPlan(0.0, 0.0, phi, method="z-finish", sigma=sigma, connect_angle=tilt,
-                                costs=self.costs), False
+            if tilt <= cfg.rho_hold or abs(phi) >= cfg.min_step_R:
+                return RotationPlan(0.0, 0.0, phi, method="z-finish", sigma=sigma, connect_angle=tilt,
+                                    costs=self.costs), False
         if cfg.planner == "search":
             try:
                 return so3_plan(R, R_g, rho=cfg.rho, sigma=cfg.plan_sigma, method="search", costs=self.costs,
@@ -396,6 +402,7 @@ class ObjectControl:
         sigma = cfg.sigma_R
         recovering = False
         prefer: tuple[float, float, float] | None = None
+        finishing = False
         fallbacks = 0
         plan_s = [0.0]
         progress = _Progress({"rot": cfg.stall_eps_R, "goal_T": cfg.stall_eps_T, "center": cfg.stall_eps_T})
@@ -430,9 +437,10 @@ class ObjectControl:
                 plan = None
                 if e_R > tol_R:
                     w0 = time.perf_counter()
-                    plan, fb = self._plan(R, R_g, sigma, prefer)
+                    plan, fb = self._plan(R, R_g, sigma, prefer, finishing)
                     plan_s[0] += time.perf_counter() - w0
                     fallbacks += int(fb)
+                finishing = plan is not None and plan.method == "z-finish"
                 rot_left = 0.0 if plan is None else plan.total_rotation
                 progress.update({"rot": rot_left, "goal_T": e_T if e_R <= tol_R else math.inf,
                                  "center": e_C})

@@ -86,8 +86,9 @@ class TrackerConfig:
     gated_confirm_frac: float = 0.8  # a measurement the filter's gate rejects is a bad frame unless its depth
     # agreement reaches this fraction of the running mean of the track's good frames (the object really moved:
     # a regrasp's jump, confirmed by the depth); with no good frame yet it is a bad frame
-    max_turn_rate: float = 3.5  # rad/s: a frame whose track turned faster than this over the last motion_window
-    # frames is bad (tracking.runtime.motion: the dry runs' tracks turn at most ~2.3 rad/s, a runaway 4-30)
+    max_turn_rate: float = 2.5  # rad/s: a frame whose track turned faster than this over the last motion_window
+    # frames is bad (tracking.runtime.motion: in 18 dry runs that reached the goal the tracks turned at most
+    # 1.8 rad/s over 10 frames, the cube itself 0.86; runaways 2-30)
     motion_window: int = 10  # frames
     reinit_prior_s: float = 5.0  # a re-initialization within this long (s) of the last good frame of a track that
     # had at least reinit_prior_frames good frames since it started (not one that began on the wrong thing) takes,
