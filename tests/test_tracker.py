@@ -514,3 +514,28 @@ def test_a_track_on_the_wrong_face_is_turned_onto_the_right_one(model_dir, cube,
         assert (turned_at is not None) == should_turn, (turned_at, should_turn)
         t_mm, r_deg = errors(est.T_cam_obj, truth)
         assert est.state == "tracking" and t_mm < 1.0 and r_deg < 2.0, (t_mm, r_deg)
+
+
+@pytest.mark.timeout(300)
+def test_a_track_lost_in_place_is_taken_up_from_its_last_trusted_pose_without_registration(model_dir, cube, wall):
+    """A cube held still, hidden for a few frames (no depth) after a long track: the re-initialization tracks on
+    from the last trusted pose (flag reinit:local) instead of searching by registration; a short track (fewer
+    than reinit_prior_frames good frames) searches by registration."""
+    cfg = TrackerConfig()
+    truth = true_pose(0)
+    still = [make_frame(cube, wall, truth, k) for k in range(2)]
+    for good, how in [(cfg.reinit_prior_frames + 2, "local"), (3, "registration")]:
+        tracker = Tracker(model_dir, CAM, cfg)
+        tracker.init(still[0], truth)
+        k = 0
+        for k in range(1, good + 1):
+            f = still[k % 2]
+            assert tracker.update(Frame(k, k * DT, f.rgb, f.depth, CAM)).state == "tracking"
+        for k in range(k + 1, k + cfg.lost_after + 1):  # hidden: coasting, then lost
+            est = tracker.update(Frame(k, k * DT, np.zeros_like(still[0].rgb), np.zeros_like(still[0].depth), CAM))
+        assert est.state == "lost"
+        est = tracker.update(Frame(k + 1, (k + 1) * DT, still[0].rgb, still[0].depth, CAM))
+        assert est.state == "recovered" and f"reinit:{how}" in est.flags, (est.state, est.flags)
+        assert ("registration" in est.timings) == (how == "registration")
+        t_mm, r_deg = errors(est.T_cam_obj, truth)
+        assert t_mm < 2.0 and r_deg < 2.0, (t_mm, r_deg)

@@ -97,6 +97,8 @@ class TrackerConfig:
     # side half the object's diameter + reinit_margin_m around that frame's centre (not the fingers beside it)
     reinit_margin_m: float = 0.02
     reinit_prior_frames: int = 30
+    # (such a re-initialization first tracks one step from that frame's pose, and takes the result where the
+    # depth confirms it as gated_confirm_frac of the track's good frames: flag reinit:local; else registration)
     face_check_every: int = 4  # for an object whose faces depth cannot tell apart (a cube; tracking.runtime.faces),
     # one tracked frame in this many compares the colours of the track with those of one such face in turn
     # (0: no face check); ...
@@ -545,12 +547,20 @@ class Tracker:
             elif ws is None:
                 centre = (self.last_good_T if self.last_good_T is not None else T_prior)[:3, 3]
                 ws = Workspace(tuple(centre), (self.cfg.workspace_half_m,) * 3)
-            found = register(frame.depth, self.intrinsics, self.points, self.normals, ws, self.cfg.registration,
-                             self.rng)
-            timings["registration"] = time.perf_counter() - t0
-            T_found = self._by_appearance(frame, found.T_cam_obj, prior) if found.success else None
+            T_found, found_score, how = None, 0.0, "registration"
+            if recent and self.confirmed_score is not None:  # the object held where it was: track on from there
+                T_local, s_local = self._measure(frame, self.last_good_T, timings)
+                if s_local >= self.cfg.gated_confirm_frac * self.confirmed_score:
+                    T_found, found_score, how = T_local, s_local, "local"
+            if T_found is None:
+                found = register(frame.depth, self.intrinsics, self.points, self.normals, ws,
+                                 self.cfg.registration, self.rng)
+                timings["registration"] = time.perf_counter() - t0
+                if found.success:
+                    T_found, found_score = self._by_appearance(frame, found.T_cam_obj, prior), found.agreement
             if T_found is not None and not self._off(frame, T_found, timings):
-                state, T_out, score = "recovered", T_found, found.agreement
+                state, T_out, score = "recovered", T_found, found_score
+                flags += (f"reinit:{how}",)
                 self.kf.reset(self._to_centre(T_out), source="registration")
                 self.bad_frames = 0
                 self.recent_bad.clear()
