@@ -531,10 +531,11 @@ def test_a_track_lost_in_place_is_taken_up_from_its_last_trusted_pose_without_re
         for k in range(1, good + 1):
             f = still[k % 2]
             assert tracker.update(Frame(k, k * DT, f.rgb, f.depth, CAM)).state == "tracking"
-        for k in range(k + 1, k + cfg.lost_after + 1):  # hidden: coasting, then lost
-            est = tracker.update(Frame(k, k * DT, np.zeros_like(still[0].rgb), np.zeros_like(still[0].depth), CAM))
+        first_hidden = k + 1
+        for j in range(first_hidden, first_hidden + cfg.lost_after):  # hidden: coasting, then lost
+            est = tracker.update(Frame(j, j * DT, np.zeros_like(still[0].rgb), np.zeros_like(still[0].depth), CAM))
         assert est.state == "lost"
-        est = tracker.update(Frame(k + 1, (k + 1) * DT, still[0].rgb, still[0].depth, CAM))
+        est = tracker.update(Frame(j + 1, (j + 1) * DT, still[0].rgb, still[0].depth, CAM))
         assert est.state == "recovered" and f"reinit:{how}" in est.flags, (est.state, est.flags)
         assert ("registration" in est.timings) == (how == "registration")
         t_mm, r_deg = errors(est.T_cam_obj, truth)
