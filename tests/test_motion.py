@@ -28,7 +28,7 @@ def test_turn_rate_is_measured_from_the_oldest_pose_of_the_window():
     axis = np.array([0.0, 0.0, 1.0])
     assert window.push(0.0, pose(0.0 * axis)) == 0.0
     rates = [window.push(k / 60, pose(0.05 * k * axis)) for k in range(1, 8)]  # 3 rad/s
-    assert rates == pytest.approx([3.0] * 7)
+    assert rates == pytest.approx([0.0] * 2 + [3.0] * 5)  # nothing until the window holds its 4 poses
     t_old, T_old = window.oldest()
     assert t_old == pytest.approx(4 / 60) and rotation_angle(T_old[:3, :3], pose(0.2 * axis)[:3, :3]) < 1e-9
     rate = window.push(8 / 60, pose(0.85 * axis))  # a 0.5 rad jump: the window holds frames 5-8
@@ -36,9 +36,10 @@ def test_turn_rate_is_measured_from_the_oldest_pose_of_the_window():
     assert window.oldest()[0] == pytest.approx(5 / 60)
 
 def test_clear_and_a_repeated_time_give_no_rate():
-    window = MotionWindow(3)
+    window = MotionWindow(2)
     window.push(1.0, pose([0.0, 0.0, 0.0]))
     assert window.push(1.0, pose([0.0, 1.0, 0.0])) == 0.0  # no time has passed
+    assert window.push(1.5, pose([0.0, 1.5, 0.0])) == pytest.approx(0.5 / 0.5)
     window.clear()
     assert window.oldest() is None
     assert window.push(2.0, pose([0.0, 0.0, 1.0])) == 0.0

@@ -37,11 +37,12 @@ class MotionWindow:
 
     def push(self, t: float, T: np.ndarray) -> float:
         """Add the pose at time ``t`` (s); return the track's angular speed (rad/s) from the window's oldest pose
-        to this one (0 while the window holds one pose or no time has passed)."""
+        to this one: 0 until the window is full (a rate over a frame or two after a start is one correction's
+        noise, e.g. 3 deg settled in the frame after a re-initialization) or when no time has passed."""
         self.poses.append((float(t), np.array(T, float)))
         t0, T0 = self.poses[0]
         dt = float(t) - t0
-        if len(self.poses) < 2 or dt <= 0.0:
+        if len(self.poses) < (self.poses.maxlen or 0) or dt <= 0.0:
             return 0.0
         return rotation_angle(T0[:3, :3], np.asarray(T, float)[:3, :3]) / dt
 
