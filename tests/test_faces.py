@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tracking.runtime.faces import FaceCheck, depth_ambiguous_rotations, turned_about_centre
+from tracking.runtime.faces import FaceCheck, depth_ambiguous_rotations
+from tracking.runtime.registration import turned_about_centre
 from tracking.runtime.tracker import TrackerConfig
 
 TOLERANCE = TrackerConfig().face_ambiguity_m

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tracking.runtime.motion import MotionWindow, rotation_angle
+from tracking.offline.metrics import re
+from tracking.runtime.motion import MotionWindow
 
 
 def pose(rotvec) -> np.ndarray:
@@ -16,11 +17,14 @@ def pose(rotvec) -> np.ndarray:
 
 
 @pytest.mark.parametrize("angle", [0.0, 0.3, 1.0, 3.0, math.pi])
-def test_rotation_angle_is_the_geodesic_angle(angle):
+def test_the_turn_rate_is_the_geodesic_angle_over_the_time(angle):
     axis = np.array([0.6, 0.0, 0.8])
     R_a = Rotation.from_rotvec([0.2, -0.4, 0.1]).as_matrix()
-    R_b = R_a @ Rotation.from_rotvec(angle * axis).as_matrix()
-    assert rotation_angle(R_a, R_b) == pytest.approx(angle, abs=1e-6)
+    T_a, T_b = np.eye(4), np.eye(4)
+    T_a[:3, :3], T_b[:3, :3] = R_a, R_a @ Rotation.from_rotvec(angle * axis).as_matrix()
+    window = MotionWindow(2)
+    window.push(0.0, T_a)
+    assert window.push(0.5, T_b) == pytest.approx(angle / 0.5, abs=1e-6)
 
 
 def test_turn_rate_is_measured_from_the_oldest_pose_of_the_window():
@@ -30,7 +34,7 @@ def test_turn_rate_is_measured_from_the_oldest_pose_of_the_window():
     rates = [window.push(k / 60, pose(0.05 * k * axis)) for k in range(1, 8)]  # 3 rad/s
     assert rates == pytest.approx([0.0] * 2 + [3.0] * 5)  # nothing until the window holds its 4 poses
     t_old, T_old = window.oldest()
-    assert t_old == pytest.approx(4 / 60) and rotation_angle(T_old[:3, :3], pose(0.2 * axis)[:3, :3]) < 1e-9
+    assert t_old == pytest.approx(4 / 60) and re(T_old[:3, :3], pose(0.2 * axis)[:3, :3]) < 1e-6
     rate = window.push(8 / 60, pose(0.85 * axis))  # a 0.5 rad jump: the window holds frames 5-8
     assert rate == pytest.approx((0.85 - 0.25) / (3 / 60))
     assert window.oldest()[0] == pytest.approx(5 / 60)

@@ -36,15 +36,6 @@ def depth_ambiguous_rotations(points: np.ndarray, centre: np.ndarray, tolerance_
     return out
 
 
-def turned_about_centre(T_cam_obj: np.ndarray, S: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """The pose turned by S (object frame) about the object's centre, which stays where it is in the camera."""
-    T = np.eye(4)
-    T[:3, :3] = T_cam_obj[:3, :3] @ S
-    c = np.asarray(centre, float)
-    T[:3, 3] = T_cam_obj[:3, :3] @ c + T_cam_obj[:3, 3] - T[:3, :3] @ c
-    return T
-
-
 class FaceCheck:
     """Which alternative to compare on which frame, and whether it wins.
 

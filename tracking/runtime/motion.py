@@ -16,11 +16,7 @@ from collections import deque
 
 import numpy as np
 
-
-def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """The angle (rad, in [0, pi]) of the rotation that takes R_a to R_b."""
-    c = (float(np.trace(R_a.T @ R_b)) - 1.0) / 2.0
-    return math.acos(min(1.0, max(-1.0, c)))
+from tracking.offline.metrics import re
 
 
 class MotionWindow:
@@ -44,7 +40,7 @@ class MotionWindow:
         dt = float(t) - t0
         if len(self.poses) < (self.poses.maxlen or 0) or dt <= 0.0:
             return 0.0
-        return rotation_angle(T0[:3, :3], np.asarray(T, float)[:3, :3]) / dt
+        return math.radians(re(T0[:3, :3], np.asarray(T, float)[:3, :3])) / dt
 
     def oldest(self) -> tuple[float, np.ndarray] | None:
         """The window's oldest (time s, pose), None when empty."""

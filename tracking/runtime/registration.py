@@ -19,8 +19,8 @@ import numpy as np
 import open3d as o3d
 
 from synth_data.sensor.intrinsics import Intrinsics
+from tracking.offline.metrics import re
 from tracking.runtime.icp import ICPConfig, backproject, depth_agreement, facing_points, open3d_single_thread, refine
-from tracking.runtime.motion import rotation_angle
 from tracking.runtime.ransac import NearGrid, apply, facing, feature_ransac, plane_ransac
 
 _REG = o3d.pipelines.registration
@@ -178,6 +178,15 @@ def octahedral_rotations() -> np.ndarray:
     return np.array(out)
 
 
+def turned_about_centre(T_cam_obj: np.ndarray, S: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The pose turned by S (3x3, object frame) about the object's centre, which stays where it is in the camera."""
+    T = np.eye(4)
+    T[:3, :3] = T_cam_obj[:3, :3] @ S
+    c = np.asarray(centre, float)
+    T[:3, 3] = T_cam_obj[:3, :3] @ c + T_cam_obj[:3, 3] - T[:3, :3] @ c
+    return T
+
+
 def colour_error(observed_rgb: np.ndarray, rendered_rgb: np.ndarray, mask: np.ndarray, dark: float = 8.0) -> float:
     """Mean absolute difference of chromaticity over a mask: each pixel's (r, g, b) divided by r + g + b, after
     ``dark`` (0-255 units) is added to every channel so that black stays defined (as grey). In [0, 4/3], inf for
@@ -209,17 +218,11 @@ def disambiguate(T_cam_obj: np.ndarray, depth_score: Callable[[np.ndarray], floa
     of ``prior_R`` (a rotation the object had a moment ago) where one is (the 24 lie at least 90 deg apart, so at
     most one is), else the one that looks most like the image (``appearance``: lower is better). Resolves what
     depth alone cannot: a cube's faces, a box's ends."""
-    candidates = []
-    c = np.asarray(centre_obj, float)
-    for S in octahedral_rotations():
-        T = np.eye(4)
-        T[:3, :3] = T_cam_obj[:3, :3] @ S
-        T[:3, 3] = T_cam_obj[:3, :3] @ c + T_cam_obj[:3, 3] - T[:3, :3] @ c  # same centre in the camera
-        candidates.append(T)
+    candidates = [turned_about_centre(T_cam_obj, S, centre_obj) for S in octahedral_rotations()]
     scores = np.array([depth_score(T) for T in candidates])
     good = [T for T, s in zip(candidates, scores, strict=True) if s >= keep_fraction * scores.max()]
     if prior_R is not None:
-        near = [T for T in good if rotation_angle(np.asarray(prior_R, float), T[:3, :3]) <= np.pi / 4]
+        near = [T for T in good if re(prior_R, T[:3, :3]) <= 45.0]
         if near:
             return near[0]
     return min(good, key=appearance)

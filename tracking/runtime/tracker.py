@@ -38,7 +38,7 @@ from synth_data.renderer.raycast import Light, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
 from synth_data.training.pairs import perturb_pose
 from tracking.runtime.confidence import frame_features, load_detector
-from tracking.runtime.faces import FaceCheck, depth_ambiguous_rotations, turned_about_centre
+from tracking.runtime.faces import FaceCheck, depth_ambiguous_rotations
 from tracking.runtime.frame import Frame, crop_frame
 from tracking.runtime.icp import (
     ICPConfig,
@@ -59,6 +59,7 @@ from tracking.runtime.registration import (
     colour_error,
     disambiguate,
     register,
+    turned_about_centre,
     visible_mask,
 )
 
@@ -220,14 +221,7 @@ class Tracker:
             raise ValueError("Tracker.init: the first pose must be a finite 4x4 rigid transform (T_cam_obj, metres)")
         self.kf = PoseKalman(self._to_centre(T_cam_obj), self.cfg.kalman, source=source)
         self.init_source = source
-        self.last_good_T = T_cam_obj.copy() if state == "tracking" else None
-        self.last_good_t = frame.t if state == "tracking" else -math.inf
-        self.good_frames = 0
-        self.motion.clear()
-        if self.face_check is not None:
-            self.face_check.reset()
-        if state == "tracking":
-            self.motion.push(frame.t, T_cam_obj)
+        self._restart_checks(frame.t, T_cam_obj if state == "tracking" else None)
         self.bad_frames = 0 if state == "tracking" else self.cfg.lost_after
         self.recent_bad.clear()
         self.typical_score = None
@@ -413,6 +407,18 @@ class Tracker:
         timings["icp"] = timings.get("icp", 0.0) + time.perf_counter() - t0
         return T_new
 
+    def _restart_checks(self, t: float, T: np.ndarray | None) -> None:
+        """Forget what the turn-rate and face checks and the re-initialization prior learnt of the track before a
+        (re-)initialization at pose T at time t (s); T None: nothing was found, no pose to trust."""
+        self.last_good_T = None if T is None else np.array(T, float)
+        self.last_good_t = t if T is not None else -math.inf
+        self.good_frames = 0
+        self.motion.clear()
+        if T is not None:
+            self.motion.push(t, self.last_good_T)
+        if self.face_check is not None:
+            self.face_check.reset()
+
     def _appearance(self, frame: Frame, T: np.ndarray) -> Callable[[np.ndarray], float]:
         """The colour error (registration.colour_error, lower is better) of a candidate pose against the frame, in
         the crop around pose T, on the pixels where the depth shows the object (not a finger in front of it)."""
@@ -536,7 +542,6 @@ class Tracker:
         state, T_out, score = "lost", self.last.T_cam_obj, 0.0
         self.p_off = None
         if "no_depth" not in flags:
-            t0 = time.perf_counter()
             recent = self.last_good_T is not None and frame.t - self.last_good_t <= self.cfg.reinit_prior_s \
                 and self.good_frames >= self.cfg.reinit_prior_frames
             prior = self.last_good_T[:3, :3] if recent else None
@@ -553,6 +558,7 @@ class Tracker:
                 if s_local >= self.cfg.gated_confirm_frac * self.confirmed_score:
                     T_found, found_score, how = T_local, s_local, "local"
             if T_found is None:
+                t0 = time.perf_counter()
                 found = register(frame.depth, self.intrinsics, self.points, self.normals, ws,
                                  self.cfg.registration, self.rng)
                 timings["registration"] = time.perf_counter() - t0
@@ -566,12 +572,7 @@ class Tracker:
                 self.recent_bad.clear()
                 self.typical_score = None
                 self.confirmed_score = None
-                self.last_good_T, self.last_good_t = T_out, frame.t
-                self.good_frames = 0
-                self.motion.clear()
-                self.motion.push(frame.t, T_out)
-                if self.face_check is not None:
-                    self.face_check.reset()
+                self._restart_checks(frame.t, T_out)
         timings["total"] = time.perf_counter() - t_start
         cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
         self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings, self.p_off)
