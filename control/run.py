@@ -329,6 +329,10 @@ class TimedSource:
                 self.ages.append(self.clock.now() - s.t)
         return s
 
+    def wait(self, timeout_s: float) -> None:
+        """The inner source's wait for a newer estimate (StreamPoseSource.wait)."""
+        self.inner.wait(timeout_s)
+
 
 @dataclass
 class _Status:

@@ -440,3 +440,35 @@ def test_a_tilt_misread_across_rho_hold_near_the_goal_does_not_flip_the_z_finish
     assert res.status == "reached" and _true_ok(world, Tg), (res.status, [(r.mode, round(r.step, 3)) for r in rot])
     assert [r.mode for r in rot] == ["rot_z"] * len(rot) and len(rot) <= 4
     assert all(r.step < 0 for r in rot)  # every turn toward the goal: no flip
+
+
+class _WakingSource(_LaggingSource):
+    """A _LaggingSource whose ``wait`` returns when its next estimate is published (as StreamPoseSource.wait does
+    on a PoseStream), never later than the timeout; it counts its waits."""
+
+    waits = 0
+
+    def wait(self, timeout_s):
+        self.waits += 1
+        now = self.clock.now()
+        g_next = (math.floor((now - self.latency) / self.period + 1e-9) + 1) * self.period + self.latency
+        self.clock.advance_to(min(g_next, now + timeout_s))
+
+
+@pytest.mark.timeout(60)
+def test_a_source_that_can_wait_for_its_next_estimate_is_waited_on_and_its_poses_are_taken_when_published():
+    """With the source's own wait (no poll quantization) each pose after an action is taken exactly when it is
+    published: its age is the latency, where a polling read adds up to one poll."""
+    clock = SimClock()
+    hand = _RecordingHand(clock)
+    period, latency = 0.05, 0.02
+    Tg = np.eye(4)
+    Tg[:3, :3] = R_x(0.6)
+    cfg = ObjectControlConfig(max_actions=6)
+    assert cfg.poll_s < period  # so that a poll alone could not land on the publication times
+    source = _WakingSource(clock, period, latency)
+    ctrl = ObjectControl(source, hand, clock, cfg)
+    res = ctrl.run(Tg)
+    assert res.n_actions >= 2 and source.waits >= res.n_actions
+    ages = np.array(ctrl.pose_ages_s[1:])
+    assert np.allclose(ages, latency, atol=1e-9), ages

@@ -140,3 +140,71 @@ def test_stream_pose_source_on_a_real_pose_stream_thread():
     stream.stop()
     s = source.latest()
     assert s.state == "ended" and np.allclose(s.T_hand_obj, np.eye(4)) and stream.stats.frames == 5
+
+
+@pytest.mark.timeout(60)
+def test_stream_pose_source_wait_returns_when_the_stream_publishes_its_next_estimate():
+    """On a WallClock the source's wait blocks on the stream until a newer estimate is published (bounded by its
+    timeout, which here is far longer than it takes), and returns at once once the stream has ended."""
+    import time
+
+    from synth_data.sensor.intrinsics import D415_640x480
+    from tracking.runtime.frame import Frame
+    from tracking.runtime.stream import PoseStream
+
+    T_cam_obj = camera_pose()
+    release = [threading.Event() for _ in range(2)]
+
+    class StubTracker:
+        def init(self, frame, pose):
+            return self.update(frame)
+
+        def update(self, frame):
+            return SimpleNamespace(t=frame.t, T_cam_obj=T_cam_obj, state="tracking", score=1.0, flags=(),
+                                   frame_index=frame.index, timings={})
+
+    def frames():  # frame k + 1 comes only once release[k] is set
+        z = np.zeros((2, 2), np.float32)
+        for k in range(3):
+            if k:
+                release[k - 1].wait(30.0)
+            yield Frame(k, k / 60, np.zeros((2, 2, 3), np.uint8), z, D415_640x480)
+
+    stream = PoseStream(frames(), StubTracker(), first_pose=T_cam_obj)
+    source = StreamPoseSource(stream, camera_pose(), frame_times_on_clock=True)
+    stream.start()
+    try:
+        assert stream.wait_published(0, 30.0) and stream.published_count == 1
+        assert source.latest().t == 0.0
+        t0 = time.monotonic()
+        source.wait(0.05)  # nothing new: back after its timeout with the same estimate
+        assert time.monotonic() - t0 >= 0.04 and source.latest().t == 0.0
+        threading.Timer(0.05, release[0].set).start()
+        t0 = time.monotonic()
+        source.wait(30.0)
+        assert time.monotonic() - t0 < 20.0 and source.latest().t == pytest.approx(1 / 60)
+        release[1].set()
+        assert stream.finished.wait(30.0)
+        t0 = time.monotonic()
+        source.wait(30.0)  # ended: no wait
+        assert time.monotonic() - t0 < 20.0 and source.latest().state == "ended"
+    finally:
+        for r in release:
+            r.set()
+        stream.stop()
+
+
+@pytest.mark.timeout(60)
+def test_the_controller_starts_once_the_stream_has_published_steady_frames_after_its_first():
+    """wait_for_first_pose returns after the first estimate and ``steady_frames`` more (the tracker at its own
+    pace, not the frames queued behind its initialization), or at once when the stream has ended."""
+    loop, stream, _, _, _ = scenario()
+    assert loop.wait_for_first_pose()
+    k = stream.latest().estimate.frame_index
+    assert k >= loop.steady_frames and loop.clock.now() >= loop.steady_frames / stream.rate_hz + stream.latency_s
+    assert k <= loop.steady_frames + 2  # and not much later
+    loop, stream, _, _, _ = scenario(freeze_after_s=0.1)
+    stream.finished.set()  # ended after its first estimates: no wait for more
+    t0 = loop.clock.now()
+    loop.clock.advance_to(0.05)
+    assert loop.wait_for_first_pose() and loop.clock.now() == pytest.approx(max(t0, 0.05))

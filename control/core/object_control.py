@@ -274,7 +274,9 @@ class ObjectControl:
         cfg = self.cfg
         t0 = self.clock.now()
         limit_s = cfg.max_pose_age_s
-        max_polls = int(math.ceil(max(cfg.max_pose_age_s, cfg.reacquire_s) / cfg.poll_s)) + 2
+        # a source's own wait (PoseSource) may return as soon as an estimate is published, up to camera rate
+        wait = getattr(self.source, "wait", None) or self.clock.wait
+        max_polls = 4 * (int(math.ceil(max(cfg.max_pose_age_s, cfg.reacquire_s) / cfg.poll_s)) + 2)
         why = "the pose source returned no pose"
         lost_since: float | None = None
         for i in range(max_polls):
@@ -301,7 +303,7 @@ class ObjectControl:
                         self.reacquisitions.append((lost_since, now - lost_since))
                     return t_pose, T
             if i + 1 < max_polls and now - t0 < limit_s:
-                self.clock.wait(cfg.poll_s)
+                wait(cfg.poll_s)
             else:
                 break
         raise _NoPoseError(why)

@@ -2,7 +2,9 @@
 
 - :class:`PoseSource`: ``latest()`` gives the newest :class:`PoseSample` (time on the controller's clock, the
   hand-frame object pose, the tracker's state) or None before the first estimate. A PoseStream around a
-  Tracker, the simulated loop's tracker, or noisy ground truth in tests.
+  Tracker, the simulated loop's tracker, or noisy ground truth in tests. A source may also have ``wait(timeout_s)``,
+  which blocks until a newer estimate may be there (at most ``timeout_s`` on the controller's clock);
+  ObjectControl calls it between reads where it exists, and the clock's ``wait`` where not.
 - :class:`Hand`: ``mode_action(action)`` executes one ModeAction, blocking until it is done, and returns a
   :class:`HandOutcome`: what was achieved as the hand measured it (from Present Position on hardware, from the
   world in simulation, never the plan's value), how long it took on the clock, and the hand's state afterwards.

@@ -10,10 +10,13 @@ ObjectControl, in the caller's thread, reads the latest estimate, refuses stale 
 published (the clock's now less the estimate's age; ObjectControlConfig.settle_s should then cover the tracker's
 latency, so a frame taken before an action ended is not read as taken after it), or the frame's own capture time
 where the frames are timestamped on that clock (``frame_times_on_clock``: the simulated camera on a WallClock).
-Once the stream has ended (its source stopped or it faulted) every sample says "ended" and ObjectControl stops with
-``lost_tracking``. The stream is started by :meth:`RealtimeLoop.run` (one goal) or :meth:`RealtimeLoop.run_goals` (a
-sequence, each goal from where the last left the object), which wait (bounded) for its first estimate before
-ObjectControl starts, and stopped on every way out of them. control.run wires this to the cameras and the driver.
+Between two reads ObjectControl calls the source's ``wait(timeout_s)``: on a WallClock it blocks until the stream
+publishes a newer estimate (at most ``timeout_s``), so a pose is taken as soon as it is there rather than at the
+next poll; on any other clock it is the clock's wait. Once the stream has ended (its source stopped or it faulted)
+every sample says "ended" and ObjectControl stops with ``lost_tracking``. The stream is started by
+:meth:`RealtimeLoop.run` (one goal) or :meth:`RealtimeLoop.run_goals` (a sequence, each goal from where the last
+left the object), which wait (bounded) for its first estimate before ObjectControl starts, and stopped on every
+way out of them. control.run wires this to the cameras and the driver.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ from qgait.clock import Clock, WallClock
 
 class StreamLike(Protocol):
     """What the loop needs of tracking.runtime.stream.PoseStream: start, stop, the latest sample and whether it
-    has ended."""
+    has ended (``published_count`` and ``wait_published``, where a stream has them, let a reader block for the
+    next estimate)."""
 
     finished: object
 
@@ -51,9 +55,11 @@ class StreamPoseSource:
         self.T_hand_cam = np.linalg.inv(np.asarray(T_cam_hand, float))
         self.clock = clock if clock is not None else WallClock()
         self.frame_times_on_clock = frame_times_on_clock
+        self._seen = 0  # the stream's published count at the last read
 
     def latest(self) -> PoseSample | None:
         """The stream's newest estimate as a hand-frame sample on the clock, or None before the first one."""
+        self._seen = getattr(self.stream, "published_count", 0)
         sample = self.stream.latest()
         if sample is None:
             return None
@@ -61,6 +67,15 @@ class StreamPoseSource:
         t = float(est.t) if self.frame_times_on_clock else self.clock.now() - float(sample.age_s)
         state = "ended" if self.stream.finished.is_set() else est.state
         return PoseSample(t, self.T_hand_cam @ np.asarray(est.T_cam_obj, float), state)
+
+    def wait(self, timeout_s: float) -> None:
+        """Until the stream publishes an estimate newer than the last read one, at most ``timeout_s`` (s); on a
+        clock other than a WallClock (a SimClock in tests) the clock's own wait."""
+        wait_published = getattr(self.stream, "wait_published", None)
+        if isinstance(self.clock, WallClock) and wait_published is not None:
+            wait_published(self._seen, timeout_s)
+        else:
+            self.clock.wait(timeout_s)
 
 
 class RealtimeLoop:
@@ -74,6 +89,7 @@ class RealtimeLoop:
                  source=None, frame_times_on_clock: bool = False) -> None:
         self.stream, self.hand = stream, hand
         self.first_pose_timeout_s = 60.0
+        self.steady_frames = 10  # estimates after the first one before ObjectControl starts (wait_for_first_pose)
         self.controls: list[ObjectControl] = []  # one per goal run, kept for what they measured (pose_ages_s)
         self.clock = clock if clock is not None else WallClock()
         self.source = source if source is not None else StreamPoseSource(stream, T_cam_hand, self.clock,
@@ -81,12 +97,21 @@ class RealtimeLoop:
 
     def wait_for_first_pose(self, timeout_s: float | None = None) -> bool:
         """Wait (on the clock, bounded by ``timeout_s``, default ``first_pose_timeout_s``) until the stream has
-        published its first estimate or ended; whether it has one. The tracker's first frame (rendering, network,
-        registration) may take longer than ObjectControl's pose age limit, which then applies to every later one."""
+        published its first estimate and ``steady_frames`` more, or ended; whether it has an estimate. The
+        tracker's first frame (rendering, network, registration) may take longer than ObjectControl's pose age
+        limit, which then applies to every later one, and the frames queued behind it come late too: the
+        controller starts on a pose of the tracker at its own pace."""
         timeout_s = self.first_pose_timeout_s if timeout_s is None else timeout_s
         t_end = self.clock.now() + timeout_s
-        while self.stream.latest() is None and not self.stream.finished.is_set() and self.clock.now() < t_end:
-            self.clock.wait(0.01)
+        wait = getattr(self.source, "wait", None) or self.clock.wait  # StreamPoseSource.wait: for the next one
+        seen: set[float] = set()
+        while not self.stream.finished.is_set() and self.clock.now() < t_end:
+            sample = self.source.latest()
+            if sample is not None:
+                seen.add(float(sample.t))
+                if len(seen) > self.steady_frames:
+                    break
+            wait(0.01)
         return self.stream.latest() is not None
 
     def run(self, T_goal: np.ndarray, config: ObjectControlConfig | None = None,

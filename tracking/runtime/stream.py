@@ -2,8 +2,9 @@
 
 ``PoseStream`` consumes frames from a source (anything iterable of ``Frame``: a camera's ``frames()``,
 a scene playback), runs the tracker on each, and keeps the latest estimate with the wall-clock time it
-was published, so a reader gets the pose and its age. It detects staleness (no new estimate for
-``stale_after_frames`` frame periods), records a pose log (one flushed line per frame, readable by
+was published, so a reader gets the pose and its age; a reader can also block until the next estimate is
+published (``published_count`` and ``wait_published``) instead of polling for it. It detects staleness (no
+new estimate for ``stale_after_frames`` frame periods), records a pose log (one flushed line per frame, readable by
 ``tracking.evaluate``; the first frame's row, the initial pose, carries its ``init_source``) and the per-stage
 timing of every frame. ``init_source`` (tracking.runtime.kalman.INIT_SOURCES) tells the tracker where the first
 pose came from, which sets its filter's initial uncertainty. It runs in the caller's thread
@@ -90,6 +91,8 @@ class PoseStream:
         self.stats = StreamStats()
         self._latest: tuple[PoseEstimate, float] | None = None
         self._lock = threading.Lock()
+        self._published = threading.Condition(self._lock)
+        self._count = 0  # estimates published so far
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.finished = threading.Event()
@@ -103,9 +106,24 @@ class PoseStream:
         age = time.monotonic() - published
         return StreamSample(est, age, age > self.stale_after_s or self.finished.is_set())
 
-    def _publish(self, est: PoseEstimate) -> None:
+    @property
+    def published_count(self) -> int:
+        """How many estimates have been published so far."""
         with self._lock:
+            return self._count
+
+    def wait_published(self, count: int, timeout_s: float) -> bool:
+        """Block (wall clock, at most ``timeout_s``) until more than ``count`` estimates have been published or
+        the stream has ended; whether it has."""
+        with self._published:
+            return self._published.wait_for(lambda: self._count > count or self.finished.is_set(),
+                                            max(timeout_s, 0.0))
+
+    def _publish(self, est: PoseEstimate) -> None:
+        with self._published:
             self._latest = (est, time.monotonic())
+            self._count += 1
+            self._published.notify_all()
         if self.on_estimate is not None:
             self.on_estimate(est)
 
@@ -139,7 +157,9 @@ class PoseStream:
             self.stats.wall_s = time.perf_counter() - t_begin
             if writer is not None:
                 writer.close()
-            self.finished.set()
+            with self._published:
+                self.finished.set()
+                self._published.notify_all()
         return self.stats
 
     def start(self) -> None:
