@@ -302,3 +302,45 @@ def test_reply_waits_block_on_the_port_instead_of_spinning(emu, desc, monkeypatc
         emu.servos[3].removed = True
         with pytest.raises(CommunicationFault, match="servo 3"):
             hand.bus.read_block(3, xm430.PRESENT_POSITION.address, 4, retries=0)
+
+
+class _FakeTime:
+    """hand.driver.dynamixel's ``time`` on a simulated clock: sleep advances it, nothing waits."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += max(dt, 0.0)
+
+
+@pytest.mark.parametrize("read_s", [0.004, 0.025])
+def test_feedback_reads_while_a_waypoint_runs_keep_the_poll_rate_schedule(monkeypatch, read_s):
+    """wait_until_reached reads Present Position on a fixed start-to-start schedule (servo.poll_rate_hz): a read
+    shorter than the period leaves the rate at poll_rate_hz, however long it takes; one longer than the period
+    runs back to back, with no burst of reads to catch up."""
+    from types import SimpleNamespace
+
+    import hand.driver.dynamixel as dx
+
+    clock = _FakeTime()
+    monkeypatch.setattr(dx, "time", clock)
+    settings = load_description().servo
+    reads: list[float] = []
+
+    def read_state():  # a servo short of its goal within its waypoint's time: on its way, never settled
+        reads.append(clock.t)
+        clock.t += read_s
+        return SimpleNamespace(stamp_s=clock.t, actuators={1: SimpleNamespace(ticks=1000)})
+
+    hand = SimpleNamespace(settings=settings, read_state=read_state, goals={1: 4000}, _held=set(), _stalled=set(),
+                           events=[], _segment_end=math.inf, poll_period_s=1.0 / settings.poll_rate_hz)
+    assert DynamixelHand.wait_until_reached(hand, 2.0) is False
+    starts = [b - a for a, b in zip(reads, reads[1:])]
+    period = 1.0 / settings.poll_rate_hz
+    expected = max(period, read_s)
+    assert all(abs(d - expected) < 1e-9 for d in starts[:-1]), starts  # the last one meets the deadline
+    assert abs(len(reads) - 2.0 / expected) <= 2

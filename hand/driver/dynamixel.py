@@ -338,12 +338,13 @@ class DynamixelHand:
     """The Model Q on a Dynamixel bus: a HandBackend with configuration and safety guards (module doc)."""
 
     def __init__(self, description: ModelQDescription, port: str, baudrate: int | None = None,
-                 safe_state: str | None = None, poll_period_s: float = 0.005) -> None:
+                 safe_state: str | None = None, poll_period_s: float | None = None) -> None:
         self.description = description
         self.settings = description.servo
         self.actuators = description.actuators
         self.safe_state = safe_state or self.settings.safe_state
-        self.poll_period_s = poll_period_s
+        # start-to-start period of the feedback reads in wait_until_reached (s)
+        self.poll_period_s = poll_period_s if poll_period_s is not None else 1.0 / self.settings.poll_rate_hz
         self.names = {i: a.name for i, a in self.actuators.items()}
         self.bus = DynamixelBus(port, baudrate or self.settings.baudrate, tuple(sorted(self.actuators)),
                                 self.settings.retries, self.settings.retry_wait_s, self.names)
@@ -724,6 +725,7 @@ class DynamixelHand:
         s = self.settings
         deadline = time.monotonic() + timeout_s
         anchor: dict[int, tuple[int, float]] = {}
+        next_read = time.monotonic()
         while True:
             state = self.read_state()
             settled = True
@@ -745,9 +747,12 @@ class DynamixelHand:
                     self.events.append(StallEvent(i, r.ticks, goal))
             if settled:
                 return True
-            if time.monotonic() >= deadline:
+            now = time.monotonic()
+            if now >= deadline:
                 return False
-            time.sleep(self.poll_period_s)
+            # reads on a fixed schedule (poll_rate_hz); one that ran past its slot starts it again, no burst
+            next_read = next_read + self.poll_period_s if next_read + self.poll_period_s > now else now
+            time.sleep(max(0.0, min(next_read, deadline) - now))
 
     @property
     def held(self) -> frozenset[int]:

@@ -92,6 +92,7 @@ class ServoSettings:
     bus_watchdog_s: float = 0.3
     return_delay_us: int = 500
     profile_ramp_fraction: float = 0.2
+    poll_rate_hz: float = 100.0
 
     @property
     def current_limit_a(self) -> float:
@@ -205,6 +206,9 @@ def validate_servo_settings(s: ServoSettings, src: str) -> None:
                          f"in 30..{SERVO_TEMPERATURE_LIMIT_MAX_C:.0f} C (the XM430 shuts itself down at 80 C)")
     if not (math.isfinite(s.bus_watchdog_s) and 0.02 <= s.bus_watchdog_s <= 127 * xm430.BUS_WATCHDOG_UNIT_S):
         raise ValueError(f"{src}: servo.bus_watchdog_s = {s.bus_watchdog_s} must lie in 0.02..2.54 s (units of 20 ms)")
+    if not (math.isfinite(s.poll_rate_hz) and 1.0 <= s.poll_rate_hz <= 1000.0):
+        raise ValueError(f"{src}: servo.poll_rate_hz = {s.poll_rate_hz} must lie in 1..1000 Hz (feedback reads "
+                         "while a waypoint runs)")
     if not (isinstance(s.return_delay_us, int) and 0 <= s.return_delay_us <= 508 and s.return_delay_us % 2 == 0):
         raise ValueError(f"{src}: servo.return_delay_us = {s.return_delay_us} must be an even number of "
                          "microseconds in 0..508")
