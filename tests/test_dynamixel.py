@@ -12,6 +12,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from hand.driver import xm430
@@ -339,7 +340,7 @@ def test_feedback_reads_while_a_waypoint_runs_keep_the_poll_rate_schedule(monkey
     hand = SimpleNamespace(settings=settings, read_state=read_state, goals={1: 4000}, _held=set(), _stalled=set(),
                            events=[], _segment_end=math.inf, poll_period_s=1.0 / settings.poll_rate_hz)
     assert DynamixelHand.wait_until_reached(hand, 2.0) is False
-    starts = [b - a for a, b in zip(reads, reads[1:])]
+    starts = list(np.diff(reads))
     period = 1.0 / settings.poll_rate_hz
     expected = max(period, read_s)
     assert all(abs(d - expected) < 1e-9 for d in starts[:-1]), starts  # the last one meets the deadline
