@@ -38,7 +38,7 @@ import numpy as np
 
 def idle_bus(actions: int, baud: int | None) -> dict:
     """Bus reads per second inside the driver's waits with nothing else running (emulator + driver + ModelQ)."""
-    from control.run import KeptAliveBus
+    from control.loop.dryrun import KeptAliveBus
     from hand.driver.dynamixel import DynamixelHand
     from hand.modelq.description import load_description
     from hand.modelq.executor import ModelQ

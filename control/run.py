@@ -27,7 +27,7 @@ trajectory.csv, summary.json, and with a simulated camera its plots), plus poses
 The summary says why the run ended (``ended_by``: reached, stalled, timeout, lost_tracking, hand_fault, or the
 signal: SIGINT, SIGTERM, SIGHUP) and carries the real-time figures (``realtime``: frames tracked per second,
 frames dropped, pose age at the controller, bus polls per second, CPU time per thread; ``realtime.pace``: whether
-the wall-clock targets of ``REALTIME_TARGETS`` were met). On every way out the
+the wall-clock targets of control.loop.pace.REALTIME_TARGETS were met). On every way out the
 hand is left in its safe state (the driver's close()) and the run folder is written up to that point.
 
 Dry-run fault injection (``--emulator`` only): ``--inject occlude@T`` (the camera sees nothing from T s on: a lost
@@ -43,7 +43,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import signal
 import sys
 import threading
@@ -54,16 +53,13 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from control.loop.dryrun import CpuMeter, KeptAliveBus, TimedSource, TruthTracker, occluded_after, truth_frames
+from control.loop.goals import face_rotation, goal_poses, parse_goals
+from control.loop.pace import camera_cpu, decision_ages, pace_verdict, realtime_figures, source_ages
 from qgait.errors import InputError, run_cli
 
 FAULT_BITS = {"hardware-error": 0x20, "overheat": None}  # 0x20: overload error (XM430 Hardware Error Status)
 ENDED_BY_SIGNAL = ("SIGINT", "SIGTERM", "SIGHUP")
-REALTIME_TARGETS = {"frames_per_s": 60.0, "dropped_fraction": 0.01, "pose_age_p99_ms": 35.0}
-"""Issue 14's wall-clock targets: frames tracked per second (at least), fraction of the camera's grid dropped and
-pose age at the controller's decisions, p99 (at most). The bus's poll rate against an idle loop needs the idle
-loop: control.realtime_bench measures it."""
-
-
 class Interrupted(BaseException):  # noqa: N818 -- a signal, like KeyboardInterrupt
     """SIGINT, SIGTERM or SIGHUP arrived: unwind so the driver's close() applies the safe state."""
 
@@ -74,264 +70,6 @@ class Interrupted(BaseException):  # noqa: N818 -- a signal, like KeyboardInterr
 
 def _raise_interrupted(signum: int, _frame) -> None:
     raise Interrupted(signum)
-
-
-# ------------------------------------------------------------------------------------------------- goals
-def face_rotation(letter: str, model, T_cam_hand: np.ndarray) -> np.ndarray:
-    """R_hand_obj (3x3) that turns the cube's face ``letter`` toward the camera (outward normal along the
-    camera's -z) with its letter upright in the image (its 'up' along the camera's -y), from the model's letter
-    table (``model.info["letters"]``: normal and up in the object frame)."""
-    letters = (getattr(model, "info", None) or {}).get("letters")
-    if not letters:
-        raise InputError(f"--goal {letter}: the object {model.name!r} has no lettered faces; face goals need the "
-                         "builtin cube (--object cube), else give --goal-rpy-deg R P Y")
-    if letter not in letters:
-        raise InputError(f"--goal {letter}: no face {letter!r} on {model.name}; its faces are "
-                         f"{', '.join(sorted(letters))}")
-    n, up = np.array(letters[letter]["normal"], float), np.array(letters[letter]["up"], float)
-    B_obj = np.stack([n, up, np.cross(n, up)], axis=1)
-    n_cam, up_cam = np.array([0.0, 0.0, -1.0]), np.array([0.0, -1.0, 0.0])
-    B_cam = np.stack([n_cam, up_cam, np.cross(n_cam, up_cam)], axis=1)
-    R_cam_obj = B_cam @ B_obj.T
-    return np.asarray(T_cam_hand, float)[:3, :3].T @ R_cam_obj
-
-
-def parse_goals(text: str | None, rpy: list[float] | None) -> list[tuple[str, object]]:
-    """The rotation goals of the flags: ('face', letter) or ('rpy', (r, p, y) deg), in order."""
-    if text is not None and rpy is not None:
-        raise InputError("give either --goal or --goal-rpy-deg, not both")
-    if rpy is not None:
-        return [("rpy", tuple(float(v) for v in rpy))]
-    if text is None:
-        return []
-    goals: list[tuple[str, object]] = []
-    for item in (s.strip() for s in text.split(",")):
-        if not item:
-            raise InputError(f"--goal {text!r}: an empty item; write faces like F,A,B or angles like 0:90:0")
-        if ":" in item:
-            try:
-                vals = tuple(float(v) for v in item.split(":"))
-            except ValueError:
-                vals = ()
-            if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-                raise InputError(f"--goal {item!r}: an orientation is three numbers R:P:Y in degrees")
-            goals.append(("rpy", vals))
-        else:
-            goals.append(("face", item.upper()))
-    return goals
-
-
-def goal_poses(goals: list[tuple[str, object]], model, T_cam_hand: np.ndarray, T0: np.ndarray,
-               translate_mm: tuple[float, float]) -> list[tuple[str, np.ndarray]]:
-    """(label, T_hand_obj) for each goal: its rotation at the start position; the last one also translated by
-    ``translate_mm`` (y, z); a translation alone keeps the start rotation."""
-    if not goals:
-        goals = [("start", None)]
-    out = []
-    for kind, value in goals:
-        T = np.eye(4)
-        if kind == "face":
-            T[:3, :3], label = face_rotation(value, model, T_cam_hand), f"face {value}"
-        elif kind == "rpy":
-            T[:3, :3] = Rotation.from_euler("xyz", value, degrees=True).as_matrix()
-            label = "rpy " + " ".join(f"{v:g}" for v in value)
-        else:
-            T[:3, :3], label = T0[:3, :3], "start orientation"
-        T[:3, 3] = T0[:3, 3]
-        out.append((label, T))
-    dy, dz = translate_mm
-    if dy or dz:
-        out[-1][1][:3, 3] += np.array([0.0, dy, dz]) * 1e-3
-        out[-1] = (out[-1][0] + f", then y {dy:+g} mm z {dz:+g} mm", out[-1][1])
-    return out
-
-
-# --------------------------------------------------------------------------------------- frames, trackers
-def truth_frames(clock, fps: float, stats):
-    """Placeholder frames at ``fps`` on ``clock`` (nothing rendered) for the ground-truth tracker: frame k at
-    k / fps, dropped (counted in ``stats``, a tracking.cameras.base.FrameStats) when the clock has passed it."""
-    from synth_data.scene.motion import SequenceConfig
-    from tracking.runtime.frame import Frame
-
-    intr = SequenceConfig().intrinsics
-    rgb, depth = np.zeros((1, 1, 3), np.uint8), np.ones((1, 1), np.float32)
-    k = math.floor(clock.now() * fps)
-    while True:
-        wait = k / fps - clock.now()
-        if wait > 0:
-            clock.wait(wait)
-        k = max(k, math.floor(clock.now() * fps))
-        stats.note(k)
-        yield Frame(k, k / fps, rgb, depth, intr)
-        k += 1
-
-
-def occluded_after(frames, t_lost: float, duration_s: float = math.inf):
-    """The frames, blank (black, no depth) from capture time ``t_lost`` (s, the frames' clock) for ``duration_s``
-    (s; for good by default)."""
-    for f in frames:
-        if t_lost <= f.t < t_lost + duration_s:
-            f = dataclasses.replace(f, rgb=np.zeros_like(f.rgb), depth=np.zeros_like(f.depth))
-        yield f
-
-
-class TruthTracker:
-    """A Tracker stand-in for the dry run: the world's true pose at each frame's time with Gaussian noise
-    (``noise_t`` m, ``noise_R`` rad RMS, seeded per frame), "lost" on a frame without depth."""
-
-    def __init__(self, world, T_cam_hand: np.ndarray, model, noise_t: float, noise_R: float, seed: int) -> None:
-        self.world, self.T_cam_hand, self.model = world, np.asarray(T_cam_hand, float), model
-        self.noise_t, self.noise_R, self.seed = noise_t, noise_R, seed
-
-    def init(self, frame, _pose=None):
-        return self.update(frame)
-
-    def update(self, frame):
-        from control.loop.runner import noisy_pose
-        from tracking.runtime.tracker import PoseEstimate
-
-        rng = np.random.default_rng([self.seed, 7, int(frame.index)])
-        T = self.T_cam_hand @ noisy_pose(self.world.pose_at(frame.t), rng, self.noise_t, self.noise_R)
-        state = "tracking" if frame.depth.any() else "lost"
-        return PoseEstimate(frame.t, T, np.eye(6) * 1e-6, state, 1.0 if state == "tracking" else 0.0, frame.index)
-
-
-class CpuMeter:
-    """CPU time (s) each named thread of this process spent since it was named, from
-    /proc/self/task/<tid>/stat (user + system, 10 ms ticks); a thread that reports its own ``time.thread_time()``
-    (``own``) is counted from that, as it may have ended before the last read."""
-
-    def __init__(self) -> None:
-        self.tids: dict[str, int] = {}
-        self.base: dict[str, float] = {}
-        self.own: dict[str, list[float]] = {}
-        self.hz = os.sysconf("SC_CLK_TCK")
-
-    def _cpu(self, tid: int) -> float | None:
-        try:
-            fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
-            return (int(fields[11]) + int(fields[12])) / self.hz
-        except (OSError, IndexError, ValueError):
-            return None
-
-    def name(self, label: str, native_id: int | None) -> None:
-        """Count thread ``native_id`` as ``label`` from now on."""
-        if native_id is not None and label not in self.tids:
-            self.tids[label] = native_id
-            self.base[label] = self._cpu(native_id) or 0.0
-
-    def report_own(self, label: str) -> None:
-        """Called from a thread: its CPU time so far (the first call is the baseline)."""
-        t = time.thread_time()
-        self.own.setdefault(label, [t, t])[1] = t
-
-    def read(self) -> dict[str, float]:
-        out = {}
-        for label, tid in self.tids.items():
-            v = self._cpu(tid)
-            if v is not None:
-                out[label] = v - self.base[label]
-        for label, (t0, t1) in self.own.items():
-            out[label] = t1 - t0
-        return out
-
-
-# ------------------------------------------------------------------------------------------------- hand
-class KeptAliveBus:
-    """A HandBackend around the Dynamixel driver for a wall-clock loop: one lock serializes the driver between the
-    controller's thread and a keep-alive thread that reads the bus whenever it has been quiet ``period_s`` (so the
-    servos' Bus Watchdog never trips while ObjectControl waits for poses). Every read of the bus (the driver's own
-    polls inside ``wait_until_reached`` included) is timed in ``polls``; a fault seen by the keep-alive thread is
-    kept in ``fault`` (the driver has applied its safe state; the next command raises)."""
-
-    def __init__(self, backend, period_s: float = 0.05) -> None:
-        self.backend, self.period_s = backend, float(period_s)
-        self.lock = threading.RLock()
-        self.polls: list[float] = []
-        self.waits: list[tuple[float, float]] = []
-        self.fault: str | None = None
-        self._inner_read = backend.read_state
-        backend.read_state = self._timed_read  # the driver's polls inside wait_until_reached count too
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def _timed_read(self):
-        state = self._inner_read()
-        self.polls.append(time.monotonic())
-        return state
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._keep_alive, name="bus-keepalive", daemon=True)
-        self._thread.start()
-
-    def _keep_alive(self) -> None:
-        from hand.faults import HandFault
-
-        while not self._stop.wait(self.period_s / 2):
-            if self.fault is not None or (self.polls and time.monotonic() - self.polls[-1] < self.period_s):
-                continue
-            if not self.lock.acquire(timeout=self.period_s):
-                continue
-            try:
-                self.backend.read_state()
-            except HandFault as exc:
-                self.fault = str(exc)
-            except Exception as exc:  # noqa: BLE001 -- the controller's next command reports the bus
-                self.fault = f"{type(exc).__name__}: {exc}"
-            finally:
-                self.lock.release()
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-
-    def send(self, targets: dict[int, float], duration_s: float | None = None) -> None:
-        with self.lock:
-            self.backend.send(targets, duration_s)
-
-    def wait_until_reached(self, timeout_s: float) -> bool:
-        with self.lock:
-            t0 = time.monotonic()
-            try:
-                return self.backend.wait_until_reached(timeout_s)
-            finally:
-                self.waits.append((t0, time.monotonic()))
-
-    def read_state(self):
-        with self.lock:
-            return self.backend.read_state()
-
-    def poll_rate_in_motion(self) -> float | None:
-        """Bus reads per second inside the driver's waits for its servos (None without a wait)."""
-        span = sum(b - a for a, b in self.waits)
-        if span <= 0:
-            return None
-        polls = np.asarray(self.polls)
-        n = sum(int(((polls >= a) & (polls <= b)).sum()) for a, b in self.waits)
-        return n / span
-
-
-class TimedSource:
-    """The controller's PoseSource around StreamPoseSource: the age (s) of every new estimate when the controller
-    first reads it (``ages``)."""
-
-    def __init__(self, inner, clock) -> None:
-        self.inner, self.clock = inner, clock
-        self.ages: list[float] = []
-        self._last_t: float | None = None
-
-    def latest(self):
-        s = self.inner.latest()
-        if s is not None and s.t != self._last_t:
-            self._last_t = s.t
-            if s.state not in ("lost", "ended"):
-                self.ages.append(self.clock.now() - s.t)
-        return s
-
-    def wait(self, timeout_s: float) -> None:
-        """The inner source's wait for a newer estimate (StreamPoseSource.wait)."""
-        self.inner.wait(timeout_s)
 
 
 @dataclass
@@ -887,79 +625,6 @@ class contextlib_suppress_signals:  # noqa: N801 -- used as a statement
 
     def __exit__(self, *exc):
         signal.pthread_sigmask(signal.SIG_SETMASK, self.old)
-
-
-def source_ages(source) -> list[float]:
-    """The age (s) of each new estimate when the controller first read it (TimedSource), taken or not."""
-    return list(source.ages) if source is not None else []
-
-
-def decision_ages(loop) -> list[float]:
-    """The age (s) of each pose a decision of ObjectControl took, when it took it (a pose read but refused, e.g.
-    one taken before the last action ended, is not in it)."""
-    return [a for control in (loop.controls if loop is not None else []) for a in control.pose_ages_s]
-
-
-def _pct(v: list[float]) -> dict | None:
-    if not v:
-        return None
-    a = np.asarray(v) * 1e3
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "p99": float(np.percentile(a, 99)),
-            "max": float(a.max()), "n": int(a.size)}
-
-
-def camera_cpu(camera) -> dict[str, float]:
-    """The wall-clock sim camera's CPU time (s): its rendering, in its thread or its child process, and with a
-    child process the "sim-camera" thread's own (pacing, the world's state, the exchange, the copy)."""
-    if getattr(camera, "process", None) is not None:
-        return {"sim camera process (render)": camera.render_cpu_s,
-                "sim camera thread (requests)": camera.request_cpu_s}
-    return {"sim camera thread (render)": camera.render_cpu_s}
-
-
-def pace_verdict(rt: dict) -> dict:
-    """Whether a run's real-time figures met REALTIME_TARGETS: each target's value and verdict, and all of them."""
-    age = (rt.get("pose_age_ms") or {}).get("p99")
-    got = {"frames_per_s": rt.get("frames_per_s"), "dropped_fraction": rt.get("dropped_fraction"),
-           "pose_age_p99_ms": age}
-    met = {k: (v is not None and (v >= REALTIME_TARGETS[k] if k == "frames_per_s" else v <= REALTIME_TARGETS[k]))
-           for k, v in got.items()}
-    return {"targets": dict(REALTIME_TARGETS), "values": got, "met": met, "all_met": all(met.values()),
-            "bus_poll_rate": "against the idle loop: python -m control.realtime_bench"}
-
-
-def realtime_figures(stats, camera, ages: list[float], bus, cpu_s: dict[str, float], wall: float,
-                     render_cpu_s: float, first_read_ages: list[float] | None = None) -> dict:
-    """Frames tracked per second, frames dropped (of the camera's grid), pose age at the controller's decisions
-    (ms: ``ages``, s, the poses the decisions took) and at its first read of each estimate (``first_read_ages``, s),
-    bus polls per second (over the run and inside the driver's waits), CPU seconds and share of a core per thread."""
-    frames = stats.frames if stats is not None else 0
-    wall_s = stats.wall_s if stats is not None and stats.wall_s > 0 else wall
-    first = stats is not None and stats.frames
-    dropped = 0
-    if camera is not None and getattr(camera, "stats", None) is not None and camera.stats.delivered:
-        dropped = camera.stats.dropped
-    span = frames + dropped
-    return {
-        "frames_tracked": frames,
-        "frames_per_s": frames / wall_s if wall_s > 0 and first else 0.0,
-        "frames_dropped": dropped,
-        "dropped_fraction": dropped / span if span else 0.0,
-        "track_ms": _pct(stats.latencies) if stats is not None else None,
-        "pose_age_ms": _pct(ages),
-        "pose_age_first_read_ms": _pct(first_read_ages or []),
-        "bus_polls": len(bus.polls) if bus is not None else 0,
-        "bus_polls_per_s": len(bus.polls) / wall if bus is not None and wall > 0 else 0.0,
-        "bus_polls_per_s_in_motion": bus.poll_rate_in_motion() if bus is not None else None,
-        "render_cpu_s": render_cpu_s,
-        "cpu_s": cpu_s,
-        "cpu_share_of_one_core": {k: v / wall for k, v in cpu_s.items()} if wall > 0 else {},
-        "cpu_ms_per_frame": {k: v * 1e3 / frames for k, v in cpu_s.items()} if frames else {},
-        "frames_rendered": int(getattr(camera, "rendered", 0) or 0),
-        "render_cpu_ms_per_frame": (render_cpu_s * 1e3 / camera.rendered
-                                    if getattr(camera, "rendered", 0) else None),
-        "stream_error": stats.error if stats is not None else None,
-    }
 
 
 def _action_rows_tracked(res) -> list[dict]:

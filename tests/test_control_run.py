@@ -22,7 +22,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from control.core.object_control import ObjectControlConfig
-from control.run import KeptAliveBus, face_rotation, goal_poses, main, parse_goals
+from control.loop.dryrun import KeptAliveBus
+from control.loop.goals import face_rotation, goal_poses, parse_goals
+from control.run import main
 from hand.modelq.description import load_description
 from hand.modelq.gaits import PAIR, ROTARY, GaitState, posture, rotary_to_normalized
 from qgait.errors import InputError
@@ -297,7 +299,7 @@ def test_viz_without_rerun_is_one_clear_message(tmp_path: Path) -> None:
 
 
 def test_the_summary_says_whether_the_run_kept_wall_clock_pace() -> None:
-    from control.run import REALTIME_TARGETS, pace_verdict
+    from control.loop.pace import REALTIME_TARGETS, pace_verdict
 
     t = REALTIME_TARGETS
     good = {"frames_per_s": t["frames_per_s"], "dropped_fraction": t["dropped_fraction"],
