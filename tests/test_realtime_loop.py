@@ -57,6 +57,20 @@ class FakeStream:
         return SimpleNamespace(estimate=est, age_s=now - published, stale=False)
 
 
+class StubTracker:
+    """A tracker that reports ``T_cam_obj`` for every frame."""
+
+    def __init__(self, T_cam_obj):
+        self.T_cam_obj = T_cam_obj
+
+    def init(self, frame, pose):
+        return self.update(frame)
+
+    def update(self, frame):
+        return SimpleNamespace(t=frame.t, T_cam_obj=self.T_cam_obj, state="tracking", score=1.0, flags=(),
+                               frame_index=frame.index, timings={})
+
+
 def scenario(seed=0, **stream_kw):
     clock = SimClock()
     T0, Tg = np.eye(4), np.eye(4)
@@ -123,17 +137,9 @@ def test_stream_pose_source_on_a_real_pose_stream_thread():
 
     T_cam_obj = camera_pose()  # the object at the hand frame origin
 
-    class StubTracker:
-        def init(self, frame, pose):
-            return self.update(frame)
-
-        def update(self, frame):
-            return SimpleNamespace(t=frame.t, T_cam_obj=T_cam_obj, state="tracking", score=1.0, flags=(),
-                                   frame_index=frame.index, timings={})
-
     z = np.zeros((2, 2), np.float32)
     frames = [Frame(k, k / 60, np.zeros((2, 2, 3), np.uint8), z, D415_640x480) for k in range(5)]
-    stream = PoseStream(frames, StubTracker(), first_pose=T_cam_obj)
+    stream = PoseStream(frames, StubTracker(T_cam_obj), first_pose=T_cam_obj)
     source = StreamPoseSource(stream, camera_pose())
     stream.start()
     assert stream.finished.wait(30.0)  # a finite source: the thread ends after its last frame
@@ -155,14 +161,6 @@ def test_stream_pose_source_wait_returns_when_the_stream_publishes_its_next_esti
     T_cam_obj = camera_pose()
     release = [threading.Event() for _ in range(2)]
 
-    class StubTracker:
-        def init(self, frame, pose):
-            return self.update(frame)
-
-        def update(self, frame):
-            return SimpleNamespace(t=frame.t, T_cam_obj=T_cam_obj, state="tracking", score=1.0, flags=(),
-                                   frame_index=frame.index, timings={})
-
     def frames():  # frame k + 1 comes only once release[k] is set
         z = np.zeros((2, 2), np.float32)
         for k in range(3):
@@ -170,7 +168,7 @@ def test_stream_pose_source_wait_returns_when_the_stream_publishes_its_next_esti
                 release[k - 1].wait(30.0)
             yield Frame(k, k / 60, np.zeros((2, 2, 3), np.uint8), z, D415_640x480)
 
-    stream = PoseStream(frames(), StubTracker(), first_pose=T_cam_obj)
+    stream = PoseStream(frames(), StubTracker(T_cam_obj), first_pose=T_cam_obj)
     source = StreamPoseSource(stream, camera_pose(), frame_times_on_clock=True)
     stream.start()
     try:
