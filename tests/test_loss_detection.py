@@ -65,6 +65,31 @@ def tracker_model() -> Tracker:
 
 # ------------------------------------------------------------------------------------ unit checks
 
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_support_slab_is_flush_with_a_side_facing_away_from_the_camera_and_clear_of_the_object(seed):
+    """calibrate_loss._support: the slab's face toward the object lies 0-2 mm past the object's extent along one
+    of its model axes, an axis pointing away from the camera (as a table under an object seen from above)."""
+    from synth_data.objects.mesh import load_model
+    from tracking.calibrate_loss import _support
+
+    model = load_model("cube")
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(0.0, 0.8, 3)).as_matrix()
+    T[:3, 3] = [0.02, -0.01, 0.45]
+    c = T[:3, :3] @ model.bounding_sphere[0] + T[:3, 3]
+    slab, Ts = _support(T, c, model, np.random.default_rng(seed + 10))
+    d = Ts[:3, 2]  # the slab's thin axis, from the object toward it
+    assert 0.05 < d @ (c / np.linalg.norm(c)) < 0.8
+    assert min(np.linalg.norm(d - s * T[:3, i]) for i in range(3) for s in (1.0, -1.0)) < 1e-9  # a model axis
+    reach = float(np.max((model.vertices @ T[:3, :3].T + T[:3, 3] - c) @ d))
+    near_face = float((Ts[:3, 3] - c) @ d) - 0.005  # the 1 cm slab's face toward the object
+    assert 0.0 <= near_face - reach <= 0.002 + 1e-9
+    slab_pts = slab.vertices @ Ts[:3, :3].T + Ts[:3, 3]
+    assert float(np.min((slab_pts - c) @ d)) >= reach - 1e-9  # the slab lies wholly beyond the object
+
+
 def test_shape_symmetries_of_a_cube_and_a_box():
     cube = clutter._solid("c", trimesh.creation.box(extents=(0.05, 0.05, 0.05)), np.ones(3))
     box = clutter._solid("b", trimesh.creation.box(extents=(0.03, 0.05, 0.07)), np.ones(3))

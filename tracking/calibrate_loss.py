@@ -13,6 +13,11 @@ it (heavy occlusion). Per frame, pose hypotheses are drawn and labelled by their
   over the palm, a finger or the box, or pull it back: then it is labelled correct);
 - neighbour locks: started on the neighbouring box and measured three times, so that ICP settles on its face.
 
+With ``--support-seeds N`` each split also has scene seeds (N for train, a third of that for validation and test)
+whose frames have the object resting on a large slab, flush with one of its sides that faces away from the
+camera, with the hand's fingers lifted clear of it: an object standing free on a table, as in real captures,
+whose depth goes on past the object's outline where it meets the table.
+
 Seeds of the three splits differ (train, validation, test). A small verifier (tracking.runtime.confidence) is
 fitted on train, its threshold chosen on validation for recall >= 95 % of wrong poses at <= 1 % false alarms on
 correct ones, and both rates are reported on test. Features of each scene seed are cached under ``--out`` (a
@@ -23,6 +28,8 @@ tracker finds it.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
@@ -83,6 +90,8 @@ class CalibrationConfig:
     target_recall: float = 0.95
     max_false_alarm: float = 0.01
     colour: bool = False  # also the COLOUR_FEATURES (a textured object, colour registered to depth)
+    support_seeds: tuple[tuple[int, int], ...] = ((1500, 1500), (2500, 2500), (3500, 3500))  # [first, end) seeds
+    # of train, validation and test whose frames have the object resting on a slab (_support); none by default
     hidden: int = 16  # units of the verifier's hidden layer
     l2: float = 1e-3
 
@@ -110,14 +119,38 @@ def _box(rng: np.random.Generator) -> tuple[object, np.ndarray]:
     return clutter._solid("neighbour_box", trimesh.creation.box(extents=extents), rng.uniform(0.1, 0.9, 3)), extents
 
 
-def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationConfig) -> tuple[dict, dict]:
-    """The frame with, by chance, a neighbouring box beside the object and extra fingers over it (z-buffered
-    into the sensor's depth and colour, the new parts through the D415 model); returns it and what was added."""
+def _support(T: np.ndarray, c: np.ndarray, model, rng: np.random.Generator) -> tuple[object, np.ndarray] | None:
+    """A 30 x 30 x 1 cm slab flush (0-2 mm gap) with the side of the object (at pose T, centre c, camera frame)
+    along one of its model axes that points away from the camera (a table under an object seen from above):
+    (slab model, pose), or None when no axis does."""
+    import trimesh
+
+    ray = c / np.linalg.norm(c)
+    axes = [sign * T[:3, i] for i in range(3) for sign in (1.0, -1.0)]
+    away = [d for d in axes if 0.05 < d @ ray < 0.8]
+    if not away:
+        return None
+    d = away[int(rng.integers(len(away)))]
+    reach = float(np.max((model.vertices @ T[:3, :3].T + T[:3, 3] - c) @ d))  # the object's extent along d
+    slab = clutter._solid("support_slab", trimesh.creation.box(extents=(0.3, 0.3, 0.01)), rng.uniform(0.1, 0.9, 3))
+    x = np.cross(d, [0.0, 1.0, 0.0] if abs(d[1]) < 0.9 else [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    Ts = np.eye(4)
+    Ts[:3, :3] = np.stack([x, np.cross(d, x), d], 1)
+    Ts[:3, 3] = c + d * (reach + rng.uniform(0.0, 0.002) + 0.005)  # the slab's centre: half its 1 cm beyond
+    return slab, Ts
+
+
+def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationConfig,
+                support: bool = False) -> tuple[dict, dict]:
+    """The frame with, by chance, a neighbouring box beside the object and extra fingers over it, and with
+    ``support`` a slab under it (_support), z-buffered into the sensor's depth and colour (the new parts through
+    the D415 model); returns it and what was added."""
     cam, model = setup.cfg.intrinsics, setup.model
     T = frame["T_cam_obj"]
     centre_obj, radius = model.bounding_sphere
     c = T[:3, :3] @ centre_obj + T[:3, 3]
-    models, poses, added = [], [], {"neighbour": None, "occluders": 0}
+    models, poses, added = [], [], {"neighbour": None, "occluders": 0, "support": None}
     if rng.random() < cfg.neighbour_prob:
         box, extents = _box(rng)
         ray = c / np.linalg.norm(c)
@@ -130,6 +163,11 @@ def add_clutter(frame: dict, setup, rng: np.random.Generator, cfg: CalibrationCo
         models.append(box)
         poses.append(Tb)
         added["neighbour"] = (Tb, extents)
+    slab = _support(T, c, model, rng) if support else None
+    if slab is not None:
+        models.append(slab[0])
+        poses.append(slab[1])
+        added["support"] = slab[1]
     if rng.random() < cfg.occluder_prob:
         for _ in range(int(rng.integers(1, 4))):
             toward = -c / np.linalg.norm(c) + 0.6 * _unit(rng)
@@ -187,17 +225,19 @@ def hypotheses(tracker: Tracker, frame: Frame, T_true: np.ndarray, added: dict, 
 
 
 def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: ConfidenceConfig,
-                 symmetric: bool, symmetries: np.ndarray) -> dict[str, np.ndarray]:
-    """Features, labels, errors and kinds of every hypothesis of one scene seed's frames."""
+                 symmetric: bool, symmetries: np.ndarray, support: bool = False) -> dict[str, np.ndarray]:
+    """Features, labels, errors and kinds of every hypothesis of one scene seed's frames (``support``: the
+    object on a slab)."""
     model = tracker.model
-    seq = SequenceConfig(n_frames=600)
+    # on a slab the hand's fingers are lifted clear of the object (max_occlusion 0): an object standing free
+    seq = SequenceConfig(n_frames=600, max_occlusion=0.0) if support else SequenceConfig(n_frames=600)
     setup = make_setup(model, seq, seed)
     rng = np.random.default_rng([seed, 77])
     tracker.intrinsics = seq.intrinsics
     feats, labels, t_errs, r_errs, kinds, frames = [], [], [], [], [], []
     for k in np.sort(rng.choice(seq.n_frames, cfg.frames_per_seed, replace=False)):
         raw = render_frame(setup, int(k))
-        scene, added = add_clutter(raw, setup, rng, cfg)
+        scene, added = add_clutter(raw, setup, rng, cfg, support)
         frame = Frame(int(k), k / seq.fps_hz, scene["rgb"], scene["depth"], seq.intrinsics)
         T_true = raw["T_cam_obj"]
         for kind, T in hypotheses(tracker, frame, T_true, added, rng, cfg):
@@ -218,23 +258,25 @@ def seed_samples(tracker: Tracker, seed: int, cfg: CalibrationConfig, ccfg: Conf
 
 def split_samples(tracker: Tracker, seeds: tuple[int, int], cache: Path, cfg: CalibrationConfig,
                   ccfg: ConfidenceConfig, symmetric: bool, symmetries: np.ndarray,
-                  name: str) -> dict[str, np.ndarray]:
-    """All samples of a split's seeds, each seed's read from ``cache`` when there (else computed and saved)."""
+                  name: str, support_seeds: tuple[int, int] = (0, 0)) -> dict[str, np.ndarray]:
+    """All samples of a split's seeds and of its ``support_seeds`` (the object on a slab), each seed's read
+    from ``cache`` when there (else computed and saved)."""
     parts = []
-    for i, seed in enumerate(range(*seeds)):
-        path = cache / f"{name}_{seed}.npz"
+    todo = [(seed, False) for seed in range(*seeds)] + [(seed, True) for seed in range(*support_seeds)]
+    for i, (seed, support) in enumerate(todo):
+        path = cache / f"{name}_{'support_' if support else ''}{seed}.npz"
         t0 = time.perf_counter()
         if path.is_file():
             with np.load(path) as z:
                 part = {k: z[k] for k in z.files}
             how = "cached"
         else:
-            part = seed_samples(tracker, seed, cfg, ccfg, symmetric, symmetries)
+            part = seed_samples(tracker, seed, cfg, ccfg, symmetric, symmetries, support)
             atomic_write(path, lambda p, part=part: np.savez(p, **part))  # the temporary's name ends in .npz
             how = f"{time.perf_counter() - t0:.1f} s"
         parts.append(part)
-        print(f"{name}: seed {seed} ({i + 1}/{seeds[1] - seeds[0]}): {len(part['off'])} poses, "
-              f"{int(part['off'].sum())} off ({how})", flush=True)
+        print(f"{name}: seed {seed}{' (on a slab)' if support else ''} ({i + 1}/{len(todo)}): "
+              f"{len(part['off'])} poses, {int(part['off'].sum())} off ({how})", flush=True)
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -285,8 +327,10 @@ def calibrate(model_dir: Path, out: Path, cfg: CalibrationConfig, ccfg: Confiden
     symmetric = bool(tracker.model.symmetric)
     symmetries = shape_symmetries(tracker.points, tracker.centre)
     out.mkdir(parents=True, exist_ok=True)
-    splits = {name: split_samples(tracker, seeds, out, cfg, ccfg, symmetric, symmetries, name)
-              for name, seeds in (("train", cfg.train_seeds), ("val", cfg.val_seeds), ("test", cfg.test_seeds))}
+    splits = {name: split_samples(tracker, seeds, out, cfg, ccfg, symmetric, symmetries, name, support)
+              for name, seeds, support in zip(("train", "val", "test"),
+                                              (cfg.train_seeds, cfg.val_seeds, cfg.test_seeds), cfg.support_seeds,
+                                              strict=True)}
     tr = splits["train"]
     n_off, n_ok = int(tr["off"].sum()), int((~tr["off"]).sum())
     if n_off == 0 or n_ok == 0:
@@ -349,6 +393,18 @@ def track_sequence(model_dir: Path, seed: int, n_frames: int) -> dict[str, dict]
     return out
 
 
+def calibration_seeds(model_dir: Path) -> list[range]:
+    """The scene seeds of every split (support seeds included) the model's installed detector was calibrated on,
+    as its record says; the defaults without one."""
+    path = model_dir / DETECTOR_NAME
+    cal = asdict(CalibrationConfig())
+    if path.is_file():
+        with contextlib.suppress(OSError, ValueError):  # a malformed record is the tracker's to report
+            cal.update(json.loads(path.read_text()).get("calibration", {}))
+    pairs = [cal["train_seeds"], cal["val_seeds"], cal["test_seeds"], *cal["support_seeds"]]
+    return [range(int(a), int(b)) for a, b in pairs]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tracking.calibrate_loss", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True, help="model folder (card.json, weights.pt)")
@@ -358,6 +414,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also compare the object's colours (a textured object; colour registered to depth)")
     ap.add_argument("--seeds-per-split", type=int, default=None,
                     help="scene seeds of train (val and test get half as many); default 32 / 12 / 12")
+    ap.add_argument("--support-seeds", type=int, default=0,
+                    help="also this many train seeds (a third as many val and test) with the object on a slab")
     ap.add_argument("--track-seed", type=int, default=None,
                     help="instead: track this hand-scene sequence seed with and without the installed detector "
                          "and write track_<seed>.json under --out")
@@ -365,9 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     model_dir = Path(args.model)
     if args.track_seed is not None:
-        used = [range(*r) for r in (CalibrationConfig().train_seeds, CalibrationConfig().val_seeds,
-                                    CalibrationConfig().test_seeds)]
-        if any(args.track_seed in r for r in used):
+        if any(args.track_seed in r for r in calibration_seeds(model_dir)):
             raise InputError(f"--track-seed {args.track_seed}: a calibration seed; give one outside them")
         write_json(Path(args.out) / f"track_{args.track_seed}.json",
                    track_sequence(model_dir, args.track_seed, args.track_frames))
@@ -379,6 +435,11 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"--seeds-per-split {n}: give at least 2")
         cfg = replace(cfg, train_seeds=(1000, 1000 + n), val_seeds=(2000, 2000 + max(1, n // 2)),
                       test_seeds=(3000, 3000 + max(1, n // 2)))
+    if args.support_seeds < 0:
+        raise InputError(f"--support-seeds {args.support_seeds}: give 0 or more")
+    if args.support_seeds:
+        n, m = args.support_seeds, -(-args.support_seeds // 3)
+        cfg = replace(cfg, support_seeds=((1500, 1500 + n), (2500, 2500 + m), (3500, 3500 + m)))
     record = calibrate(model_dir, Path(args.out), cfg, ConfidenceConfig())
     for split in ("train", "validation", "test"):
         r = record[split]

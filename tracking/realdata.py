@@ -51,10 +51,11 @@ def offset_about_centre(T, centre, d_t, d_rot):
 
 
 def tracker_configs() -> dict:
-    """The two rows: the network alone and the full tracker."""
+    """The two rows: the network alone (no ICP, filter, colour alignment or loss detector) and the full tracker."""
     from tracking.runtime.tracker import TrackerConfig
 
-    return {"network only": TrackerConfig(use_network=True, use_icp=False, use_kalman=False, use_photometric=False),
+    return {"network only": TrackerConfig(use_network=True, use_icp=False, use_kalman=False, use_photometric=False,
+                                          use_loss_detector=False),
             "full tracker": TrackerConfig()}
 
 
