@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from control.loop.pace import frames_per_s_floor
+
 
 def idle_bus(actions: int, baud: int | None) -> dict:
     """Bus reads per second inside the driver's waits with nothing else running (emulator + driver + ModelQ)."""
@@ -147,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{' / '.join(f'{v:.1f}' for v in result['load_end'])}; bus at {idle['baud']} baud")
     print(f"idle loop (emulator + driver only): {_fmt(idle['bus_polls_per_s_in_motion'])} bus reads/s in the "
           f"driver's waits\n")
-    print("| tracker | wall s | actions | frames/s (target >= 60) | dropped (<= 1 %) | pose age median / p99 ms "
+    print(f"| tracker | wall s | actions | frames/s (target >= {frames_per_s_floor():.1f}) | dropped (<= 1 %) | "
+          "pose age median / p99 ms "
           "(p99 <= 35) | bus reads/s in waits (idle: "
           f"{_fmt(idle['bus_polls_per_s_in_motion'])}) | CPU share of one core per thread |")
     print("|---|---|---|---|---|---|---|---|")

@@ -308,6 +308,10 @@ def test_the_summary_says_whether_the_run_kept_wall_clock_pace() -> None:
     assert v["all_met"] and all(v["met"].values()) and v["targets"] == t
     slow = dict(good, frames_per_s=t["frames_per_s"] * 0.5)
     assert pace_verdict(slow)["met"] == {"frames_per_s": False, "dropped_fraction": True, "pose_age_p99_ms": True}
+    # the camera's rate less the frames the dropped-frames target allows meets the rate; one frame more does not
+    allowed = t["frames_per_s"] * (1 - t["dropped_fraction"])
+    assert pace_verdict(dict(good, frames_per_s=allowed + 1e-9))["met"]["frames_per_s"]
+    assert not pace_verdict(dict(good, frames_per_s=allowed - t["frames_per_s"] / 1000))["met"]["frames_per_s"]
     stale = dict(good, pose_age_ms={"p99": t["pose_age_p99_ms"] * 2})
     assert not pace_verdict(stale)["all_met"] and not pace_verdict(stale)["met"]["pose_age_p99_ms"]
     assert not pace_verdict(dict(good, pose_age_ms=None))["all_met"]  # no decision read a pose: not shown met

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig, PoseKalman, exp_so3, log_so3
+from qgait.so3 import exp_so3, log_so3
+from tracking.runtime.kalman import INIT_SOURCES, KalmanConfig, PoseKalman
 
 DT = 1 / 60
 

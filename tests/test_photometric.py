@@ -174,6 +174,22 @@ def test_the_sphere_is_tracked_without_its_network_unless_asked():
     assert Tracker(SPHERE_MODEL, CAM, TrackerConfig(use_photometric=False)).use_network
 
 
+@pytest.mark.skipif(not (SPHERE_MODEL / WEIGHTS_NAME).is_file(), reason="models/sphere/weights.pt absent")
+def test_the_tracker_keeps_opencv_to_its_thread_count():
+    """The photometric step's blurs are OpenCV's: a tracker set to one thread runs them on one, as torch."""
+    import cv2
+    import torch
+
+    before = (cv2.getNumThreads(), torch.get_num_threads())
+    try:
+        cv2.setNumThreads(2)
+        Tracker(SPHERE_MODEL, CAM, TrackerConfig(threads=1))
+        assert (cv2.getNumThreads(), torch.get_num_threads()) == (1, 1)
+    finally:
+        cv2.setNumThreads(before[0])
+        torch.set_num_threads(before[1])
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 @pytest.mark.skipif(not (SPHERE_MODEL / WEIGHTS_NAME).is_file(), reason="models/sphere/weights.pt absent")

@@ -8,9 +8,16 @@ from __future__ import annotations
 import numpy as np
 
 REALTIME_TARGETS = {"frames_per_s": 60.0, "dropped_fraction": 0.01, "pose_age_p99_ms": 35.0}
-"""Issue 14's wall-clock targets: frames tracked per second (at least), fraction of the camera's grid dropped and
-pose age at the controller's decisions, p99 (at most). The bus's poll rate against an idle loop needs the idle
-loop: control.realtime_bench measures it."""
+"""Issue 14's wall-clock targets: frames tracked per second (the camera's rate), fraction of the camera's grid
+dropped and pose age at the controller's decisions, p99 (at most). The bus's poll rate against an idle loop needs
+the idle loop: control.realtime_bench measures it."""
+
+
+def frames_per_s_floor() -> float:
+    """The tracked frame rate (Hz) that meets the frame-rate target: the camera's 60 Hz less the share of frames
+    the dropped-frames target lets go (59.4 Hz); a tracker that keeps the camera's pace but drops one frame
+    tracks 59.97 frames/s, which a bare ">= 60" would count against it twice."""
+    return REALTIME_TARGETS["frames_per_s"] * (1.0 - REALTIME_TARGETS["dropped_fraction"])
 
 
 def source_ages(source) -> list[float]:
@@ -43,13 +50,15 @@ def camera_cpu(camera) -> dict[str, float]:
 
 
 def pace_verdict(rt: dict) -> dict:
-    """Whether a run's real-time figures met REALTIME_TARGETS: each target's value and verdict, and all of them."""
+    """Whether a run's real-time figures met REALTIME_TARGETS: each target's value and verdict, and all of them
+    (the frame rate against :func:`frames_per_s_floor`)."""
     age = (rt.get("pose_age_ms") or {}).get("p99")
     got = {"frames_per_s": rt.get("frames_per_s"), "dropped_fraction": rt.get("dropped_fraction"),
            "pose_age_p99_ms": age}
-    met = {k: (v is not None and (v >= REALTIME_TARGETS[k] if k == "frames_per_s" else v <= REALTIME_TARGETS[k]))
+    met = {k: (v is not None and (v >= frames_per_s_floor() if k == "frames_per_s" else v <= REALTIME_TARGETS[k]))
            for k, v in got.items()}
-    return {"targets": dict(REALTIME_TARGETS), "values": got, "met": met, "all_met": all(met.values()),
+    return {"targets": dict(REALTIME_TARGETS), "frames_per_s_floor": frames_per_s_floor(), "values": got,
+            "met": met, "all_met": all(met.values()),
             "bus_poll_rate": "against the idle loop: python -m control.realtime_bench"}
 
 

@@ -14,8 +14,8 @@ pushing finger rolls it, fingers 3+4 shift it, a squeeze moves it toward the pal
 synth_data.scene.grasp_noise draws it: one gain, drift and possible slip per motion of the object, and a jump
 whenever a finger (re)takes it. Rotations turn the object about hand axes through its bounding-sphere centre.
 
-The true pose is kept as keyframes at the start and end of every motion and interpolated between them (rotation by
-scipy Slerp, so a one-axis motion is exact). Time moves only on the clock: the world lets it pass in
+The true pose is kept as keyframes at the start and end of every motion and interpolated between them (rotation along
+the geodesic, qgait.so3.slerp, so a one-axis motion is exact). Time moves only on the clock: the world lets it pass in
 :meth:`KinematicWorld.wait_until_reached`, as a servo takes its time. On a wall clock a camera thread may read the
 world while the hand's thread drives it: every read and change holds one lock. All randomness comes from the
 Generator passed in.
@@ -29,13 +29,14 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from hand.modelq.backend import ActuatorReading, HandState
 from hand.modelq.description import ModelQDescription, load_description
 from hand.modelq.gaits import ACTUATOR_IDS, GaitState, posture
 from hand.worlds.contact import FingerPosture, object_motion, posture_of
 from qgait.clock import Clock
+from qgait.so3 import slerp
 from synth_data.scene.grasp_noise import GraspNoise, draw_motion, draw_switch_jump
 
 _EPS = 1e-12
@@ -152,7 +153,7 @@ class KinematicWorld:
             if s <= 0.0:
                 return self._poses[i].copy()
             A, B = self._poses[i], self._poses[i + 1]
-        R = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([A[:3, :3], B[:3, :3]])))([s]).as_matrix()[0]
+        R = slerp(A[:3, :3], B[:3, :3], s)
         cA, cB = A[:3, :3] @ self.centre_obj + A[:3, 3], B[:3, :3] @ self.centre_obj + B[:3, 3]
         out = np.eye(4)
         out[:3, :3], out[:3, 3] = R, (1 - s) * cA + s * cB - R @ self.centre_obj

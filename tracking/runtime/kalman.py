@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from qgait.so3 import exp_so3, log_so3
+
 INIT_SOURCES = ("ground_truth", "pose_file", "registration")
 """Where a first pose (or a re-seed) can come from: the scene's ground truth (simulation, a test), a pose
 file the user gives (a previous run, a hand-measured pose), or global registration in the depth image."""
@@ -61,33 +63,6 @@ class KalmanConfig:
             raise ValueError(f"init source {source!r}: use one of {', '.join(INIT_SOURCES)} (KalmanConfig.init_std "
                              f"has {', '.join(self.init_std)})")
         return self.init_std[source]
-
-
-def exp_so3(w: np.ndarray) -> np.ndarray:
-    """The rotation matrix of a rotation vector (rad), Rodrigues' formula."""
-    theta = float(np.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-8:
-        return np.eye(3) + K + 0.5 * (K @ K)
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
-
-
-def log_so3(R: np.ndarray) -> np.ndarray:
-    """The rotation vector (rad) of a rotation matrix (the inverse of exp_so3, angle in [0, pi])."""
-    c = min(1.0, max(-1.0, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)))
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    theta = float(np.arccos(c))
-    if theta < 1e-6:
-        return 0.5 * v
-    if theta < np.pi - 1e-4:
-        return (theta / (2.0 * np.sin(theta))) * v
-    # near pi: the axis from the symmetric part (sin theta is too small to divide by)
-    B = 0.5 * (R + R.T) - c * np.eye(3)
-    axis = B[int(np.argmax(np.diag(B)))]
-    axis = axis / np.linalg.norm(axis)
-    if axis @ v < 0:
-        axis = -axis
-    return theta * axis
 
 
 _POS, _VEL, _ROT, _ANG = np.arange(0, 3), np.arange(3, 6), np.arange(6, 9), np.arange(9, 12)

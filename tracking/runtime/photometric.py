@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from qgait.so3 import exp_so3, log_so3
 from synth_data.objects.model import ObjectModel
 from synth_data.renderer.raycast import Light, RenderResult, crop_window, render
 from synth_data.sensor.intrinsics import Intrinsics
@@ -70,7 +70,7 @@ def has_texture(model: ObjectModel) -> bool:
 def rotate_about(T: np.ndarray, omega: np.ndarray, centre_obj: np.ndarray) -> np.ndarray:
     """T rotated by ``omega`` (axis-angle, rad, camera frame) about the object point ``centre_obj`` (model
     frame, metres), which keeps its camera-frame position."""
-    R_delta = Rotation.from_rotvec(omega).as_matrix()
+    R_delta = exp_so3(np.asarray(omega, float))
     c_cam = T[:3, :3] @ centre_obj + T[:3, 3]
     out = np.eye(4)
     out[:3, :3] = R_delta @ T[:3, :3]
@@ -246,9 +246,9 @@ def refine_rotation(model: ObjectModel, T_cam_obj: np.ndarray, frame: Frame, int
         norm = float(np.linalg.norm(delta))
         if norm > cfg.max_step_rad:
             delta *= cfg.max_step_rad / norm
-        R_w = Rotation.from_rotvec(delta).as_matrix() @ R_w
+        R_w = exp_so3(delta) @ R_w
         if norm < cfg.converged_rad:
             break
     accepted = bool(np.isfinite(first) and best_rms < first)
-    T = rotate_about(T0, Rotation.from_matrix(best_R).as_rotvec(), centre_obj) if accepted else T0
+    T = rotate_about(T0, log_so3(best_R), centre_obj) if accepted else T0
     return PhotometricResult(T, accepted, it, pixels, first, best_rms)

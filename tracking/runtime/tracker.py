@@ -105,6 +105,7 @@ class Tracker:
         self.icp_cfg = replace(cfg.icp, iterations=min(cfg.icp.iterations, cfg.icp.symmetric_iterations)) \
             if self.model.symmetric else cfg.icp
         torch.set_num_threads(cfg.threads)
+        cv2.setNumThreads(cfg.threads)  # the photometric step's blurs ran on every core otherwise
         self.net = inference_net(self.tm.net, self.device)  # batch norm folded, traced: the same function, faster
         self._warm_up()
 

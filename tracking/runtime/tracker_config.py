@@ -60,7 +60,7 @@ class TrackerConfig:
     # tracking.runtime.confidence) says is off counts as bad, and a re-initialization it rejects is not taken
     workspace_half_m: float = 0.15  # re-initialization searches this box around the last good pose
     nominal_dt_s: float = 1 / 60
-    threads: int = 1
+    threads: int = 1  # torch's and OpenCV's threads (both process-wide): one, so the tracker keeps to one core
     device: str = "cpu"  # where the network runs: cpu, cuda, or auto (CUDA when torch sees one)
     projective_icp: bool = True  # True: ICP by projective data association on the frame's depth
     # (icp.refine_projective, 5-8x faster than open3d's and as accurate on the benchmark);
