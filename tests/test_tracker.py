@@ -520,7 +520,8 @@ def test_a_track_on_the_wrong_face_is_turned_onto_the_right_one(model_dir, cube,
 def test_a_track_lost_in_place_is_taken_up_from_its_last_trusted_pose_without_registration(model_dir, cube, wall):
     """A cube held still, hidden for a few frames (no depth) after a long track: the re-initialization tracks on
     from the last trusted pose (flag reinit:local) instead of searching by registration; a short track (fewer
-    than reinit_prior_frames good frames) searches by registration."""
+    than reinit_prior_frames good frames) searches by registration; a track taken up locally and lost again a
+    few frames later is taken up locally again."""
     cfg = TrackerConfig()
     truth = true_pose(0)
     still = [make_frame(cube, wall, truth, k) for k in range(2)]
@@ -540,3 +541,15 @@ def test_a_track_lost_in_place_is_taken_up_from_its_last_trusted_pose_without_re
         assert ("registration" in est.timings) == (how == "registration")
         t_mm, r_deg = errors(est.T_cam_obj, truth)
         assert t_mm < 2.0 and r_deg < 2.0, (t_mm, r_deg)
+        if how == "local":  # lost again a few frames later: the same track, taken up locally again
+            k = j + 1
+            for k in range(j + 2, j + 5):
+                f = still[k % 2]
+                assert tracker.update(Frame(k, k * DT, f.rgb, f.depth, CAM)).state == "tracking"
+            for j in range(k + 1, k + 1 + cfg.lost_after):
+                est = tracker.update(Frame(j, j * DT, np.zeros_like(still[0].rgb), np.zeros_like(still[0].depth),
+                                           CAM))
+            assert est.state == "lost"
+            est = tracker.update(Frame(j + 1, (j + 1) * DT, still[0].rgb, still[0].depth, CAM))
+            assert est.state == "recovered" and "reinit:local" in est.flags, (est.state, est.flags)
+            assert "registration" not in est.timings

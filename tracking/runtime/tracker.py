@@ -331,12 +331,15 @@ class Tracker:
         timings["icp"] = timings.get("icp", 0.0) + time.perf_counter() - t0
         return T_new
 
-    def _restart_checks(self, t: float, T: np.ndarray | None) -> None:
+    def _restart_checks(self, t: float, T: np.ndarray | None, keep_anchor: bool = False) -> None:
         """Forget what the turn-rate and face checks and the re-initialization prior learnt of the track before a
-        (re-)initialization at pose T at time t (s); T None: nothing was found, no pose to trust."""
-        self.last_good_T = None if T is None else np.array(T, float)
-        self.last_good_t = t if T is not None else -math.inf
-        self.good_frames = 0
+        (re-)initialization at pose T at time t (s); T None: nothing was found, no pose to trust. ``keep_anchor``
+        (a track taken up from its last trusted pose): the re-initialization prior (that pose, its time, the good
+        frames behind it) is kept."""
+        if not keep_anchor:
+            self.last_good_T = None if T is None else np.array(T, float)
+            self.last_good_t = t if T is not None else -math.inf
+            self.good_frames = 0
         self.motion.clear()
         if T is not None:
             self.motion.push(t, self.last_good_T)
@@ -495,8 +498,11 @@ class Tracker:
                 self.bad_frames = 0
                 self.recent_bad.clear()
                 self.typical_score = None
-                self.confirmed_score = None
-                self._restart_checks(frame.t, T_out)
+                # taken up locally, it is the same track: its last trusted pose, good frames and confirmed
+                # score stay, so a loss again soon after searches around that pose again, not the workspace
+                if how != "local":
+                    self.confirmed_score = None
+                self._restart_checks(frame.t, T_out, keep_anchor=how == "local")
         timings["total"] = time.perf_counter() - t_start
         cov = self.kf.pose_covariance() if state == "recovered" else np.eye(6) * 1e6
         self.last = PoseEstimate(frame.t, T_out, cov, state, score, frame.index, flags, timings, self.p_off)

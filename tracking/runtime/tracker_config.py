@@ -47,7 +47,8 @@ class TrackerConfig:
     reinit_margin_m: float = 0.02
     reinit_prior_frames: int = 30
     # (such a re-initialization first tracks one step from that frame's pose, and takes the result where the
-    # depth confirms it as gated_confirm_frac of the track's good frames: flag reinit:local; else registration)
+    # depth confirms it as gated_confirm_frac of the track's good frames: flag reinit:local; else registration;
+    # a track taken up locally is the same track: it keeps that pose, its time and its good frames)
     face_check_every: int = 4  # for an object whose faces depth cannot tell apart (a cube; tracking.runtime.faces),
     # one tracked frame in this many compares the colours of the track with those of one such face in turn
     # (0: no face check); ...
