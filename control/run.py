@@ -334,6 +334,10 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
                   demo.pose(dcfg.goal_rpy_deg, T0[:3, 3] + np.array(dcfg.goal_offset_mm) * 1e-3 * [0, 1, 1]))]
     else:  # faces as this camera sees them
         goals = goal_poses(goals_spec, model, T_cam_hand, T0, translate)
+    if tracker_kind == "model":  # a pose beyond the hand's reach is no grasp: a bad frame, no re-initialization
+        from control.loop.realtime import reach_check
+
+        tracker.plausible = reach_check(desc.within_reach, T_cam_hand, centre_obj, float(radius))
 
     viz = None
     if args.viz:

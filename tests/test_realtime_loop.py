@@ -206,3 +206,23 @@ def test_the_controller_starts_once_the_stream_has_published_steady_frames_after
     t0 = loop.clock.now()
     loop.clock.advance_to(0.05)
     assert loop.wait_for_first_pose() and loop.clock.now() == pytest.approx(max(t0, 0.05))
+
+
+def test_reach_check_carries_the_object_centre_into_the_hand_frame() -> None:
+    from control.loop.realtime import reach_check
+
+    T_cam_hand = np.eye(4)
+    T_cam_hand[:3, 3] = [0.0, 0.0, 0.4]  # the palm 0.4 m in front of the camera, hand z along camera z
+    seen: list[np.ndarray] = []
+
+    def in_front(c: np.ndarray, radius: float) -> bool:
+        seen.append(np.asarray(c))
+        return bool(c[2] > radius)
+
+    check = reach_check(in_front, T_cam_hand, np.array([0.0, 0.0, 0.01]), 0.02)
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.45]  # origin 5 cm beyond the palm, centre 1 cm beyond that
+    assert check(T)
+    np.testing.assert_allclose(seen[-1], [0.0, 0.0, 0.06])
+    T[:3, 3] = [0.0, 0.0, 0.39]  # behind the palm
+    assert not check(T)

@@ -553,3 +553,29 @@ def test_a_track_lost_in_place_is_taken_up_from_its_last_trusted_pose_without_re
             est = tracker.update(Frame(j + 1, (j + 1) * DT, still[0].rgb, still[0].depth, CAM))
             assert est.state == "recovered" and "reinit:local" in est.flags, (est.state, est.flags)
             assert "registration" not in est.timings
+
+
+def test_a_pose_where_the_object_cannot_be_is_a_bad_frame_and_no_reinitialization(model_dir, cube, wall):
+    """With a plausibility check (control.run: the hand's reach), a track outside it is flagged ``implausible``
+    and lost within ``lost_after`` frames, and a re-initialization that comes back outside it is not taken; a
+    check the track meets changes nothing."""
+    cfg = TrackerConfig()
+    truth = true_pose(0)
+    still = [make_frame(cube, wall, truth, k) for k in range(2)]
+    depth_of_truth = float(truth[2, 3])
+    for limit, inside in ((depth_of_truth + 0.05, True), (depth_of_truth - 0.05, False)):
+        tracker = Tracker(model_dir, CAM, cfg, plausible=lambda T, lim=limit: float(T[2, 3]) < lim)
+        tracker.init(still[0], truth)
+        states, flags = [], []
+        for k in range(1, cfg.lost_after + 4):
+            f = still[k % 2]
+            est = tracker.update(Frame(k, k * DT, f.rgb, f.depth, CAM))
+            states.append(est.state)
+            flags.append(est.flags)
+        if inside:
+            assert set(states) == {"tracking"} and not any("implausible" in fl for fl in flags)
+        else:
+            assert "implausible" in flags[0]
+            assert states.index("lost") <= cfg.lost_after  # declared lost within lost_after frames
+            assert "recovered" not in states  # every re-initialization came back where the object cannot be
+            assert any("reinit_implausible" in fl for fl in flags)

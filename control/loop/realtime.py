@@ -146,3 +146,19 @@ class RealtimeLoop:
             return results
         finally:
             self.stream.stop()
+
+
+def reach_check(within_reach: Callable[[np.ndarray, float], bool], T_cam_hand: np.ndarray, centre_obj: np.ndarray,
+                radius_m: float) -> Callable[[np.ndarray], bool]:
+    """A tracker's plausibility check (tracking.runtime.tracker.Tracker.plausible): T_cam_obj (4x4, m) -> whether
+    the object's centre ``centre_obj`` (model frame, m), carried to the hand frame through ``T_cam_hand``, lies
+    where the hand can hold an object of bounding radius ``radius_m`` (``within_reach(centre_hand_m, radius_m)``,
+    e.g. hand.modelq.description.ModelQDescription.within_reach)."""
+    T_hand_cam = np.linalg.inv(np.asarray(T_cam_hand, float))
+    c = np.asarray(centre_obj, float)
+
+    def plausible(T_cam_obj: np.ndarray) -> bool:
+        T = T_hand_cam @ np.asarray(T_cam_obj, float)
+        return bool(within_reach(T[:3, :3] @ c + T[:3, 3], float(radius_m)))
+
+    return plausible

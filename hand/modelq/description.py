@@ -8,6 +8,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from hand.driver import xm430
 from hand.modelq.gaits import (
     ACTUATOR_IDS,
@@ -125,6 +127,18 @@ class ModelQDescription:
     execution: ExecutionSettings = field(default_factory=ExecutionSettings)
     gait: GaitParams = field(default_factory=GaitParams)
     source: str = ""
+
+    def within_reach(self, centre_hand_m, object_radius_m: float) -> bool:
+        """Whether an object of bounding radius ``object_radius_m`` (m) centred at ``centre_hand_m`` (hand frame,
+        m) can be in this hand: in front of the palm (z > 0) and no farther from a finger's base than the
+        finger's outstretched length plus its pad and the object's radius. A pose outside it is no grasp (a
+        tracker's lock on the palm behind it, or on something beyond the fingertips)."""
+        c = np.asarray(centre_hand_m, float)
+        if not c[2] > 0.0:
+            return False
+        return any(float(np.linalg.norm(c - np.asarray(f.base_xyz_m, float)))
+                   <= f.proximal_link_m + f.distal_link_m + f.fingertip_radius_m + object_radius_m
+                   for f in self.fingers)
 
 
 def description_from_dict(data: dict, source: str = "<dict>") -> ModelQDescription:

@@ -68,8 +68,11 @@ class Tracker:
 
     def __init__(self, model_dir: str | Path, intrinsics: Intrinsics | None = None,
                  cfg: TrackerConfig = TrackerConfig(), mesh: str | None = None,
-                 workspace: Workspace | None = None):
+                 workspace: Workspace | None = None, plausible: Callable[[np.ndarray], bool] | None = None):
         self.cfg = cfg
+        # where the object can be (T_cam_obj -> bool; control.run: in the hand's reach): a tracked pose outside
+        # it is a bad frame, a re-initialization outside it is not taken; None: anywhere
+        self.plausible = plausible
         self.tm = load_tracker_model(model_dir, mesh, device=cfg.device)
         self.device = next(self.tm.net.parameters()).device
         self.model = self.tm.model
@@ -198,6 +201,9 @@ class Tracker:
         off = self._off(frame, T_meas, timings)
         if off:
             flags += ("off",)
+        if self.plausible is not None and not self.plausible(T_out):
+            flags += ("implausible",)
+            off = True  # a bad frame, as a pose the loss detector flags
         # a measurement the filter's gate rejects leaves the output coasting on the prediction, or (after
         # KalmanConfig.reset_after_rejections of them) jumping to it: a bad frame unless the depth confirms it as
         # well as it confirms the track's good frames
@@ -491,6 +497,9 @@ class Tracker:
                 timings["registration"] = time.perf_counter() - t0
                 if found.success:
                     T_found, found_score = self._by_appearance(frame, found.T_cam_obj, prior), found.agreement
+            if T_found is not None and self.plausible is not None and not self.plausible(T_found):
+                flags += ("reinit_implausible",)
+                T_found = None
             if T_found is not None and not self._off(frame, T_found, timings):
                 state, T_out, score = "recovered", T_found, found_score
                 flags += (f"reinit:{how}",)
