@@ -297,6 +297,24 @@ def test_a_drop_cuts_the_clocked_worlds_record_where_the_object_left_the_hand():
     np.testing.assert_allclose(world.pose_at(clock.now()), world.object_pose())
 
 
+def test_a_small_object_not_yet_grasped_is_no_drop_and_the_settled_grasp_is_where_the_loop_starts():
+    """Before the grasp the open pads of a 60 mm sphere are all beyond the drop margin: the clocked world watches
+    for drops only once the hand holds the object, so the loop starts from the settled grasp, not from a drop."""
+    from control.loop.worlds import make_world, physics_start_pose
+    from qgait.clock import SimClock
+
+    sphere = load_model("sphere")
+    clock = SimClock()
+    T_start = physics_start_pose(sphere, [0.0, 0.0, 0.0])
+    made = make_world("physics", sphere, clock, seed=0, T0=T_start)
+    assert made.world.watching_drops and not made.world.dropped()
+    assert not np.allclose(made.T0[:3, 3], T_start[:3, 3], atol=1e-4)  # settled in the grasp, not the start pose
+    np.testing.assert_allclose(made.T0, made.world.physics.object_pose())
+    made.world.send({a: 0.0 for a in made.world.description.actuators}, 0.05)  # the hand lets go: now a drop
+    clock.wait(1.5)
+    assert made.world.dropped()
+
+
 def test_perturb_moves_the_object_on_both_worlds():
     from control.loop.worlds import make_world, perturb
     from qgait.clock import SimClock

@@ -48,6 +48,9 @@ class ClockedPhysicsWorld:
         self.log: list = []  # no drawn motions: action rows report gain 1, no slips or jumps
         self.motion_end_s = clock.now()
         self.dropped_at_s: float | None = None  # clock time of the first tick at which the object had left the hand
+        # drops are watched for once the hand holds the object (watch_drops, after the grasp): before it, the
+        # open fingers of an object not yet grasped are no drop (a small object lies beyond every pad's margin)
+        self.watching_drops = False
         self._drop_pose: np.ndarray | None = None
         self._times: list[float] = []
         self._poses: list[np.ndarray] = []
@@ -64,9 +67,13 @@ class ClockedPhysicsWorld:
         if self.dropped_at_s is not None:
             return
         self._record()
-        if self.physics.dropped():
+        if self.watching_drops and self.physics.dropped():
             self.dropped_at_s = self.clock.now()
             self._drop_pose = self._poses[-1].copy()
+
+    def watch_drops(self) -> None:
+        """From now on, the object leaving the hand is a drop (call once the hand has grasped it)."""
+        self.watching_drops = True
 
     def _record(self) -> None:
         if self.dropped_at_s is not None:
@@ -133,7 +140,7 @@ class ClockedPhysicsWorld:
 
     def dropped(self) -> bool:
         """Whether the object has left the hand (hand.worlds.physics.PhysicsWorld.dropped), now or at a tick since."""
-        if self.dropped_at_s is None and self.physics.dropped():
+        if self.dropped_at_s is None and self.watching_drops and self.physics.dropped():
             self.dropped_at_s = self.clock.now()
             self._record_final()
         return self.dropped_at_s is not None
@@ -224,6 +231,7 @@ def make_world(kind: str, model: ObjectModel, clock: SimClock, seed: int = 0, T0
     hand = ModelQ(world, world.description, settle=False, clock=clock)
     hand.grasp()
     clock.wait(settle_s)
+    world.watch_drops()
     return MadeWorld(world, world.object_pose(), hand.state, kind)
 
 
