@@ -214,7 +214,7 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     from control import demo
     from control.core.object_control import ControlResult
     from control.loop.hand import ModelQHand
-    from control.loop.realtime import RealtimeLoop, StreamPoseSource
+    from control.loop.realtime import RealtimeLoop, StreamPoseSource, reach_check
     from control.loop.runner import ActionRow, FrameRecord, LoopResult, costs_from_hand, final_errors
     from hand.faults import HandFault
     from hand.modelq.description import DEFAULT_PARAMS_PATH, load_description
@@ -335,8 +335,6 @@ def _realtime(args: argparse.Namespace, argv: list[str] | None) -> int:  # noqa:
     else:  # faces as this camera sees them
         goals = goal_poses(goals_spec, model, T_cam_hand, T0, translate)
     if tracker_kind == "model":  # a pose beyond the hand's reach is no grasp: a bad frame, no re-initialization
-        from control.loop.realtime import reach_check
-
         tracker.plausible = reach_check(desc.within_reach, T_cam_hand, centre_obj, float(radius))
 
     viz = None

@@ -348,7 +348,7 @@ class Tracker:
             self.good_frames = 0
         self.motion.clear()
         if T is not None:
-            self.motion.push(t, self.last_good_T)
+            self.motion.push(t, np.array(T, float))
         if self.face_check is not None:
             self.face_check.reset()
 
