@@ -553,6 +553,15 @@ def test_a_track_lost_in_place_is_taken_up_from_its_last_trusted_pose_without_re
             est = tracker.update(Frame(j + 1, (j + 1) * DT, still[0].rgb, still[0].depth, CAM))
             assert est.state == "recovered" and "reinit:local" in est.flags, (est.state, est.flags)
             assert "registration" not in est.timings
+            # lost again at once, a third time: local again only while the re-takes in a row are under the limit
+            start = j + 2
+            for i in range(start, start + cfg.lost_after):
+                est = tracker.update(Frame(i, i * DT, np.zeros_like(still[0].rgb), np.zeros_like(still[0].depth),
+                                           CAM))
+            i = start + cfg.lost_after
+            est = tracker.update(Frame(i, i * DT, still[0].rgb, still[0].depth, CAM))
+            local = cfg.reinit_local_retakes > 2  # two local re-takes so far
+            assert ("reinit:local" in est.flags) == local and ("registration" in est.timings) != local, est.flags
 
 
 def test_a_pose_where_the_object_cannot_be_is_a_bad_frame_and_no_reinitialization(model_dir, cube, wall):

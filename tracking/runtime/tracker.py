@@ -94,6 +94,8 @@ class Tracker:
         self.last_good_T: np.ndarray | None = None
         self.last_good_t = -math.inf  # its time (s)
         self.good_frames = 0  # good frames since the last (re-)initialization
+        # local re-takes in a row (TrackerConfig.reinit_local_retakes) and good frames since the last one
+        self.local_retakes, self.good_since_retake = 0, 0
         self.motion = MotionWindow(cfg.motion_window)
         faces = [] if self.model.symmetric or cfg.face_check_every <= 0 or not has_texture(self.model) else \
             depth_ambiguous_rotations(self.points, self.centre, cfg.face_ambiguity_m)
@@ -229,6 +231,9 @@ class Tracker:
         else:
             self.bad_frames = 0
             self.good_frames += 1
+            self.good_since_retake += 1
+            if self.good_since_retake >= self.cfg.reinit_prior_frames:  # the track has held again since
+                self.local_retakes = 0
             self.last_good_T, self.last_good_t = T_out, frame.t
             if not gated:
                 self.confirmed_score = score if self.confirmed_score is None else \
@@ -346,6 +351,7 @@ class Tracker:
             self.last_good_T = None if T is None else np.array(T, float)
             self.last_good_t = t if T is not None else -math.inf
             self.good_frames = 0
+            self.local_retakes = 0
         self.motion.clear()
         if T is not None:
             self.motion.push(t, np.array(T, float))
@@ -476,7 +482,8 @@ class Tracker:
         self.p_off = None
         if "no_depth" not in flags:
             recent = self.last_good_T is not None and frame.t - self.last_good_t <= self.cfg.reinit_prior_s \
-                and self.good_frames >= self.cfg.reinit_prior_frames
+                and self.good_frames >= self.cfg.reinit_prior_frames \
+                and self.local_retakes < self.cfg.reinit_local_retakes
             prior = self.last_good_T[:3, :3] if recent else None
             ws = self.workspace
             if recent:
@@ -509,7 +516,10 @@ class Tracker:
                 self.typical_score = None
                 # taken up locally, it is the same track: its last trusted pose, good frames and confirmed
                 # score stay, so a loss again soon after searches around that pose again, not the workspace
-                if how != "local":
+                if how == "local":
+                    self.local_retakes += 1
+                    self.good_since_retake = 0
+                else:
                     self.confirmed_score = None
                 self._restart_checks(frame.t, T_out, keep_anchor=how == "local")
         timings["total"] = time.perf_counter() - t_start

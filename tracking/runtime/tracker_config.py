@@ -49,6 +49,9 @@ class TrackerConfig:
     # (such a re-initialization first tracks one step from that frame's pose, and takes the result where the
     # depth confirms it as gated_confirm_frac of the track's good frames: flag reinit:local; else registration;
     # a track taken up locally is the same track: it keeps that pose, its time and its good frames)
+    reinit_local_retakes: int = 2  # ... at most this many times in a row: a track lost again before
+    # reinit_prior_frames good frames after as many local re-takes is searched for by registration (a local
+    # re-take that keeps returning a pose the loss detector rejects, 21 deg off in one CI run, is not repeated)
     face_check_every: int = 4  # for an object whose faces depth cannot tell apart (a cube; tracking.runtime.faces),
     # one tracked frame in this many compares the colours of the track with those of one such face in turn
     # (0: no face check); ...
